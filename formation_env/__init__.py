@@ -1,0 +1,61 @@
+"""formation_env: a PettingZoo ParallelEnv of a leader-follower formation of unicycle robots.
+
+Public API (controllers may use these names and nothing else of this package):
+
+* :func:`parallel_env`, :func:`env` (AEC), :class:`FormationEnv`, :class:`WorldState`
+* scenarios: :func:`load_scenario`, :func:`make_scenario`, :func:`builtin_scenarios`, :class:`Scenario`
+  and its parts, :class:`ScenarioError`
+* the published model: :class:`FormationModel`, :class:`ConstraintSet`, :class:`Graph`,
+  :class:`ObservationLayout`, :class:`ObservationBatch`, :func:`integrate`, :func:`wrap_angle`
+* evaluation helpers shared by every controller: :mod:`formation_env.evaluation`, :mod:`formation_env.metrics`,
+  :mod:`formation_env.plotting`, :func:`save_video`
+
+Importing the package registers ``formation_env/Formation-v0`` with PettingZoo (``pettingzoo.make("parallel",
+...)``) and, as a centralised single-agent adapter, with Gymnasium (``gymnasium.make(...)``).
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import pettingzoo
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from .constraints import ConstraintSet
+from .env import FormationEnv, WorldState
+from .graph import Graph
+from .kinematics import integrate, wrap_angle
+from .model import FormationModel, ObservationBatch, ObservationLayout
+from .scenario import (Cost, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
+                       Scenario, ScenarioError, builtin_scenarios, load_scenario, make_scenario)
+
+__all__ = [
+    "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
+    "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "Reference", "Safety",
+    "Scenario", "ScenarioError", "WorldState", "builtin_scenarios", "env", "integrate", "load_scenario",
+    "make_scenario", "parallel_env", "wrap_angle",
+]
+
+ENV_ID = "formation_env/Formation-v0"
+
+
+def parallel_env(scenario="paper_sim", render_mode=None, **overrides) -> FormationEnv:
+    """The formation ParallelEnv (see :class:`FormationEnv` for spaces, rewards, costs and episode end)."""
+    return FormationEnv(scenario, render_mode=render_mode, **overrides)
+
+
+def env(scenario="paper_sim", render_mode=None, **overrides):
+    """The same environment as an AEC env, through PettingZoo's ``parallel_to_aec``."""
+    return parallel_to_aec(parallel_env(scenario, render_mode=render_mode, **overrides))
+
+
+def _register() -> None:
+    if ENV_ID not in pettingzoo.parallel_registry:
+        pettingzoo.register("parallel", ENV_ID, entry_point="formation_env:parallel_env")
+    if ENV_ID not in pettingzoo.aec_registry:
+        pettingzoo.register("aec", ENV_ID, entry_point="formation_env:env")
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(ENV_ID, entry_point="formation_env.gym_adapter:CentralizedFormationEnv",
+                           disable_env_checker=False)
+
+
+_register()

@@ -1,0 +1,191 @@
+"""Formation error (corrected eq. 23), its discrete error model (eq. 25) in control-affine form, the
+Jacobians and the inverse map error -> pose (spec §1.4-1.6, §3.3). Everything is vectorised over robots.
+
+Shapes: ``M`` robots, ``E`` graph edges. Poses ``q`` (M, 4) = (px, py, theta, v); errors ``e`` (M, 4) =
+(e_x, e_y, e_theta, e_v); inputs ``u`` (M, 2) = (a, omega); offsets ``d`` (M, 2) in the leader frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .graph import Graph
+from .kinematics import wrap_angle
+
+__all__ = [
+    "error_jacobians",
+    "error_model",
+    "formation_error",
+    "pose_from_error",
+    "pose_jacobian",
+    "rotation",
+    "slot_errors",
+    "slot_positions",
+]
+
+
+def rotation(theta: np.ndarray | float) -> np.ndarray:
+    """R(theta) of shape (..., 2, 2)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack((np.stack((c, -s), -1), np.stack((s, c), -1)), -2)
+
+
+def _rotate(theta_r: float, d: np.ndarray) -> np.ndarray:
+    c, s = np.cos(theta_r), np.sin(theta_r)
+    return np.stack((c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]), -1)
+
+
+def slot_positions(p_r: np.ndarray, theta_r: float, offsets: np.ndarray) -> np.ndarray:
+    """World positions p_r + R(theta_r) d_i of the formation slots, shape (M, 2)."""
+    return np.asarray(p_r)[..., None, :] + _rotate(theta_r, offsets) if np.ndim(p_r) > 1 else \
+        np.asarray(p_r) + _rotate(theta_r, offsets)
+
+
+def slot_errors(q: np.ndarray, q_r: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """World-frame slot errors delta_i = p_i - (p_r + R_r d_i), shape (M, 2) (spec §6)."""
+    return q[:, :2] - slot_positions(q_r[:2], q_r[2], offsets)
+
+
+def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, offsets: np.ndarray,
+                    graph: Graph, neighbor_q: np.ndarray | None = None) -> np.ndarray:
+    """e_i of the corrected eq. (23) for every robot.
+
+    ``e_i = [R(theta_i)^T eps_i ; wrap(theta_r - theta_i) ; v_r - v_i]`` with
+    ``eps_i = sum_j c_ij (p_j - p_i + R_r(d_i - d_j)) + s_i (p_r - p_i + R_r d_i)``.
+
+    Args:
+        q: (M, 4) poses of the robots as robot i knows its own pose.
+        p_r: (2,) leader position, or (M, 2) as received by each robot (only pinned rows are used).
+        theta_r, v_r: leader heading and speed (the mission plan every robot knows).
+        offsets: (M, 2) slots d_i in the leader frame.
+        graph: the communication graph.
+        neighbor_q: optional (E, 4) in-neighbour poses as received over each edge (``graph.edge_src`` ->
+            ``graph.edge_dst``); default: the true ``q[edge_src]``.
+
+    Returns:
+        (M, 4) errors, e_theta wrapped to [-pi, pi).
+    """
+    dr = _rotate(theta_r, offsets)
+    y = q[:, :2] - dr                                  # robot position minus its rotated slot offset
+    if neighbor_q is None:
+        nbr = graph.neighbor_sum(y)
+    else:
+        nbr = graph.edge_sum(neighbor_q[:, :2] - dr[graph.edge_src])
+    eps = nbr - graph.eta[:, None] * y + graph.pinning[:, None] * p_r
+    c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+    return np.stack((c * eps[:, 0] + s * eps[:, 1], -s * eps[:, 0] + c * eps[:, 1],
+                     wrap_angle(theta_r - q[:, 2]), v_r - q[:, 3]), axis=-1)
+
+
+def error_model(e: np.ndarray, graph: Graph, dt: float, v_r: float, omega_r: float = 0.0, a_r: float = 0.0,
+                frame_offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Control-affine discrete error model ``e(k+1) = f(e_N(k)) + g(e(k)) u(k)`` (eq. 25, spec §1.6).
+
+    Args:
+        e: (M, 4) current errors.
+        graph: communication graph (f_i depends on in-neighbours' e_theta, e_v).
+        dt: interval [s]; v_r, omega_r, a_r: leader speed, yaw rate and acceleration.
+        frame_offsets: optional (M, 2) ``D_i = sum_j c_ij (d_i - d_j) + s_i d_i``. When given and
+            omega_r != 0, adds the rotating-leader-frame term ``dt omega_r R(e_theta) S D_i`` that eq. (25)
+            omits (spec §1.5 item 3). Off by default, as in the paper.
+
+    Returns:
+        f of shape (M, 4) and g of shape (M, 4, 2).
+    """
+    src, dst = graph.edge_src, graph.edge_dst
+    th_i = e[:, 2]
+    d_th = th_i[dst] - th_i[src]
+    v_src = v_r - e[src, 3]
+    sx = graph.edge_sum(np.stack((v_src * np.cos(d_th), v_src * np.sin(d_th)), -1))
+    s = graph.pinning
+    fx = sx[:, 0] + s * v_r * np.cos(th_i) - graph.eta * (v_r - e[:, 3])
+    fy = sx[:, 1] + s * v_r * np.sin(th_i)
+    f = e + dt * np.stack((fx, fy, np.full_like(fx, omega_r), np.full_like(fx, a_r)), -1)
+    if frame_offsets is not None and omega_r != 0.0:
+        sd = np.stack((-frame_offsets[:, 1], frame_offsets[:, 0]), -1)      # S D_i
+        c, sn = np.cos(th_i), np.sin(th_i)
+        f[:, 0] += dt * omega_r * (c * sd[:, 0] - sn * sd[:, 1])
+        f[:, 1] += dt * omega_r * (sn * sd[:, 0] + c * sd[:, 1])
+    g = np.zeros(e.shape[:1] + (4, 2))
+    g[:, 0, 1] = dt * e[:, 1]
+    g[:, 1, 1] = -dt * e[:, 0]
+    g[:, 2, 1] = -dt
+    g[:, 3, 0] = -dt
+    return f, g
+
+
+def error_jacobians(e: np.ndarray, u: np.ndarray, graph: Graph, dt: float, v_r: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Jacobians of ``f + g u`` (spec §1.6).
+
+    Returns:
+        ``A_self`` (M, 4, 4) = d(f_i + g_i u_i)/d x_i, ``A_edge`` (E, 4, 4) = d f_i / d x_j for each edge
+        (j = ``graph.edge_src``, i = ``graph.edge_dst``), and ``B`` (M, 4, 2) = g_i.
+    """
+    src, dst = graph.edge_src, graph.edge_dst
+    th = e[:, 2]
+    d_th = th[dst] - th[src]
+    v_j = v_r - e[src, 3]
+    cs, sn = np.cos(d_th), np.sin(d_th)
+    s = graph.pinning
+    sum_sn = graph.edge_sum(v_j * sn)
+    sum_cs = graph.edge_sum(v_j * cs)
+    m = e.shape[0]
+    a_self = np.tile(np.eye(4), (m, 1, 1))
+    a_self[:, 0, 2] += dt * (-sum_sn - s * v_r * np.sin(th))
+    a_self[:, 0, 3] += dt * graph.eta
+    a_self[:, 1, 2] += dt * (sum_cs + s * v_r * np.cos(th))
+    a_self[:, 0, 1] += dt * u[:, 1]
+    a_self[:, 1, 0] -= dt * u[:, 1]
+    a_edge = np.zeros((len(src), 4, 4))
+    a_edge[:, 0, 2] = dt * v_j * sn
+    a_edge[:, 0, 3] = -dt * cs
+    a_edge[:, 1, 2] = -dt * v_j * cs
+    a_edge[:, 1, 3] = -dt * sn
+    _, b = error_model(e, graph, dt, v_r)
+    return a_self, a_edge, b
+
+
+def context(q_neighbors_sum: np.ndarray, p_r: np.ndarray, theta_r: float, offsets: np.ndarray, graph: Graph
+            ) -> np.ndarray:
+    """kappa_i = sum_j c_ij (p_j + R_r(d_i - d_j)) + s_i (p_r + R_r d_i), given ``q_neighbors_sum`` =
+    sum_j c_ij (p_j - R_r d_j) (M, 2). Shape (M, 2)."""
+    dr = _rotate(theta_r, offsets)
+    return q_neighbors_sum + graph.eta[:, None] * dr + graph.pinning[:, None] * p_r
+
+
+def pose_from_error(e: np.ndarray, neighbor_positions: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float,
+                    offsets: np.ndarray, graph: Graph) -> np.ndarray:
+    """Inverse of eq. (23) with the neighbours and leader held fixed (spec §3.3).
+
+    Args:
+        e: (M, 4) errors.
+        neighbor_positions: (M, 2) positions used for the in-neighbours' terms (row j is robot j's position).
+        p_r, theta_r, v_r: leader position (2,) or (M, 2), heading, speed.
+
+    Returns:
+        (M, 4) poses with ``formation_error(pose, ...) == e``.
+    """
+    dr = _rotate(theta_r, offsets)
+    kappa = context(graph.neighbor_sum(neighbor_positions - dr), p_r, theta_r, offsets, graph)
+    th = wrap_angle(theta_r - e[:, 2])
+    c, s = np.cos(th), np.sin(th)
+    eps = np.stack((c * e[:, 0] - s * e[:, 1], s * e[:, 0] + c * e[:, 1]), -1)
+    p = (kappa - eps) / graph.eta[:, None]
+    return np.concatenate((p, th[:, None], (v_r - e[:, 3])[:, None]), axis=1)
+
+
+def pose_jacobian(e: np.ndarray, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
+    """G_i = d q_i / d x_i of the inverse map (spec §3.3), shape (M, 4, 4).
+
+    ``theta`` is the robot heading theta_i = theta_r - e_theta (M,), ``eta`` = h_i + s_i (M,).
+    """
+    m = e.shape[0]
+    rot = rotation(theta)                                         # (M, 2, 2)
+    g = np.zeros((m, 4, 4))
+    g[:, :2, :2] = -rot / eta[:, None, None]
+    sxy = np.stack((-e[:, 1], e[:, 0]), -1)                       # S e_xy
+    g[:, :2, 2] = np.einsum("mab,mb->ma", rot, sxy) / eta[:, None]
+    g[:, 2, 2] = -1.0
+    g[:, 3, 3] = -1.0
+    return g
