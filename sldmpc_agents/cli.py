@@ -1,0 +1,332 @@
+"""The ``sldmpc`` command line: run a controller on a scenario and write its metrics, plots and video;
+train an offline SL-DMPC policy.
+
+Examples::
+
+    sldmpc run --scenario paper_sim --controller sldmpc --out runs/s1_online
+    sldmpc run --scenario paper_sim --controller lqr --steps 600 --no-gif --out runs/s1_lqr
+    sldmpc train --scenario paper_real --episodes 20 --seed 0 --out policies/s2.npz
+    sldmpc run --scenario paper_real --controller sldmpc --mode offline --policy policies/s2.npz --out runs/s2
+
+``run`` writes ``metrics.json`` (:func:`formation_env.metrics.episode_metrics`), ``trajectories.png``,
+``errors.png``, ``rollout.gif`` (unless ``--no-gif``) and ``trajectory.npz``
+(:meth:`formation_env.evaluation.Trajectory.save`) into ``--out``.
+
+A user's mistake (unknown scenario or controller, malformed scenario file, missing policy file, bad
+argument) prints one line ``sldmpc: error: <message>`` on stderr and exits with status 2, never a
+traceback. Controllers are looked up in :data:`CONTROLLERS`; a baseline joins the command line with
+:func:`register_controller`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+__all__ = ["CONTROLLERS", "ControllerEntry", "UsageError", "main", "register_controller"]
+
+PROG = "sldmpc"
+# The GIF keeps at most this many frames; longer episodes keep every n-th step.
+MAX_GIF_FRAMES = 300
+# GIF playback speed relative to simulated time (2: a 60 s episode plays in 30 s).
+GIF_SPEEDUP = 2.0
+
+
+class UsageError(Exception):
+    """A mistake of the user (bad argument, missing file): reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse prints usage plus a message and exits; we want one line, so turn errors into exceptions."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        raise UsageError(message)
+
+
+# ------------------------------------------------------------------------------------------ controllers
+@dataclass(frozen=True)
+class ControllerEntry:
+    """How the command line builds one controller.
+
+    Attributes:
+        factory: ``factory(env, mode, policy) -> controller`` meeting
+            :class:`formation_env.evaluation.Controller`; ``mode`` is one of ``modes`` (None if the
+            controller has none), ``policy`` a checked, existing file or None. Raise :class:`UsageError`
+            for an unusable combination.
+        modes: the ``--mode`` values it accepts, first = default; empty if it has no modes.
+        uses_policy: whether ``--policy FILE`` means anything to it.
+        help: one line for ``--help``.
+    """
+
+    factory: Callable[[Any, str | None, Path | None], Any]
+    modes: tuple[str, ...] = ()
+    uses_policy: bool = False
+    help: str = ""
+
+
+def _make_lqr(env, mode: str | None, policy: Path | None):
+    from baselines.nominal import LQRController
+
+    return LQRController.from_env(env)
+
+
+def _import_sldmpc():
+    try:
+        from sldmpc_agents import controller as mod
+    except ModuleNotFoundError as err:
+        # Only a missing controller module is the user's problem; a broken import inside it is a bug.
+        if err.name not in ("sldmpc_agents.controller",):
+            raise
+        raise UsageError("controller 'sldmpc' is not available (sldmpc_agents.controller is missing)") from None
+    return mod
+
+
+def _make_sldmpc(env, mode: str | None, policy: Path | None):
+    mod = _import_sldmpc()
+    if policy is not None:
+        if mode != "offline":
+            raise UsageError(f"--policy deploys a trained policy and needs --mode offline, got --mode {mode}")
+        try:
+            return mod.SLDMPC.load(policy, env)
+        except (ValueError, KeyError, OSError) as err:
+            raise UsageError(f"cannot load policy {str(policy)!r}: {err}") from None
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(), mode=mode)
+
+
+CONTROLLERS: dict[str, ControllerEntry] = {
+    "sldmpc": ControllerEntry(_make_sldmpc, modes=("online", "offline"), uses_policy=True,
+                              help="SL-DMPC (online learning, or offline-trained and deployed)"),
+    "lqr": ControllerEntry(_make_lqr, help="nominal local LQR on the formation error (no avoidance)"),
+}
+"""Controllers known to ``sldmpc run --controller NAME``.
+
+Hooks for the baselines, registered once their modules exist (each module calls
+:func:`register_controller` or an entry is added here), e.g.::
+
+    "dmpc": ControllerEntry(lambda env, mode, policy: baselines.dmpc.DMPCController.from_env(env)),
+    "cbf":  ControllerEntry(lambda env, mode, policy: baselines.cbf.CBFController.from_env(env)),
+    "ppo":  ControllerEntry(..., uses_policy=True),   # a trained SB3 policy via --policy
+"""
+
+# Baselines the project plans; named in the error message so a user knows they are coming, not misspelt.
+PLANNED_CONTROLLERS = ("dmpc", "cbf", "ppo")
+
+
+def register_controller(name: str, entry: ControllerEntry) -> None:
+    """Make a controller available as ``sldmpc run --controller name`` (replaces an existing entry)."""
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise ValueError(f"controller name must be alphanumeric (with - or _), got {name!r}")
+    CONTROLLERS[name] = entry
+
+
+def _controller_entry(name: str) -> ControllerEntry:
+    if name in CONTROLLERS:
+        return CONTROLLERS[name]
+    known = ", ".join(sorted(CONTROLLERS))
+    if name in PLANNED_CONTROLLERS:
+        raise UsageError(f"controller {name!r} is planned but not implemented yet; available: {known}")
+    raise UsageError(f"unknown controller {name!r}; available: {known}")
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _existing_file(path: str | None, what: str) -> Path | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{what} {path!r} does not exist")
+    return p
+
+
+def _fmt(x: float | None, unit: str = "", digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}f}{(' ' + unit) if unit else ''}"
+
+
+def summary(metrics: dict) -> str:
+    """A few human-readable lines of an :func:`~formation_env.metrics.episode_metrics` result."""
+    c = metrics["compute_ms_per_step"]
+    mode = f" ({metrics['mode']})" if metrics.get("mode") else ""
+    return "\n".join([
+        f"{metrics['scenario']}: {metrics['controller']}{mode}, seed {metrics['seed']}, "
+        f"{metrics['steps']} steps ({metrics['duration_s']:.1f} s)",
+        f"  success: {'yes' if metrics['success'] else 'no'} | collisions: {metrics['collisions']} "
+        f"(obstacle {metrics['obstacle_collisions']}, robot {metrics['robot_collisions']}) | "
+        f"constraint violations: {metrics['constraint_violations']}",
+        f"  final formation error: {_fmt(metrics['final_formation_error_m'], 'm')} | "
+        f"min obstacle clearance: {_fmt(metrics['min_obstacle_clearance_m'], 'm')} | "
+        f"min robot distance: {_fmt(metrics['min_robot_distance_m'], 'm')}",
+        f"  compute per step: median {_fmt(c['median'], 'ms')}, p95 {_fmt(c['p95'], 'ms')}, "
+        f"max {_fmt(c['max'], 'ms')}",
+    ])
+
+
+# ------------------------------------------------------------------------------------------ commands
+def _cmd_run(args: argparse.Namespace) -> int:
+    import formation_env
+    from formation_env.evaluation import rollout
+    from formation_env.metrics import episode_metrics
+    from formation_env.plotting import plot_errors, plot_trajectories
+
+    entry = _controller_entry(args.controller)
+    policy = _existing_file(args.policy, "policy file")
+    if policy is not None and not entry.uses_policy:
+        raise UsageError(f"controller {args.controller!r} takes no --policy")
+    if entry.modes:
+        mode = args.mode or ("offline" if policy is not None else entry.modes[0])
+        if mode not in entry.modes:
+            raise UsageError(f"controller {args.controller!r} has modes {', '.join(entry.modes)}, got {mode!r}")
+    else:
+        if args.mode is not None:
+            print(f"{PROG}: note: controller {args.controller!r} has no modes; --mode ignored", file=sys.stderr)
+        mode = None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {args.out!r} exists and is not a directory")
+
+    save_video = None
+    if not args.no_gif:
+        try:
+            from formation_env.video import save_video
+        except ImportError as err:
+            raise UsageError(f"cannot write the GIF ({err}); pass --no-gif") from None
+
+    overrides = {"initial": {"kind": "random", "poses": []}} if args.start == "random" else {}
+    env = formation_env.parallel_env(args.scenario, render_mode="rgb_array", **overrides)
+    try:
+        model = env.model
+        controller = entry.factory(env, mode, policy)
+        steps = model.num_steps if args.steps is None else min(args.steps, model.num_steps)
+        every = 0 if args.no_gif else max(1, math.ceil(steps / MAX_GIF_FRAMES))
+        traj = rollout(env, controller, seed=args.seed, max_steps=steps, render_every=every,
+                       progress=f"{args.controller} on {model.scenario_name}")
+        metrics = episode_metrics(traj, model, scenario=model.scenario_name,
+                                  controller=getattr(controller, "name", args.controller), mode=mode,
+                                  seed=args.seed)
+        metrics["run"] = {"scenario_arg": str(args.scenario), "start": args.start,
+                          "policy": None if policy is None else str(policy)}
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        title = f"{model.scenario_name}: {metrics['controller']}" + (f" ({mode})" if mode else "")
+        plot_trajectories(traj, model, out / "trajectories.png", title=title)
+        plot_errors(traj, model, out / "errors.png", title=title)
+        traj.save(out / "trajectory.npz")
+        written = ["metrics.json", "trajectories.png", "errors.png", "trajectory.npz"]
+        if save_video is not None:
+            fps = max(1, min(50, round(GIF_SPEEDUP / (model.dt * every))))
+            save_video(traj.frames, out / "rollout.gif", fps)
+            written.append("rollout.gif")
+    finally:
+        env.close()
+    print(summary(metrics))
+    print(f"  wrote {out}/{{{', '.join(written)}}}")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import formation_env
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise UsageError(f"--out must name a .npz file, got {args.out!r}")
+    formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
+    mod = _import_sldmpc()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ctrl = mod.train_offline(args.scenario, episodes=args.episodes, seed=args.seed, config=mod.SLDMPCConfig(),
+                             progress=True)
+    ctrl.save(out)
+    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}); wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of ``sldmpc`` (errors raise :class:`UsageError` instead of exiting)."""
+    parser = _Parser(prog=PROG, description="Safe formation control with SL-DMPC and baselines.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    run = sub.add_parser("run", help="run one episode and write metrics, plots, video and trajectory",
+                         description="Run one episode of a controller on a scenario.")
+    run.add_argument("--scenario", required=True, help="built-in name (paper_sim, paper_real) or a .toml file")
+    controllers = "; ".join(f"{k}: {v.help}" for k, v in CONTROLLERS.items())
+    run.add_argument("--controller", default="sldmpc", help=f"controller (default sldmpc). {controllers}")
+    run.add_argument("--mode", default=None, help="sldmpc: online (learn while running, default) or offline "
+                     "(frozen weights; with --policy a trained policy)")
+    run.add_argument("--policy", default=None, metavar="FILE", help="trained policy (.npz from `sldmpc train`)")
+    run.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
+    run.add_argument("--start", choices=("fixed", "random"), default="fixed",
+                     help="the scenario's initial condition, or a seeded random start (spec §2.1)")
+    run.add_argument("--steps", type=_positive_int, default=None, metavar="K",
+                     help="stop after K steps (default: the whole episode)")
+    run.add_argument("--no-gif", action="store_true", help="do not render rollout.gif (faster)")
+    run.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    run.set_defaults(func=_cmd_run)
+
+    train = sub.add_parser("train", help="train an offline SL-DMPC policy",
+                           description="Train SL-DMPC offline (spec §4.9) and save the policy.")
+    train.add_argument("--scenario", required=True, help="built-in name or a .toml file")
+    train.add_argument("--episodes", type=_positive_int, default=20, help="training episodes (default 20)")
+    train.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
+    train.add_argument("--out", required=True, metavar="FILE", help="policy file to write (.npz)")
+    train.set_defaults(func=_cmd_train)
+    return parser
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sldmpc`` console script.
+
+    Args:
+        argv: arguments without the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        0 on success, 2 for a user's mistake (one line on stderr), 1 for an I/O failure, 130 on Ctrl-C.
+    """
+    from formation_env import ScenarioError
+
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except (UsageError, ScenarioError) as err:
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""SL-DMPC settings (spec §4.10). Every default is the spec's; the docstring of each field says where from."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+__all__ = ["SLDMPCConfig"]
+
+
+@dataclass(frozen=True)
+class SLDMPCConfig:
+    """Hyper-parameters of the barrier-based distributed actor-critic (paper eqs. 7-21)."""
+
+    mu: float = 0.5
+    """Barrier weight μ in the stage and terminal costs (eq. 7)."""
+    scale_x: float = 2.0
+    """Feature scale s_x: actor z = tanh(x / s_x), critic z = x / s_x."""
+    gamma_c: float = 0.05
+    """Critic learning rate γ_c (NLMS-normalised, eq. 18)."""
+    gamma_a: float = 0.05
+    """Actor learning rate γ_a (NLMS-normalised, eq. 21a)."""
+    gamma_L: float = 0.01
+    """Learning rate of the barrier gain L̂ (eq. 21b; a separate rate, spec §4.5)."""
+    q_c1: float = 1.0
+    """Weight of the stage error in the critic loss (eq. 17)."""
+    q_c2: float = 0.1
+    """Weight of the terminal-consistency error in the critic loss (eq. 17)."""
+    normalize: bool = True
+    """NLMS normalisation of the updates (False: the raw gradient rule of the paper)."""
+    sweeps: int = 1
+    """T_max: learning sweeps over the horizon per time step (Algorithm 1's while loop)."""
+    tolerance: float = 1e-3
+    """ε̄: relative convergence threshold of the sweeps."""
+    lookahead: float = 0.3
+    """ℓ: look-ahead distance of the obstacle barrier point [m] (0: the paper-literal position barrier)."""
+    delta: float = 0.05
+    """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
+    guard: bool = True
+    """Reject a sweep whose forward rollout violates a constraint (spec §4.7)."""
+    init: Literal["lqr", "random"] = "lqr"
+    """Initial actor/critic: the safe LQR actor and P critic (spec §4.6) or the paper-literal random weights."""
+    init_noise: float = 0.02
+    """Half-width of the uniform noise added to the LQR initialisation."""
+    random_init_scale: float = 0.05
+    """Half-width of the uniform random weights for ``init = "random"``."""
+    terminal_scale: float = 1.0
+    """Multiplier of P_i = DARE(A_ii, B_i, |N̄_i| Q, R)."""
+    weight_cap: float = 0.0
+    """Optional Frobenius cap on W_a (0: off)."""
+    learn_L: bool = True
+    """Update L̂ (False: ablation (a), a fixed potential-field gain)."""
+    barrier_policy: bool = True
+    """Keep the barrier structure in policy and critic (False: the shaped-cost ablation, L̂ = 0, no W² B)."""
+    shaping: Literal["none", "ipf", "apf"] = "none"
+    """Penalty moved into the stage cost when ``barrier_policy`` is False (spec §5.3)."""
+    shaping_kappa: float = 100.0
+    """κ of the shaped penalty."""
+    learn: bool = True
+    """Learn online; False deploys the current weights (one forward pass per robot per step)."""
+
+    def __post_init__(self) -> None:
+        for name in ("mu", "scale_x", "delta"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("gamma_c", "gamma_a", "gamma_L", "q_c1", "q_c2", "tolerance", "lookahead", "init_noise",
+                     "random_init_scale", "weight_cap", "shaping_kappa"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SLDMPCConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 < self.delta < 1:
+            raise ValueError(f"SLDMPCConfig.delta must be in (0, 1), got {self.delta!r}")
+        if self.sweeps < 1:
+            raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
+        if self.init not in ("lqr", "random"):
+            raise ValueError(f"SLDMPCConfig.init must be 'lqr' or 'random', got {self.init!r}")
+        if self.shaping not in ("none", "ipf", "apf"):
+            raise ValueError(f"SLDMPCConfig.shaping must be 'none', 'ipf' or 'apf', got {self.shaping!r}")
+        if not self.terminal_scale > 0:
+            raise ValueError(f"SLDMPCConfig.terminal_scale must be > 0, got {self.terminal_scale!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

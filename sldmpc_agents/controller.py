@@ -1,0 +1,201 @@
+"""SL-DMPC as a controller: online learn-and-deploy, offline training, deployment, save and load.
+
+``SLDMPC.from_env(env)`` builds every robot's learner from the env's public API (``env.model`` and the
+observations) and meets the :class:`formation_env.evaluation.Controller` protocol. At every step each robot
+reads its observation (own pose, own error, the leader data it receives), links to the robots within sensing
+range, and — in ``online`` mode — runs the receding-horizon learning of Algorithm 1 (spec §4.7) before applying
+its explicit barrier-based policy (eq. 19). In ``offline`` mode the weights are frozen: one feature evaluation,
+one barrier gradient and one small matrix product per robot per step.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+import formation_env
+from formation_env.evaluation import rollout
+
+from .config import SLDMPCConfig
+from .learner import StepContext, TeamLearner, Weights
+from .network import Network
+
+__all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
+
+POLICY_FORMAT = "sldmpc-policy-v1"
+
+
+class SLDMPC:
+    """The paper's controller (see the module docstring).
+
+    Args:
+        model: the env's published :class:`formation_env.FormationModel`.
+        config: hyper-parameters.
+        mode: ``"online"`` (learn and deploy at every step) or ``"offline"`` (deploy frozen weights).
+        weights: start from these weights instead of the safe initial policy.
+        seed: seed of the initial-weight noise.
+    """
+
+    name = "sldmpc"
+
+    def __init__(self, model, config: SLDMPCConfig | None = None, mode: Literal["online", "offline"] = "online",
+                 weights: Weights | None = None, seed: int | None = 0) -> None:
+        if mode not in ("online", "offline"):
+            raise ValueError(f"mode must be 'online' or 'offline', got {mode!r}")
+        self.model = model
+        self.config = config or SLDMPCConfig()
+        self.mode = mode
+        self.agents = list(model.agents)
+        self.network = Network(model.graph, model.observation.max_robots)
+        self.network.set_sensing_radius(model.constraints.sensing_radius)
+        self.learner = TeamLearner(model, self.config, self.network, weights, np.random.default_rng(seed))
+        self._k = 0
+        self.weight_history: list[dict[str, float]] = []
+
+    @classmethod
+    def from_env(cls, env, config: SLDMPCConfig | None = None, mode: Literal["online", "offline"] = "online",
+                 weights: Weights | None = None, seed: int | None = 0) -> "SLDMPC":
+        return cls(env.model, config, mode, weights, seed)
+
+    @property
+    def weights(self) -> Weights:
+        return self.learner.w
+
+    # ------------------------------------------------------------------ Controller protocol
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode; learned weights persist (the paper's iteration counter is never reset)."""
+        self._k = 0
+        self.learner._terminal = None
+        self.network.reset_counts()
+        self.weight_history = []
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        try:
+            obs = np.stack([observations[a] for a in self.agents])
+        except KeyError as err:
+            raise ValueError(f"no observation for agent {err.args[0]!r}") from None
+        ob = self.model.observation.unpack(obs)
+        plan, _ = self.model.reference_window(self._k)
+        ctx = StepContext(self._k, ob.pose, ob.error, ob.reference[:, :2], plan)
+        self.network.connect_collision_sets(ob.pose[:, :2])
+        if self.mode == "online" and self.config.learn:
+            self.learner.learn_step(ctx)
+            if self._k % 20 == 0:
+                self.weight_history.append({"step": self._k, **self.learner.w.max_abs()})
+        u = self.learner.act(ctx)
+        self._k += 1
+        return dict(zip(self.agents, u))
+
+    def stats(self) -> dict:
+        s = dict(self.learner.stats)
+        s.update({f"max_abs_{k}": v for k, v in self.learner.w.max_abs().items()})
+        s["weights_finite"] = self.learner.w.finite()
+        steps = max(self._k, 1)
+        s["messages_per_agent_per_step"] = sum(self.network.messages.values()) / steps / self.model.num_robots
+        s["floats_per_agent_per_step"] = sum(self.network.floats.values()) / steps / self.model.num_robots
+        return s
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path, extra: dict | None = None) -> Path:
+        """Write the weights (``.npz``) with a JSON header of the settings and the scenario family."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        w = self.learner.w
+        meta = {"format": POLICY_FORMAT, "config": self.config.to_dict(), "scenario": self.model.scenario_name,
+                "agents": self.agents, "adjacency": self.model.graph.adjacency.astype(int).tolist(),
+                "pinning": self.model.graph.pinning.astype(int).tolist(), **(extra or {})}
+        np.savez(path, actor=w.actor, gain=w.gain, omega0=w.omega0, omega1=w.omega1,
+                 barrier_weight=w.barrier_weight, meta=np.array(json.dumps(meta)))
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, env, mode: Literal["online", "offline"] = "offline") -> "SLDMPC":
+        """A controller for ``env`` with weights from ``path`` (the graph must match the training one)."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"policy file {str(path)!r} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                w = Weights(z["actor"], z["gain"], z["omega0"], z["omega1"], z["barrier_weight"])
+        except (KeyError, ValueError, OSError) as err:
+            raise ValueError(f"{str(path)!r} is not an SL-DMPC policy file ({err})") from None
+        if meta.get("format") != POLICY_FORMAT:
+            raise ValueError(f"{str(path)!r} has format {meta.get('format')!r}, expected {POLICY_FORMAT!r}")
+        model = env.model
+        if meta["adjacency"] != model.graph.adjacency.astype(int).tolist() or \
+                meta["pinning"] != model.graph.pinning.astype(int).tolist():
+            raise ValueError(f"policy {str(path)!r} was trained on a different graph ({len(meta['agents'])} robots) "
+                             f"than this scenario's ({model.num_robots} robots)")
+        cfg = SLDMPCConfig(**meta["config"])
+        return cls(model, cfg, mode, weights=w)
+
+
+# ---------------------------------------------------------------------- offline training
+def random_lane_obstacles(model, rng: np.random.Generator, count: tuple[int, int] = (1, 2),
+                          radius: float = 0.25, ahead: tuple[float, float] = (0.25, 0.75)) -> list[tuple]:
+    """Obstacles on random formation lanes along the leader's plan (spec §4.9 randomisation).
+
+    Each obstacle sits on the slot of a random robot at a random time in the fraction ``ahead`` of the episode,
+    with a small lateral jitter, so it is on somebody's path whatever the reference and formation.
+    """
+    n = int(rng.integers(count[0], count[1] + 1))
+    out = []
+    ks = model.num_steps
+    for _ in range(n):
+        k = int(rng.uniform(*ahead) * ks)
+        qr = model.reference(k)
+        i = int(rng.integers(model.num_robots))
+        d = model.offsets[i] + (0.0, rng.uniform(-0.2, 0.2))
+        c, s = np.cos(qr[2]), np.sin(qr[2])
+        out.append((qr[0] + c * d[0] - s * d[1], qr[1] + s * d[0] + c * d[1], radius))
+    return out
+
+
+def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
+                  randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None
+                  ) -> SLDMPC:
+    """Learn over ``episodes`` online episodes on randomised starts (and obstacles), weights persisting.
+
+    Training runs on the nominal plant (no imperfections) unless ``training_overrides`` says otherwise; the
+    returned controller is in ``offline`` mode (frozen weights) and ready to deploy or save.
+    """
+    base = formation_env.load_scenario(scenario)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    rng = np.random.default_rng(seed)
+    overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "drop_prob": 0.0,
+                                                                  "noise_std": [0.0, 0.0, 0.0]},
+                 "integrator": "euler" if base.integrator == "rk4" else base.integrator}
+    overrides.update(training_overrides or {})
+    probe = formation_env.parallel_env(base, **overrides)
+    ctrl = SLDMPC.from_env(probe, config, mode="online", seed=seed)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=episodes, desc="train sldmpc", unit="episode")
+    history = []
+    for ep in range(episodes):
+        ep_over = dict(overrides)
+        if randomize_obstacles:
+            ep_over["obstacles"] = random_lane_obstacles(probe.model, rng)
+        env = formation_env.parallel_env(base, **ep_over)
+        ctrl.model = env.model
+        ctrl.learner.model = env.model
+        traj = rollout(env, ctrl, seed=int(rng.integers(2**31)))
+        history.append(float(-traj.rewards.sum() * env.model.dt))
+        if bar is not None:
+            bar.set_postfix(cost=f"{history[-1]:.0f}")
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    ctrl.mode = "offline"
+    ctrl.training_history = history
+    return ctrl

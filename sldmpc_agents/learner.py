@@ -1,0 +1,317 @@
+"""The local barrier-based actor-critic learners of all robots, executed in one vectorised pass.
+
+Row i of every weight array belongs to robot i and is read and written only by robot i's computation;
+everything robot i uses about others arrives through :class:`sldmpc_agents.network.Network`
+(in-neighbours' predicted poses and errors, collision partners' predicted positions, costates from the
+robots that listen to it). Neighbourhoods are padded to the largest in-degree H with zeros, which leaves
+every feature, gradient and update of a smaller neighbourhood unchanged (zero features get zero updates).
+
+Per robot i (spec §4.2-4.5), with z = x_Ni / s_x and ρ = (k + N − τ)/N:
+
+* actor (eq. 19):   u_i = sat(W_aᵀ [tanh z ; ρ tanh z] + L̂ ∇B_i)
+* critic (eq. 14):  Ĵ_i = zᵀ (Ω⁰ + ρ Ω¹) z + W² B_i   (Ω the symmetric form of the monomial weights)
+* desired value (16), desired control (20) summed over N̄_i, NLMS updates (18), (21).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .barrier import BarrierValues, evaluate_barrier, shaped_penalty
+from .config import SLDMPCConfig
+from .network import Network
+
+__all__ = ["Weights", "TeamLearner", "StepContext"]
+
+
+@dataclass
+class Weights:
+    """Stacked per-robot weights (axis 0 = robot).
+
+    Attributes:
+        actor: (M, 2n, 2) W_a. gain: (M, 2, 4) L̂. omega0, omega1: (M, n, n) symmetric critic matrices.
+        barrier_weight: (M,) W²_c.
+    """
+
+    actor: np.ndarray
+    gain: np.ndarray
+    omega0: np.ndarray
+    omega1: np.ndarray
+    barrier_weight: np.ndarray
+
+    def copy(self) -> "Weights":
+        return Weights(self.actor.copy(), self.gain.copy(), self.omega0.copy(), self.omega1.copy(),
+                       self.barrier_weight.copy())
+
+    def restore_rows(self, other: "Weights", rows: np.ndarray | slice = slice(None), actor_only: bool = False) -> None:
+        self.actor[rows] = other.actor[rows]
+        self.gain[rows] = other.gain[rows]
+        if not actor_only:
+            self.omega0[rows] = other.omega0[rows]
+            self.omega1[rows] = other.omega1[rows]
+            self.barrier_weight[rows] = other.barrier_weight[rows]
+
+    def max_abs(self) -> dict[str, float]:
+        return {"actor": float(np.abs(self.actor).max()), "gain": float(np.abs(self.gain).max()),
+                "critic": float(max(np.abs(self.omega0).max(), np.abs(self.omega1).max(),
+                                    np.abs(self.barrier_weight).max()))}
+
+    def finite(self) -> bool:
+        return all(np.all(np.isfinite(a)) for a in (self.actor, self.gain, self.omega0, self.omega1,
+                                                     self.barrier_weight))
+
+
+@dataclass
+class StepContext:
+    """What every robot knows at the start of control step k (from its observation and the plan).
+
+    Attributes:
+        k: step index. pose: (M, 4) own measured poses. error: (M, 4) own errors e_i(k).
+        leader_pos: (M, 2) leader position as received by each pinned robot (rows of unpinned robots unused).
+        plan: (N + 1, 4) leader plan from k (heading and speed known to all).
+    """
+
+    k: int
+    pose: np.ndarray
+    error: np.ndarray
+    leader_pos: np.ndarray
+    plan: np.ndarray
+
+
+class TeamLearner:
+    """All robots' SL-DMPC learners (see the module docstring)."""
+
+    def __init__(self, model, config: SLDMPCConfig, network: Network, weights: Weights | None = None,
+                 rng: np.random.Generator | None = None) -> None:
+        self.model = model
+        self.cfg = config
+        self.net = network
+        m = model.num_robots
+        self.m = m
+        self.nb = 1 + network.max_neighbors
+        self.n = 4 * self.nb
+        self.horizon = model.horizon
+        p, k = model.lqr(config.terminal_scale)
+        self.P = p                                              # (M, 4, 4)
+        self.K = k                                              # (M, 2, 4)
+        self.q_pad = np.tile(model.q_weights, self.nb)          # (n,)
+        self.r = model.r_weights
+        self.r_inv = 1.0 / model.r_weights
+        mask = np.full((self.n, self.n), 0.5)
+        np.fill_diagonal(mask, 1.0)
+        self.mono_mask = mask                                   # d Ω / d w for the monomial weights
+        # Real (unpadded) entries of each robot's neighbourhood vector.
+        valid = np.concatenate((np.ones((m, 1)), network.neighbor_mask), axis=1)      # (M, nb)
+        self.valid = np.repeat(valid, 4, axis=1)                                      # (M, n)
+        self.rng = np.random.default_rng() if rng is None else rng
+        self.initial = self._initial_weights()
+        self.w = self.initial.copy() if weights is None else weights.copy()
+        self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0,
+                      "predicted_violations_accepted": 0, "nonfinite_events": 0}
+
+    # ------------------------------------------------------------------ initialisation (spec §4.6)
+    def initial_gain(self) -> np.ndarray:
+        sigma = self.model.turn_preference
+        g = np.zeros((self.m, 2, 4))
+        if self.cfg.barrier_policy:
+            g[:, 0, 0] = 0.3
+            g[:, 0, 3] = 1.0
+            g[:, 1, 0] = -sigma
+            g[:, 1, 1] = 1.0
+            g[:, 1, 2] = 1.0
+        return g
+
+    def _initial_weights(self) -> Weights:
+        m, n, sx, cfg = self.m, self.n, self.cfg.scale_x, self.cfg
+        valid2 = np.concatenate((self.valid, self.valid), axis=1)                     # (M, 2n)
+        vv = self.valid[:, :, None] * self.valid[:, None, :]
+        if cfg.init == "random":
+            a = cfg.random_init_scale
+            actor = self.rng.uniform(-a, a, (m, 2 * n, 2)) * valid2[:, :, None]
+            w0 = self.rng.uniform(-a, a, (m, n, n))
+            w1 = self.rng.uniform(-a, a, (m, n, n))
+            omega0 = self._sym(w0) * vv
+            omega1 = self._sym(w1) * vv
+            bw = self.rng.uniform(-a, a, m) if cfg.barrier_policy else np.zeros(m)
+            bw = np.maximum(bw, 0.0)
+        else:
+            a = cfg.init_noise
+            actor = self.rng.uniform(-a, a, (m, 2 * n, 2)) * valid2[:, :, None]
+            actor[:, 0:4, :] += sx * np.transpose(self.K, (0, 2, 1))        # tanh(x/s)·s ≈ x: u ≈ K e
+            omega0 = np.zeros((m, n, n))
+            omega0[:, :4, :4] = sx * sx * self.P                            # Ĵ⁰ ≈ x_iᵀ P_i x_i
+            omega0 += self._sym(self.rng.uniform(-a, a, (m, n, n))) * vv
+            omega1 = self._sym(self.rng.uniform(-a, a, (m, n, n))) * vv
+            bw = np.full(m, cfg.mu if cfg.barrier_policy else 0.0)
+        return Weights(actor, self.initial_gain(), omega0, omega1, bw)
+
+    def _sym(self, w: np.ndarray) -> np.ndarray:
+        """Ω(w) from a monomial weight array (upper triangle used): Ω_aa = w_aa, Ω_ab = w_ab / 2."""
+        up = np.triu(w, 1)
+        return 0.5 * (up + np.transpose(up, (0, 2, 1))) + w * np.eye(w.shape[-1])
+
+    # ------------------------------------------------------------------ pieces of a stage
+    def _neigh(self, x: np.ndarray) -> np.ndarray:
+        """x_Ni (M, n): own error then in-neighbours' (received over graph links), zero-padded."""
+        return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
+
+    def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
+        partners = self.net.gather("collision", q[:, :2])
+        if self.cfg.barrier_policy:
+            return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
+                                    self.cfg.delta)
+        bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
+                              self.cfg.delta)
+        # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.
+        pen = shaped_penalty(self.model, q, partners, self.net.partner_mask, self.cfg.lookahead, self.cfg.shaping,
+                             self.cfg.shaping_kappa)
+        return BarrierValues(pen, np.zeros_like(bv.grad_x), bv.min_s)
+
+    def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights) -> tuple[np.ndarray, np.ndarray]:
+        z = np.tanh(xn / self.cfg.scale_x)
+        sig = np.concatenate((z, rho * z), axis=1)                                   # (M, 2n)
+        u = np.matmul(sig[:, None, :], w.actor)[:, 0, :] + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
+        return self.model.saturate(u), sig
+
+    def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
+        """Own pose one step ahead, then the error from the in-neighbours' predicted poses (spec §1.6)."""
+        q1 = self.model.predict(q, u)
+        qr1 = ctx.plan[l + 1]
+        pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
+        x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1)
+        return q1, x1
+
+    # ------------------------------------------------------------------ rollouts
+    def forward(self, ctx: StepContext, w: Weights | None = None) -> float:
+        """Forward-only rollout over the horizon with weights ``w``; the smallest constraint margin s seen
+        at predicted stages k+1..k+N over all robots (the guard's check, Definition 3)."""
+        w = self.w if w is None else w
+        q, x = ctx.pose, ctx.error
+        bar = self._barrier(q, x, ctx.plan[0])
+        worst = np.inf
+        for l in range(self.horizon):
+            u, _ = self._actor(self._neigh(x), bar.grad_x, (self.horizon - l) / self.horizon, w)
+            q, x = self._predict(q, u, ctx, l)
+            bar = self._barrier(q, x, ctx.plan[l + 1])
+            worst = min(worst, float(bar.min_s.min()))
+        return worst
+
+    def sweep(self, ctx: StepContext) -> np.ndarray:
+        """One learning sweep over the horizon (Algorithm 1 inner loop); returns Ĵ_i(τ) of shape (N, M)."""
+        cfg, w, m, nhor = self.cfg, self.w, self.m, self.horizon
+        sx, mu = cfg.scale_x, cfg.mu
+        q, x = ctx.pose, ctx.error
+        xn = self._neigh(x)
+        bar = self._barrier(q, x, ctx.plan[0])
+        j_hist = np.zeros((nhor, m))
+        term = self._terminal
+        dt = self.model.dt
+        for l in range(nhor):
+            rho = (nhor - l) / nhor
+            u, sig = self._actor(xn, bar.grad_x, rho, w)
+            q1, x1 = self._predict(q, u, ctx, l)
+            xn1 = self._neigh(x1)
+            bar1 = self._barrier(q1, x1, ctx.plan[l + 1])
+            # critic at τ (parameters before this stage's update)
+            zc = xn / sx
+            oz = np.matmul(w.omega0 + rho * w.omega1, zc[:, :, None])[:, :, 0]
+            j_now = np.sum(zc * oz, axis=1) + w.barrier_weight * bar.value
+            if l < nhor - 1:
+                rho1 = (nhor - l - 1) / nhor
+                zc1 = xn1 / sx
+                oz1 = np.matmul(w.omega0 + rho1 * w.omega1, zc1[:, :, None])[:, :, 0]
+                j_next = np.sum(zc1 * oz1, axis=1) + w.barrier_weight * bar1.value
+                grad = (2.0 / sx) * oz1.reshape(m, self.nb, 4)
+                grad[:, 0] += w.barrier_weight[:, None] * bar1.grad_x
+            else:  # τ + 1 = k + N: the exact terminal cost, own state only
+                px1 = np.matmul(self.P, x1[:, :, None])[:, :, 0]
+                j_next = np.sum(x1 * px1, axis=1) + (mu if cfg.barrier_policy else 1.0) * bar1.value
+                grad = np.zeros((m, self.nb, 4))
+                grad[:, 0] = 2.0 * px1 + (mu * bar1.grad_x if cfg.barrier_policy else 0.0)
+            # costates λ_{j->i}: own block plus the blocks sent back by the robots that listen to i
+            lam = grad[:, 0] + self.net.scatter_sum(grad[:, 1:]) if self.nb > 1 else grad[:, 0]
+            r_bar = xn * xn @ self.q_pad + u * u @ self.r + (mu if cfg.barrier_policy else 1.0) * bar.value
+            eps_c = r_bar + j_next - j_now
+            # desired control (20): g_iᵀ λ with g_i = Δt [[0, e_y], [0, −e_x], [0, −1], [−1, 0]]
+            gl_a = -dt * lam[:, 3]
+            gl_w = dt * (x[:, 1] * lam[:, 0] - x[:, 0] * lam[:, 1] - lam[:, 2])
+            ud = self.model.saturate(-0.5 * self.r_inv * np.stack((gl_a, gl_w), axis=1))
+            eps_a = ud - u
+            # critic update (18), semi-gradient, NLMS-normalised
+            s2 = np.sum(zc * zc, axis=1)
+            phi2 = 0.5 * (s2 * s2 + np.sum(zc ** 4, axis=1))
+            hn = 1.0 + phi2 * (1.0 + rho * rho) + bar.value ** 2 if cfg.normalize else 1.0
+            step = (cfg.gamma_c * cfg.q_c1) * eps_c / hn
+            outer = zc[:, :, None] * zc[:, None, :] * self.mono_mask
+            w.omega0 += step[:, None, None] * outer
+            w.omega1 += (step * rho)[:, None, None] * outer
+            if cfg.barrier_policy:
+                w.barrier_weight += step * bar.value
+            if term is not None and cfg.q_c2 > 0:
+                xt, zt, bt = term
+                ozt = np.matmul(w.omega0, zt[:, :, None])[:, :, 0]
+                jt = np.sum(zt * ozt, axis=1) + w.barrier_weight * bt
+                target = np.einsum("ma,mab,mb->m", xt, self.P, xt) + (mu if cfg.barrier_policy else 1.0) * bt
+                stept = (cfg.gamma_c * cfg.q_c2) * (target - jt) / hn
+                w.omega0 += stept[:, None, None] * (zt[:, :, None] * zt[:, None, :] * self.mono_mask)
+                if cfg.barrier_policy:
+                    w.barrier_weight += stept * bt
+            np.maximum(w.barrier_weight, 0.0, out=w.barrier_weight)
+            # actor update (21a), (21b)
+            sn = 1.0 + np.sum(sig * sig, axis=1) if cfg.normalize else 1.0
+            w.actor += (cfg.gamma_a / sn)[:, None, None] * sig[:, :, None] * eps_a[:, None, :] if cfg.normalize \
+                else cfg.gamma_a * sig[:, :, None] * eps_a[:, None, :]
+            if cfg.learn_L and cfg.barrier_policy:
+                gn = 1.0 + np.sum(bar.grad_x ** 2, axis=1) if cfg.normalize else 1.0
+                w.gain += (cfg.gamma_L / gn)[:, None, None] * eps_a[:, :, None] * bar.grad_x[:, None, :] \
+                    if cfg.normalize else cfg.gamma_L * eps_a[:, :, None] * bar.grad_x[:, None, :]
+            if cfg.weight_cap > 0:
+                norm = np.sqrt(np.sum(w.actor ** 2, axis=(1, 2)))
+                w.actor *= np.minimum(1.0, cfg.weight_cap / np.maximum(norm, 1e-12))[:, None, None]
+            j_hist[l] = j_now
+            q, x, xn, bar = q1, x1, xn1, bar1
+        self._terminal = (x, xn / sx, bar.value)
+        self.stats["sweeps"] += 1
+        return j_hist
+
+    # ------------------------------------------------------------------ one control step
+    def learn_step(self, ctx: StepContext) -> None:
+        """T_max sweeps with the convergence test and the guard (spec §4.7)."""
+        cfg = self.cfg
+        snapshot = self.w.copy()
+        prev = None
+        for _ in range(cfg.sweeps):
+            j = self.sweep(ctx)
+            if prev is not None:
+                delta = np.abs(j - prev).sum(axis=0)
+                if np.max(delta / (1.0 + np.abs(j).sum(axis=0))) < cfg.tolerance:
+                    break
+            prev = j
+        if not self.w.finite():
+            self.stats["nonfinite_events"] += 1
+            self.w = snapshot
+            return
+        if not cfg.guard:
+            if self.forward(ctx) <= 0.0:
+                self.stats["predicted_violations_accepted"] += 1
+            return
+        # The flags of all robots are OR-ed by flooding over the graph: one violation anywhere rejects all.
+        if self.forward(ctx) > 0.0:
+            return
+        self.stats["guard_rejections"] += 1
+        self.w = snapshot
+        if self.forward(ctx) > 0.0:
+            return
+        self.stats["guard_fallbacks"] += 1
+        self.w.restore_rows(self.initial, actor_only=True)
+        if self.forward(ctx) <= 0.0:
+            self.stats["guard_unsafe"] += 1
+
+    def act(self, ctx: StepContext) -> np.ndarray:
+        """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""
+        bar = self._barrier(ctx.pose, ctx.error, ctx.plan[0])
+        u, _ = self._actor(self._neigh(ctx.error), bar.grad_x, 1.0, self.w)
+        return u
