@@ -27,12 +27,13 @@ from .kinematics import integrate, wrap_angle
 from .model import FormationModel, ObservationBatch, ObservationLayout
 from .scenario import (Cost, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
                        Scenario, ScenarioError, builtin_scenarios, load_scenario, make_scenario)
+from .video import save_video
 
 __all__ = [
     "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
     "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "Reference", "Safety",
     "Scenario", "ScenarioError", "WorldState", "builtin_scenarios", "env", "integrate", "load_scenario",
-    "make_scenario", "parallel_env", "wrap_angle",
+    "make_scenario", "parallel_env", "save_video", "wrap_angle",
 ]
 
 ENV_ID = "formation_env/Formation-v0"

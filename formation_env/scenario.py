@@ -150,6 +150,7 @@ class Reference:
         u = np.zeros((steps, 2))
         q[0] = (*self.start, self.speed)
         wp = 0
+        finished = False  # set once the last waypoint is reached; the leader then never turns back to it
         for k in range(steps):
             px, py, th, v = q[k]
             if self.kind == "arc":
@@ -160,7 +161,8 @@ class Reference:
                 ) < self.waypoint_tolerance:
                     wp += 1
                 tx, ty = self.waypoints[wp]
-                if math.hypot(tx - px, ty - py) < self.waypoint_tolerance:
+                finished = finished or math.hypot(tx - px, ty - py) < self.waypoint_tolerance
+                if finished:
                     om = 0.0  # last waypoint reached: keep going straight
                 else:
                     err = _wrap(math.atan2(ty - py, tx - px) - th)
@@ -236,7 +238,7 @@ class Formation:
         for i in range(m):
             for j in range(i + 1, m):
                 if np.allclose(ds[i], ds[j]):
-                    _fail("offsets", f"robot_{i + 1} and robot_{j + 1} have the same slot {tuple(ds[i])}")
+                    _fail("offsets", f"robot_{i + 1} and robot_{j + 1} have the same slot {tuple(ds[i].tolist())}")
 
     @property
     def num_robots(self) -> int:
