@@ -21,6 +21,7 @@ traceback. Controllers are looked up in :data:`CONTROLLERS`; a baseline joins th
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import sys
@@ -77,7 +78,7 @@ def _make_lqr(env, mode: str | None, policy: Path | None):
 
 def _import_sldmpc():
     try:
-        from sldmpc_agents import controller as mod
+        mod = importlib.import_module("sldmpc_agents.controller")
     except ModuleNotFoundError as err:
         # Only a missing controller module is the user's problem; a broken import inside it is a bug.
         if err.name not in ("sldmpc_agents.controller",):
@@ -89,10 +90,9 @@ def _import_sldmpc():
 def _make_sldmpc(env, mode: str | None, policy: Path | None):
     mod = _import_sldmpc()
     if policy is not None:
-        if mode != "offline":
-            raise UsageError(f"--policy deploys a trained policy and needs --mode offline, got --mode {mode}")
+        # offline: deploy the trained weights frozen; online: keep learning from them.
         try:
-            return mod.SLDMPC.load(policy, env)
+            return mod.SLDMPC.load(policy, env, mode=mode)
         except (ValueError, KeyError, OSError) as err:
             raise UsageError(f"cannot load policy {str(policy)!r}: {err}") from None
     return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(), mode=mode)
@@ -260,8 +260,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     ctrl = mod.train_offline(args.scenario, episodes=args.episodes, seed=args.seed, config=mod.SLDMPCConfig(),
                              progress=True)
-    ctrl.save(out)
-    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}); wrote {out}")
+    written = ctrl.save(out)
+    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}); "
+          f"wrote {written or out}")
     return 0
 
 
@@ -275,8 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", required=True, help="built-in name (paper_sim, paper_real) or a .toml file")
     controllers = "; ".join(f"{k}: {v.help}" for k, v in CONTROLLERS.items())
     run.add_argument("--controller", default="sldmpc", help=f"controller (default sldmpc). {controllers}")
-    run.add_argument("--mode", default=None, help="sldmpc: online (learn while running, default) or offline "
-                     "(frozen weights; with --policy a trained policy)")
+    run.add_argument("--mode", default=None, help="sldmpc: online (learn while running; the default without "
+                     "--policy) or offline (frozen weights; the default with --policy)")
     run.add_argument("--policy", default=None, metavar="FILE", help="trained policy (.npz from `sldmpc train`)")
     run.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
     run.add_argument("--start", choices=("fixed", "random"), default="fixed",
