@@ -24,12 +24,14 @@ __all__ = ["BarrierValues", "beta", "evaluate_barrier"]
 def beta(s: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
     """β(s) and dβ/ds elementwise (see the module docstring)."""
     s = np.asarray(s, dtype=float)
-    inner = (s > delta) & (s < 1.0)
+    active = s < 1.0
+    if not active.any():          # the common case away from obstacles and neighbours: no barrier at all
+        return np.zeros_like(s), np.zeros_like(s)
+    safe = np.where(active & (s > delta), s, 1.0)
+    val = np.where(active, -np.log(safe) + safe - 1.0, 0.0)
+    der = np.where(active, 1.0 - 1.0 / safe, 0.0)
     low = s <= delta
-    safe = np.where(inner, s, 1.0)
-    val = np.where(inner, -np.log(safe) + safe - 1.0, 0.0)
-    der = np.where(inner, 1.0 - 1.0 / safe, 0.0)
-    if np.any(low):
+    if low.any():
         q = (s - 2 * delta) / delta
         val = np.where(low, 0.5 * (q * q - 1.0) - np.log(delta) + s - 1.0, val)
         der = np.where(low, q / delta + 1.0, der)
@@ -57,46 +59,93 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
                      partner_mask: np.ndarray, lookahead: float, delta: float) -> BarrierValues:
     """B_i and ∇_x B_i for every robot (vectorised over robots and constraints).
 
+    All constraints of a robot — obstacles at its position, obstacles at its look-ahead point, the robots of
+    its collision set — are stacked into one array so β is evaluated once.
+
     Args:
         model: the env's published :class:`formation_env.FormationModel`.
         q: (M, 4) each robot's own (predicted) pose.
-        e: (M, 4) its (predicted) formation error (for the Jacobian G_i).
-        q_r: (4,) leader state at this stage (heading for G_i).
-        partners: (M, C, 2) positions of the robots in each collision set, as received (parameters).
+        e: (M, 4) its (predicted) formation error (for the Jacobian G_i of spec §3.3).
+        q_r: (4,) leader state at this stage (unused: G_i takes the robot's own heading).
+        partners: (M, C, 2) positions of the robots in each collision set, as received (parameters, not
+            differentiated).
         partner_mask: (M, C) 1 for a real partner, 0 for padding.
-        lookahead: ℓ of the obstacle look-ahead point [m].
+        lookahead: ℓ of the obstacle look-ahead point [m] (0: position-only barrier).
         delta: relaxation threshold δ.
     """
     cons = model.constraints
     m = q.shape[0]
-    grad_q = np.zeros((m, 4))
-    value = np.zeros(m)
-    min_s = np.full(m, np.inf)
-    if cons.num_obstacles:
-        r = cons.obstacle_constraint_radii
-        rho = cons.obstacle_activation_radii
-        points = [(0.0, r, rho)] + ([(lookahead, r + lookahead, rho + lookahead)] if lookahead > 0 else [])
-        for ell, rr, pp in points:
-            h, dh = cons.obstacle_constraints(q, ell)            # h = r² − w
-            span = pp * pp - rr * rr
-            s = -h / span
-            b, db = beta(s, delta)
-            value += b.sum(axis=1)
-            grad_q += np.einsum("mk,mkc->mc", -db / span, dh)
-            if ell == 0.0:
-                min_s = np.minimum(min_s, s.min(axis=1))
-    if partners.shape[1]:
+    th = q[:, 2]
+    c, sn = np.cos(th), np.sin(th)
+    p = q[:, :2]
+    diffs, spans, radii2 = [], [], []
+    k = cons.num_obstacles
+    if k:
+        span_o, r2_o = _obstacle_constants(cons, lookahead)
+        dp = p[:, None, :] - cons.obstacle_centers[None]
+        diffs.append(dp)
+        if lookahead > 0:
+            pla = p + lookahead * np.stack((c, sn), -1)
+            diffs.append(pla[:, None, :] - cons.obstacle_centers[None])
+        spans.append(np.broadcast_to(span_o, (m, len(span_o))))
+        radii2.append(np.broadcast_to(r2_o, (m, len(r2_o))))
+    npart = partners.shape[1]
+    if npart:
         rc, rhoc = cons.robot_constraint_radius, cons.robot_activation_radius
-        span = rhoc * rhoc - rc * rc
-        h, dh = cons.robot_constraints(q[:, None, :2], partners)  # (M, C), (M, C, 2)
-        s = np.where(partner_mask > 0, -h / span, np.inf)
-        b, db = beta(np.where(partner_mask > 0, s, 2.0), delta)
-        value += (b * partner_mask).sum(axis=1)
-        grad_q[:, :2] += np.einsum("mc,mcd->md", -db * partner_mask / span, dh)
-        min_s = np.minimum(min_s, s.min(axis=1))
-    gmat = model.pose_jacobian(e, q_r)                             # (M, 4, 4)
-    grad_x = np.einsum("mab,ma->mb", gmat, grad_q)
-    return BarrierValues(value, grad_x, min_s)
+        diffs.append(p[:, None, :] - partners)
+        spans.append(np.full((m, npart), rhoc * rhoc - rc * rc))
+        radii2.append(np.full((m, npart), rc * rc))
+    if not diffs:
+        return BarrierValues(np.zeros(m), np.zeros((m, 4)), np.full(m, np.inf))
+    diff = np.concatenate(diffs, axis=1)                         # (M, T, 2)
+    span = np.concatenate(spans, axis=1)
+    w = diff[..., 0] ** 2 + diff[..., 1] ** 2
+    s = (w - np.concatenate(radii2, axis=1)) / span
+    if npart:
+        s[:, -npart:] = np.where(partner_mask > 0, s[:, -npart:], np.inf)   # padded partners: inactive
+    b, db = beta(s, delta)
+    # real constraints for the guard: obstacle positions and robots, not the look-ahead shaping terms
+    real = s if not (k and lookahead > 0) else np.concatenate((s[:, :k], s[:, 2 * k:]), axis=1)
+    min_s = real.min(axis=1) if real.shape[1] else np.full(m, np.inf)
+    if not db.any():
+        return BarrierValues(b.sum(axis=1), np.zeros((m, 4)), min_s)
+    coef = 2.0 * db / span                                       # dβ/dw per constraint
+    gpos = np.einsum("mt,mtc->mc", coef, diff)                   # ∇_p B (both points move with p)
+    gth = np.zeros(m)
+    if k and lookahead > 0:
+        gla = np.einsum("mt,mtc->mc", coef[:, k:2 * k], diff[:, k:2 * k])
+        gth = lookahead * (-sn * gla[:, 0] + c * gla[:, 1])     # look-ahead point moves with θ
+    # ∇_x B = G_iᵀ ∇_q B with G_i of the inverse map: p = (κ − R(θ) e_xy)/η, θ = θ_r − e_θ
+    eta = model.graph.eta
+    grad_x = np.zeros((m, 4))
+    grad_x[:, 0] = -(c * gpos[:, 0] + sn * gpos[:, 1]) / eta
+    grad_x[:, 1] = -(-sn * gpos[:, 0] + c * gpos[:, 1]) / eta
+    # R(θ) S e_xy = R(θ) (−e_y, e_x)
+    rsx = c * -e[:, 1] - sn * e[:, 0]
+    rsy = sn * -e[:, 1] + c * e[:, 0]
+    grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
+    return BarrierValues(b.sum(axis=1), grad_x, min_s)
+
+
+_CONSTANTS: dict = {}
+
+
+def _obstacle_constants(cons, lookahead: float) -> tuple[np.ndarray, np.ndarray]:
+    """(ρ² − r², r²) of the obstacle constraints (positions, then look-ahead points), cached per constraint set."""
+    key = (id(cons), lookahead)
+    hit = _CONSTANTS.get(key)
+    if hit is None or hit[0] is not cons:
+        r, rho = cons.obstacle_constraint_radii, cons.obstacle_activation_radii
+        span, r2 = [rho * rho - r * r], [r * r]
+        if lookahead > 0:
+            rl, rhol = r + lookahead, rho + lookahead
+            span.append(rhol * rhol - rl * rl)
+            r2.append(rl * rl)
+        hit = (cons, np.concatenate(span), np.concatenate(r2))
+        if len(_CONSTANTS) > 64:
+            _CONSTANTS.clear()
+        _CONSTANTS[key] = hit
+    return hit[1], hit[2]
 
 
 def shaped_penalty(model, q: np.ndarray, partners: np.ndarray, partner_mask: np.ndarray, lookahead: float,

@@ -196,6 +196,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
             bar.update(1)
     if bar is not None:
         bar.close()
+    # Deploy on the scenario itself, not on the last training episode's model (its random obstacles, duration).
+    ctrl.model = ctrl.learner.model = formation_env.parallel_env(base).model
     ctrl.mode = "offline"
     ctrl.training_history = history
     return ctrl

@@ -245,17 +245,19 @@ class TeamLearner:
             phi2 = 0.5 * (s2 * s2 + np.sum(zc ** 4, axis=1))
             hn = 1.0 + phi2 * (1.0 + rho * rho) + bar.value ** 2 if cfg.normalize else 1.0
             step = (cfg.gamma_c * cfg.q_c1) * eps_c / hn
+            if term is not None and cfg.q_c2 > 0:
+                # ε^T with the same pre-update weights as ε_c: one joint step on the loss (17)
+                xt, zt, bt = term
+                ozt = np.matmul(w.omega0, zt[:, :, None])[:, :, 0]
+                jt = np.sum(zt * ozt, axis=1) + w.barrier_weight * bt
+                target = np.einsum("ma,mab,mb->m", xt, self.P, xt) + (mu if cfg.barrier_policy else 1.0) * bt
+                stept = (cfg.gamma_c * cfg.q_c2) * (target - jt) / hn
             outer = zc[:, :, None] * zc[:, None, :] * self.mono_mask
             w.omega0 += step[:, None, None] * outer
             w.omega1 += (step * rho)[:, None, None] * outer
             if cfg.barrier_policy:
                 w.barrier_weight += step * bar.value
             if term is not None and cfg.q_c2 > 0:
-                xt, zt, bt = term
-                ozt = np.matmul(w.omega0, zt[:, :, None])[:, :, 0]
-                jt = np.sum(zt * ozt, axis=1) + w.barrier_weight * bt
-                target = np.einsum("ma,mab,mb->m", xt, self.P, xt) + (mu if cfg.barrier_policy else 1.0) * bt
-                stept = (cfg.gamma_c * cfg.q_c2) * (target - jt) / hn
                 w.omega0 += stept[:, None, None] * (zt[:, :, None] * zt[:, None, :] * self.mono_mask)
                 if cfg.barrier_policy:
                     w.barrier_weight += stept * bt

@@ -15,6 +15,7 @@ sender that has no link to the receiver raises :class:`InformationPatternError`.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import numpy as np
@@ -56,6 +57,7 @@ class Network:
         self.partner_index = np.full((m, max_partners), -1, dtype=int)
         self.partner_mask = np.zeros((m, max_partners))
         self._partner_safe = np.zeros((m, max_partners), dtype=int)
+        self._num_partner_links = 0
         self.messages: Counter = Counter()
         self.floats: Counter = Counter()
 
@@ -81,6 +83,7 @@ class Network:
         if m < 2 or self.max_partners == 0:
             self.partner_mask = np.zeros((m, self.max_partners))
             self._partner_safe = np.zeros((m, self.max_partners), dtype=int)
+            self._num_partner_links = 0
             return
         d2 = np.sum((positions[:, None, :] - positions[None, :, :]) ** 2, axis=-1) if m <= 256 else None
         r2 = self._sensing_radius ** 2
@@ -98,7 +101,8 @@ class Network:
             self.partner_index[:, :kk] = np.where(np.isfinite(dist), idx, -1)
         self.partner_mask = (self.partner_index >= 0).astype(float)
         self._partner_safe = np.where(self.partner_index >= 0, self.partner_index, 0)
-        self._count("collision_link", int(self.partner_mask.sum()), 2)
+        self._num_partner_links = int(self.partner_mask.sum())
+        self._count("collision_link", self._num_partner_links, 2)
 
     _sensing_radius = 2.0
 
@@ -118,20 +122,20 @@ class Network:
             are zero.
         """
         if kind == "graph":
-            idx, mask = self._nbr_safe, self.neighbor_mask
+            idx, mask, n = self._nbr_safe, self.neighbor_mask, self.graph.num_edges
         elif kind == "collision":
-            idx, mask = self._partner_safe, self.partner_mask
+            idx, mask, n = self._partner_safe, self.partner_mask, self._num_partner_links
         else:
             raise ValueError(f"gather supports 'graph' and 'collision' links, got {kind!r}")
         out = values[idx]
         out *= mask.reshape(mask.shape + (1,) * (values.ndim - 1))
-        self._count(kind, int(mask.sum()), int(np.prod(values.shape[1:])) if values.ndim > 1 else 1)
+        self._count(kind, n, math.prod(values.shape[1:]))
         return out
 
     def gather_edges(self, values: np.ndarray) -> np.ndarray:
         """Senders' ``values`` (M, ...) delivered along each graph edge: (E, ...) ordered like
         ``graph.edge_src -> graph.edge_dst``."""
-        self._count("graph", self.graph.num_edges, int(np.prod(values.shape[1:])) if values.ndim > 1 else 1)
+        self._count("graph", self.graph.num_edges, math.prod(values.shape[1:]))
         return values[self.graph.edge_src]
 
     def scatter_sum(self, blocks: np.ndarray) -> np.ndarray:
@@ -145,7 +149,7 @@ class Network:
         """
         g = self.graph
         msgs = blocks[g.edge_dst, self.edge_slot]                   # one message per edge, j -> i
-        self._count("reverse", g.num_edges, int(np.prod(blocks.shape[2:])) if blocks.ndim > 2 else 1)
+        self._count("reverse", g.num_edges, math.prod(blocks.shape[2:]))
         flat = msgs.reshape(len(msgs), -1)
         return np.asarray(self._src_incidence @ flat).reshape((self.num_robots,) + msgs.shape[1:])
 
@@ -174,5 +178,5 @@ class Mailbox:
         if sender not in self.network.links(kind, self.receiver):
             raise InformationPatternError(
                 f"robot_{self.receiver + 1} has no {kind!r} link from robot_{sender + 1}; it cannot read its message")
-        self.network._count(kind, 1, int(np.prod(values.shape[1:])) if values.ndim > 1 else 1)
+        self.network._count(kind, 1, math.prod(values.shape[1:]))
         return values[sender]
