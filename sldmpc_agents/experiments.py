@@ -1,0 +1,216 @@
+"""Reproduce the paper: the acceptance criteria of spec §7 that concern SL-DMPC, and the ablations of §5.3.
+
+``python -m sldmpc_agents.experiments --out runs/reproduce`` (or ``sldmpc reproduce``) runs
+
+* S1 (``paper_sim``, online, 60 s): the fixed start and seeds 0-9 of the random start -> AC1-AC9;
+* S2 (``paper_real``): offline training on randomised starts and obstacles, then deployment with delay, noise
+  and the RK4 plant on 10 seeds, with obstacles the training never saw -> AC12;
+* AC14: messages per agent per step at M = 8 and 32;
+* ablations (ℓ = 0, no guard, random init, γ_L = 0, T_max ∈ {1, 3, 5}) and the u⁰-only reference on the fixed
+  start plus ``--ablation-seeds`` seeds,
+
+and writes ``results.md`` (tables with pass/fail and the numbers) and ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+import formation_env
+from formation_env.evaluation import rollout
+from formation_env.metrics import episode_metrics, jsonable
+
+from .config import SLDMPCConfig
+from .controller import SLDMPC, random_lane_obstacles, train_offline
+
+__all__ = ["main", "run_episode"]
+
+
+def run_episode(scenario: str, seed: int | None, config: dict, mode: str = "online", policy: str | None = None,
+                overrides: dict | None = None) -> dict:
+    """One episode -> its metrics (a plain dict). ``seed=None`` is the scenario's fixed start."""
+    over = dict(overrides or {})
+    if seed is not None:
+        over.setdefault("initial", {"kind": "random"})
+    env = formation_env.parallel_env(scenario, **over)
+    if policy:
+        ctrl = SLDMPC.load(policy, env)
+    else:
+        ctrl = SLDMPC.from_env(env, SLDMPCConfig(**config), mode=mode, seed=0 if seed is None else seed)
+    traj = rollout(env, ctrl, seed=0 if seed is None else seed)
+    met = episode_metrics(traj, env.model, scenario=scenario, controller="sldmpc", mode=mode,
+                          seed=seed)
+    met["weight_history_max"] = max((h["actor"] for h in ctrl.weight_history), default=None)
+    return jsonable(met)
+
+
+def _run(args):
+    return run_episode(*args)
+
+
+def _fmt(v, nd=3):
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def _ac_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
+    def col(key):
+        return [r.get(key) for r in runs]
+    n = len(runs)
+    rows = []
+    coll = [r["collisions_obstacle"] if "collisions_obstacle" in r else r["collisions"] for r in runs]
+    rows.append(("AC1", "obstacle collisions, all runs", f"{sum(coll)} robot-steps", sum(coll) == 0))
+    viol = [r.get("obstacle_constraint_violations", r["constraint_violations"]) for r in runs]
+    rows.append(("AC2", "obstacle constraint violations (d < r_o)", f"{sum(viol)} robot-steps", sum(viol) == 0))
+    rr = [r["min_robot_distance_m"] for r in runs]
+    frac = [r.get("time_below_0.5m_fraction", 0.0) or 0.0 for r in runs]
+    rows.append(("AC3", "min inter-robot distance ≥ 0.40 m", f"min {min(rr):.3f} m; time < 0.5 m: max {max(frac):.3%}",
+                 min(rr) >= 0.40))
+    pva = [r.get("controller_stats", {}).get("predicted_violations_accepted", 0) for r in runs]
+    rows.append(("AC4", "predicted violations in accepted rollouts (guard on)", f"{sum(pva)}", sum(pva) == 0))
+    between = [v for v in col("formation_error_between_obstacles_m")]
+    ok5 = sum(1 for v in between if v is not None and v <= 0.15)
+    rows.append(("AC5", "ε_p ≤ 0.15 m between obstacles (≥ 10/11)",
+                 f"{ok5}/{n}; worst {_fmt(max((v for v in between if v is not None), default=None))} m", ok5 >= n - 1))
+    during = col("max_formation_error_during_avoidance_m")
+    worst6 = max((v for v in during if v is not None), default=None)
+    rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m", worst6 is not None and worst6 <= 1.0))
+    after = col("formation_error_after_obstacles_m")
+    ok7 = sum(1 for v in after if v is not None and v <= 0.15)
+    rows.append(("AC7", "ε_p ≤ 0.15 m from 10 s after the last obstacle (≥ 10/11)",
+                 f"{ok7}/{n}; worst {_fmt(max((v for v in after if v is not None), default=None))} m", ok7 >= n - 1))
+    fp, fth, fv = col("final_formation_error_m"), col("final_heading_error_rad"), col("final_speed_error_mps")
+    ok8 = all(a <= 0.10 and b <= 0.05 and c <= 0.05 for a, b, c in zip(fp, fth, fv))
+    rows.append(("AC8", "last 5 s: ε_p ≤ 0.10 m, ε_θ ≤ 0.05 rad, ε_v ≤ 0.05 m/s",
+                 f"worst {max(fp):.3f} m, {max(fth):.3f} rad, {max(fv):.3f} m/s", ok8))
+    cs = [r.get("controller_stats", {}) for r in runs]
+    wmax = max(max(c.get("max_abs_actor", 0), c.get("max_abs_critic", 0), c.get("max_abs_gain", 0)) for c in cs)
+    fin = all(c.get("weights_finite", True) for c in cs) and sum(c.get("nonfinite_events", 0) for c in cs) == 0
+    rows.append(("AC9", "weights finite, max |W| ≤ 1e3", f"finite={fin}, max |W| = {wmax:.1f}", fin and wmax <= 1e3))
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="sldmpc reproduce", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="runs/reproduce")
+    ap.add_argument("--seeds", type=int, default=10, help="random-start seeds 0..n-1 (besides the fixed start)")
+    ap.add_argument("--ablation-seeds", type=int, default=2)
+    ap.add_argument("--episodes", type=int, default=20, help="offline training episodes for paper_real")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--skip-ablations", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    seeds = [None] + list(range(args.seeds))
+    jobs = [("paper_sim", s, {}, "online", None, None) for s in seeds]
+    results: dict = {}
+    with ProcessPoolExecutor(args.workers) as pool:
+        from tqdm.auto import tqdm
+        s1 = list(tqdm(pool.map(_run, jobs), total=len(jobs), desc="S1 paper_sim online"))
+        results["S1"] = s1
+        # S2: offline training on the nominal plant with random starts and obstacles, deployed with imperfections
+        policy = out / "paper_real_policy.npz"
+        ctrl = train_offline("paper_real", episodes=args.episodes, seed=123, progress=True)
+        ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history})
+        probe = formation_env.parallel_env("paper_real")
+        rng = np.random.default_rng(2024)
+        s2_jobs = []
+        for s in range(10):
+            obst = random_lane_obstacles(probe.model, rng, count=(1, 1), ahead=(0.25, 0.45))
+            obst = [(o[0], 0.0 if s % 2 == 0 else o[1], o[2]) for o in obst]   # half on robot 1's lane exactly
+            s2_jobs.append(("paper_real", s, {}, "offline", str(policy), {"obstacles": obst}))
+        s2 = list(tqdm(pool.map(_run, s2_jobs), total=len(s2_jobs), desc="S2 paper_real deployed"))
+        results["S2"] = s2
+        ab_jobs, ab_names = [], []
+        if not args.skip_ablations:
+            variants = {"defaults (T_max=1)": {}, "u0 only (no learning)": {"learn": False},
+                        "ℓ = 0 (position barrier)": {"lookahead": 0.0}, "no guard": {"guard": False},
+                        "random init": {"init": "random"}, "γ_L = 0": {"learn_L": False},
+                        "T_max = 3": {"sweeps": 3}, "T_max = 5": {"sweeps": 5}}
+            for name, cfg in variants.items():
+                for s in [None] + list(range(args.ablation_seeds)):
+                    ab_jobs.append(("paper_sim", s, cfg, "online", None, None))
+                    ab_names.append(name)
+            ab = list(tqdm(pool.map(_run, ab_jobs), total=len(ab_jobs), desc="ablations"))
+            results["ablations"] = [{"variant": n, **r} for n, r in zip(ab_names, ab)]
+    # AC14: messages per agent per step vs M
+    msgs = {}
+    for m_ in (8, 32):
+        env = formation_env.parallel_env(formation_env.make_scenario(m_, duration=2.0))
+        c = SLDMPC.from_env(env)
+        rollout(env, c, seed=0)
+        msgs[m_] = c.stats()["messages_per_agent_per_step"]
+    results["AC14_messages_per_agent_per_step"] = msgs
+    (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
+    _write_markdown(out / "results.md", results, args)
+    print((out / "results.md").read_text())
+    return 0
+
+
+def _write_markdown(path: Path, results: dict, args) -> None:
+    lines = ["# SL-DMPC reproduction (spec §7)", "",
+             f"Command: `python -m sldmpc_agents.experiments --out {args.out} --seeds {args.seeds} "
+             f"--ablation-seeds {args.ablation_seeds} --episodes {args.episodes}`", "",
+             "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
+             "| id | check | measured | pass |", "|---|---|---|---|"]
+    for ac in _ac_s1(results["S1"]):
+        lines.append(f"| {ac[0]} | {ac[1]} | {ac[2]} | {'yes' if ac[3] else '**no**'} |")
+    s2 = results["S2"]
+    coll = sum(r["collisions"] for r in s2)
+    during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in s2)
+    after = [r.get("formation_error_after_obstacles_m") for r in s2]
+    after_v = max((a for a in after if a is not None), default=None)
+    fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in s2)
+    ok = coll == 0 and during <= 0.5 and (after_v is None or after_v <= 0.15) and fin
+    lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed with delay 0-2 steps, noise, RK4 plant, "
+              "10 seeds, unseen obstacle positions" % args.episodes, "",
+              "| id | check | measured | pass |", "|---|---|---|---|",
+              f"| AC12 | 0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite | "
+              f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin} | "
+              f"{'yes' if ok else '**no**'} |"]
+    msgs = results["AC14_messages_per_agent_per_step"]
+    lines += [f"| AC14 | messages per agent per step independent of M | M=8: {msgs[8]:.1f}, M=32: {msgs[32]:.1f}; "
+              f"non-neighbour reads: impossible by construction (tests/agents/test_distributed.py) | "
+              f"{'yes' if abs(msgs[32] - msgs[8]) / msgs[8] < 0.25 else '**no**'} |"]
+    lines += ["", "Per run (S1 then S2):", "",
+              "| scenario | seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | "
+              "J_cl | guard rej/fallback | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results["S1"] + s2:
+        cs = r.get("controller_stats", {})
+        lines.append(f"| {r['scenario']} | {_fmt(r['seed'])} | {r['collisions']} | {r['constraint_violations']} | "
+                     f"{_fmt(r.get('min_obstacle_distance_m'))} | {_fmt(r['min_robot_distance_m'])} | "
+                     f"{_fmt(r['final_formation_error_m'])} | {_fmt(r['closed_loop_cost'], 1)} | "
+                     f"{cs.get('guard_rejections', 0)}/{cs.get('guard_fallbacks', 0)} | "
+                     f"{_fmt(r['compute_ms_per_step']['median'], 2)} |")
+    if "ablations" in results:
+        lines += ["", "## Ablations on `paper_sim` (fixed start + seeds 0-%d)" % (args.ablation_seeds - 1), "",
+                  "| variant | runs | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] (worst) "
+                  "| J_cl (mean) | guard rej/fallback | max actor |W| | ms/step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        by: dict[str, list] = {}
+        for r in results["ablations"]:
+            by.setdefault(r["variant"], []).append(r)
+        for name, rs in by.items():
+            cs = [r.get("controller_stats", {}) for r in rs]
+            lines.append(
+                f"| {name} | {len(rs)} | {sum(r['collisions'] for r in rs)} | {sum(r['constraint_violations'] for r in rs)} "
+                f"| {_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} | {_fmt(min(r['min_robot_distance_m'] for r in rs))} "
+                f"| {_fmt(max(r['final_formation_error_m'] for r in rs))} | {_fmt(float(np.mean([r['closed_loop_cost'] for r in rs])), 1)} "
+                f"| {sum(c.get('guard_rejections', 0) for c in cs)}/{sum(c.get('guard_fallbacks', 0) for c in cs)} "
+                f"| {_fmt(max(c.get('max_abs_actor', 0) for c in cs), 1)} "
+                f"| {_fmt(float(np.median([r['compute_ms_per_step']['median'] for r in rs])), 2)} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
