@@ -9,7 +9,10 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
+from scipy.spatial import cKDTree
 
+from . import formation as _fm
+from .constraints import _DENSE_MAX
 from .kinematics import integrate, wrap_angle
 from .model import FormationModel
 from .scenario import Scenario, ScenarioError, load_scenario
@@ -158,6 +161,28 @@ class FormationEnv(ParallelEnv):
         for e in range(1, g.num_edges):
             slot[e] = slot[e - 1] + 1 if g.edge_dst[e] == g.edge_dst[e - 1] else 0
         self._edge_slot = slot
+        # Observation entries that never change (pinning flag, in-neighbour valid flags), copied each step,
+        # and the flat positions of the received neighbour poses, so that one np.put fills them.
+        lay = self.model.observation
+        tmpl = np.zeros((m, lay.size))
+        tmpl[:, 14] = g.pinning
+        nb0 = 15 + 5 * slot
+        tmpl[g.edge_dst, nb0] = 1.0
+        self._obs_template = tmpl
+        self._nb_flat = (g.edge_dst * lay.size + nb0 + 1)[:, None] + np.arange(4)
+        self._rows = np.arange(m)[:, None]
+        self._row_starts = self._rows * m                 # flat index of each row of an (M, M) array
+        self._obs_slices = lay.slices
+        # read-only constants returned where a quantity does not apply (no obstacles, a single robot)
+        self._infs, self._zeros = np.full(m, np.inf), np.zeros(m)
+        self._infs.setflags(write=False)
+        self._zeros.setflags(write=False)
+        ref = self.model.reference_states
+        self._ref_cos, self._ref_sin = np.cos(ref[:, 2]), np.sin(ref[:, 2])
+        off = self.model.offsets
+        self._offsets_perp = np.stack((-off[:, 1], off[:, 0]), -1)
+        self._inf_diag = np.where(np.eye(m, dtype=bool), np.inf, 0.0) if m <= _DENSE_MAX else None
+        self._u_shape = (m, 2)
         self._rng = np.random.default_rng()
         self._renderer = None
         self._trail: list[np.ndarray] = []
@@ -200,9 +225,8 @@ class FormationEnv(ParallelEnv):
             self._hist_pr = np.repeat(self._q_r[None, :2], imp.delay_max + 1, axis=0)
             self._recv_q = meas[self.model.graph.edge_src].copy()
             self._recv_pr = np.repeat(self._q_r[None, :2], self.model.num_robots, axis=0)
-        obs = self._observe(meas)
-        self._e_true = self.model.formation_error(self._q, self._q_r)
-        infos = self._infos(self._e_true, *self._safety())
+        obs, self._e_true, safety = self._sense(meas)
+        infos = self._infos(self._e_true, *safety)
         return obs, infos
 
     def _initial_poses(self) -> np.ndarray:
@@ -235,6 +259,18 @@ class FormationEnv(ParallelEnv):
         return out
 
     def _actions_to_array(self, actions: dict) -> np.ndarray:
+        # Fast path for a complete, well-formed dict: one conversion; anything else takes the checked path
+        # below, which names the offending agent.
+        if isinstance(actions, dict) and len(actions) == len(self._index):
+            try:
+                u = np.array([actions[a] for a in self.possible_agents], dtype=float)
+            except (KeyError, TypeError, ValueError):
+                u = None
+            if u is not None and u.shape == self._u_shape and np.isfinite(u).all():
+                return u
+        return self._actions_to_array_checked(actions)
+
+    def _actions_to_array_checked(self, actions: dict) -> np.ndarray:
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> (2,) array, got {type(actions).__name__}")
         unknown = [a for a in actions if a not in self._index]
@@ -275,12 +311,9 @@ class FormationEnv(ParallelEnv):
         meas = self._measure()
         if self._imperfect:
             self._receive(meas)
-        obs = self._observe(meas)
-        self._e_true = e_true = m.formation_error(self._q, self._q_r)
-        safety = self._safety()
-        infos = self._infos(e_true, *safety)
-        collided = bool(safety[3].any())
-        term = scn.terminate_on_collision and collided
+        obs, self._e_true, safety = self._sense(meas)
+        infos = self._infos(self._e_true, *safety)
+        term = scn.terminate_on_collision and bool(safety[3].any())
         trunc = self._k >= m.num_steps
         names = self.agents
         rewards = dict(zip(names, rew.tolist()))
@@ -322,99 +355,177 @@ class FormationEnv(ParallelEnv):
             new_pr = np.where(keep_r[:, None], self._recv_pr, new_pr)
         self._recv_q, self._recv_pr = new_q, new_pr
 
-    def _observe(self, meas: np.ndarray) -> dict[str, np.ndarray]:
+    def _sense(self, meas: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, tuple]:
+        """Observations, true errors and the safety quantities (see :meth:`_infos`) of the current state.
+
+        What both the observations and the safety infos need (rotated slot offsets, cos/sin of the headings,
+        pairwise robot distances, obstacle offsets) is computed once; with perfect sensing (``meas is
+        self._q``) the measured and the true geometry coincide and are shared.
+        """
         m = self.model
         g = m.graph
-        lay = m.observation
-        n = m.num_robots
-        qr = self._q_r
+        q, qr = self._q, self._q_r
+        exact = meas is q
+        k_ref = min(self._k, len(self._ref_cos) - 1)       # the step model.reference(k) clamps to
+        # R(theta_r) d_i, bitwise as formation._rotate: (c d0 + s (-d1), c d1 + s d0)
+        dr = self._ref_cos[k_ref] * m.offsets + self._ref_sin[k_ref] * self._offsets_perp
+        cs = (np.cos(meas[:, 2]), np.sin(meas[:, 2]))
         if self._imperfect:
             nbr_q, p_r = self._recv_q, self._recv_pr
+            e = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, nbr_q, cs)
+            e_true = _fm._formation_error(q, qr[:2], qr[2], qr[3], dr, g, None, cs if exact else None)
         else:
             nbr_q, p_r = meas[g.edge_src], qr[:2]
-        e = m.formation_error(meas, qr, neighbor_q=nbr_q, p_r=p_r)
-        obs = np.zeros((n, lay.size))
-        sl = lay.slices
+            # the sum over in-neighbours of their true poses gives the same numbers as the per-edge sum
+            e = e_true = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, None, cs)
+        n = len(meas)
+        obs = self._obs_template.copy()
         obs[:, 0:4] = e
         obs[:, 4:8] = meas
-        pin = g.pinning
-        obs[:, 8:10] = pin[:, None] * (p_r if np.ndim(p_r) == 2 else p_r[None, :])
-        k = min(self._k, len(m.reference_inputs) - 1)
-        obs[:, 10] = qr[2]
-        obs[:, 11] = qr[3]
-        obs[:, 12] = m.reference_inputs[k, 1]
-        obs[:, 13] = m.reference_inputs[k, 0]
-        obs[:, 14] = pin
+        obs[:, 8:10] = g._pin_col * p_r
+        obs[:, 10:12] = qr[2:4]
+        obs[:, 12:14] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
         if g.num_edges:
-            nb = obs[:, sl["neighbors"]].reshape(n, lay.max_neighbors, 5)
-            nb[g.edge_dst, self._edge_slot, 0] = 1.0
-            nb[g.edge_dst, self._edge_slot, 1:] = nbr_q
-            obs[:, sl["neighbors"]] = nb.reshape(n, -1)
-        c, s = np.cos(meas[:, 2]), np.sin(meas[:, 2])
-        if lay.max_robots and n > 1:
-            rb = np.zeros((n, lay.max_robots, 3))
-            ii, jj = m.constraints.collision_pairs(meas[:, :2])
-            if len(ii):
-                rel = meas[jj, :2] - meas[ii, :2]
-                dist = np.hypot(rel[:, 0], rel[:, 1])
-                # nearest first within each robot: sort pairs by (i, distance) and rank them
-                order = np.lexsort((dist, ii))
-                ii, jj, rel = ii[order], jj[order], rel[order]
-                starts = np.searchsorted(ii, ii, side="left")
-                rank = np.arange(len(ii)) - starts
-                sel = rank < lay.max_robots
-                ii, rank, rel = ii[sel], rank[sel], rel[sel]
-                rb[ii, rank, 0] = 1.0
-                rb[ii, rank, 1] = c[ii] * rel[:, 0] + s[ii] * rel[:, 1]
-                rb[ii, rank, 2] = -s[ii] * rel[:, 0] + c[ii] * rel[:, 1]
-            obs[:, sl["robots"]] = rb.reshape(n, -1)
-        cons = m.constraints
-        if lay.max_obstacles and cons.num_obstacles:
-            rel = cons.obstacle_centers[None, :, :] - meas[:, None, :2]               # (M, K, 2)
-            dist = np.hypot(rel[..., 0], rel[..., 1])
-            kk = min(lay.max_obstacles, cons.num_obstacles)
-            order = np.argsort(dist, axis=1)[:, :kk]
-            rows = np.arange(n)[:, None]
-            d_sel = dist[rows, order]
-            valid = d_sel < self.scenario.safety.obstacle_sensing_radius
-            r_sel = rel[rows, order]
-            ob = np.zeros((n, lay.max_obstacles, 4))
-            ob[:, :kk, 0] = valid
-            ob[:, :kk, 1] = valid * (c[:, None] * r_sel[..., 0] + s[:, None] * r_sel[..., 1])
-            ob[:, :kk, 2] = valid * (-s[:, None] * r_sel[..., 0] + c[:, None] * r_sel[..., 1])
-            ob[:, :kk, 3] = valid * cons.obstacle_radii[order]
-            obs[:, sl["obstacles"]] = ob.reshape(n, -1)
-        return dict(zip(self.possible_agents, obs))
+            np.put(obs, self._nb_flat, nbr_q)
+        sl = self._obs_slices
+        p_meas = meas[:, :2]
+        # the sensing slots are written straight into (M, K, width) views of the observation rows
+        rb = obs[:, sl["robots"]].reshape(n, -1, 3)
+        ob = obs[:, sl["obstacles"]].reshape(n, -1, 4)
+        d_rob, n_rob = self._robot_geometry(p_meas, cs, rb, safety=exact)
+        clear, n_obs = self._obstacle_geometry(p_meas, cs, ob, safety=exact)
+        if not exact:
+            d_rob, n_rob = self._robot_geometry(q[:, :2], None, None, safety=True)
+            clear, n_obs = self._obstacle_geometry(q[:, :2], None, None, safety=True)
+        # (the constant arrays stand for "no obstacles" / "no violation": skip arithmetic on them)
+        cost = self._zeros if n_obs is self._zeros and n_rob is self._zeros else (n_obs + n_rob).astype(float)
+        collision = d_rob < 2 * m.constraints.robot_radius
+        if clear is not self._infs:
+            collision |= clear < 0
+        slot = q[:, :2] - (qr[:2] + dr)                      # world-frame slot errors (model.slot_errors)
+        safety = (clear, d_rob, cost, collision, np.hypot(slot[:, 0], slot[:, 1]))
+        return dict(zip(self.possible_agents, obs)), e_true, safety
 
-    def _safety(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(obstacle clearance, nearest-robot distance, cost, collision, slot error) per robot."""
+    def _robot_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
+                        safety: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Robot-robot sensing and safety from one neighbour search.
+
+        Args:
+            p: (M, 2) positions. cs: (cos, sin) of the headings, (M,) each: the observation's body frame.
+            slots: (M, Kr, 3) zeroed view to fill with the nearest robots (valid, dx, dy), or None.
+            safety: compute the safety quantities.
+
+        Returns:
+            nearest-robot distance (M,) (inf when alone) and the number of robots closer than r_c (M,),
+            or (None, None) unless ``safety``.
+        """
         cons = self.model.constraints
-        p = self._q[:, :2]
         n = len(p)
-        rr = cons.robot_radius
-        if cons.num_obstacles:
-            d_obs = cons.obstacle_distances(p)
-            clear = (d_obs - cons.obstacle_radii - rr).min(axis=1)
-            n_obs_viol = (d_obs < cons.obstacle_constraint_radii).sum(axis=1)
-        else:
-            clear = np.full(n, np.inf)
-            n_obs_viol = np.zeros(n)
-        d_rob = cons.nearest_robot_distance(p)
-        if n > 1 and np.any(d_rob < cons.robot_constraint_radius):
-            ii, _ = cons.collision_pairs(p, cons.robot_constraint_radius)
-            n_rob_viol = np.bincount(ii, minlength=n)
-        else:
-            n_rob_viol = np.zeros(n)
-        cost = (n_obs_viol + n_rob_viol).astype(float)
-        collision = (clear < 0) | (d_rob < 2 * rr)
-        return clear, d_rob, cost, collision, np.hypot(*self.model.slot_errors(self._q, self._q_r).T)
+        kr = 0 if slots is None else slots.shape[1]
+        d_rob = n_viol = None
+        if n < 2:
+            return (self._infs, self._zeros) if safety else (None, None)
+        rc = cons.robot_constraint_radius
+        rs = cons.sensing_radius
+        if n <= _DENSE_MAX:
+            # (M, M) arrays, column by column: on tiny arrays numpy's cost is per call, not per element
+            x, y = p[:, 0], p[:, 1]
+            dx, dy = x - x[:, None], y - y[:, None]                # p_j - p_i
+            d2 = dx * dx + dy * dy + self._inf_diag                # as ConstraintSet: |p_i - p_j|^2, self = inf
+            if safety:
+                d_rob = np.sqrt(np.minimum.reduce(d2, axis=1))
+                # a Python min over <= 64 floats is cheaper than a numpy reduction
+                n_viol = (d2 < rc * rc).sum(axis=1) if min(d_rob.tolist()) < rc else self._zeros
+            if kr:
+                # nearest first, ties by ascending index (stable); robots beyond the sensing radius are invalid
+                kk = min(kr, n - 1)
+                flat = np.argsort(d2, axis=1, kind="stable")[:, :kk] + self._row_starts
+                valid = d2.take(flat) < rs * rs
+                rx, ry = dx.take(flat), dy.take(flat)              # (M, kk) world frame
+                c, s = cs[0].repeat(kk).reshape(n, kk), cs[1].repeat(kk).reshape(n, kk)
+                slots[:, :kk, 0] = valid
+                slots[:, :kk, 1] = np.where(valid, c * rx + s * ry, 0.0)
+                slots[:, :kk, 2] = np.where(valid, c * ry - s * rx, 0.0)
+            return d_rob, n_viol
+        # Large M: one KD-tree and one pair search (within the sensing radius) per step serve the
+        # observation, the nearest-robot distances and the constraint counts.
+        tree = cKDTree(p)
+        pairs = tree.query_pairs(rs, output_type="ndarray")
+        ii = np.concatenate((pairs[:, 0], pairs[:, 1]))
+        jj = np.concatenate((pairs[:, 1], pairs[:, 0]))
+        rel = p[jj] - p[ii]
+        if safety:
+            sq = rel * rel
+            d2 = sq[:, 0] + sq[:, 1]                 # the squared distance the KD-tree compares and returns
+            d2_min = np.full(n, np.inf)
+            np.minimum.at(d2_min, ii, d2)
+            d_rob = np.sqrt(d2_min)
+            lonely = np.flatnonzero(d2_min == np.inf)      # no robot within the sensing radius: ask the tree
+            if len(lonely):
+                d_rob[lonely] = tree.query(p[lonely], k=2)[0][:, 1]
+            n_viol = self._zeros
+            if (d_rob < rc).any():
+                # pairs with |p_i - p_j| <= r_c, as ConstraintSet.collision_pairs(p, r_c) finds them
+                n_viol = (np.bincount(ii[d2 <= rc * rc], minlength=n) if rc <= rs
+                          else np.bincount(cons.collision_pairs(p, rc)[0], minlength=n))
+        if kr:
+            if len(ii):
+                dist = np.hypot(rel[:, 0], rel[:, 1])
+                order = np.lexsort((jj, dist, ii))               # by robot, nearest first, ties by index
+                ii, rel = ii[order], rel[order]
+                counts = np.bincount(ii, minlength=n)
+                rank = np.arange(len(ii)) - (np.cumsum(counts) - counts)[ii]
+                sel = rank < kr
+                ii, rank, rel = ii[sel], rank[sel], rel[sel]
+                c, s = cs[0][ii], cs[1][ii]
+                slots[ii, rank, 0] = 1.0
+                slots[ii, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
+                slots[ii, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
+        return d_rob, n_viol
+
+    def _obstacle_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
+                           safety: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Obstacle sensing and safety from one (M, K) offset computation.
+
+        Args:
+            p, cs: as :meth:`_robot_geometry`. slots: (M, Ko, 4) zeroed view to fill with the nearest
+                obstacles (valid, dx, dy, radius), or None.
+
+        Returns:
+            clearance (M,) (inf without obstacles) and the number of violated obstacle constraints (M,),
+            or (None, None) unless ``safety``.
+        """
+        cons = self.model.constraints
+        n = len(p)
+        ko = 0 if slots is None else slots.shape[1]
+        if not cons.num_obstacles:
+            return (self._infs, self._zeros) if safety else (None, None)
+        rel = cons.obstacle_centers[None, :, :] - p[:, None, :]               # (M, K, 2)
+        clear = n_viol = None
+        if safety:
+            d_obs = np.sqrt(np.einsum("mkc,mkc->mk", rel, rel))               # as ConstraintSet
+            clear = (d_obs - cons.obstacle_radii - cons.robot_radius).min(axis=1)
+            n_viol = (d_obs < cons.obstacle_constraint_radii).sum(axis=1)
+        if ko:
+            dist = np.hypot(rel[..., 0], rel[..., 1])
+            kk = min(ko, cons.num_obstacles)
+            order = np.argsort(dist, axis=1)[:, :kk]
+            rows = self._rows
+            valid = dist[rows, order] < self.scenario.safety.obstacle_sensing_radius
+            rx, ry = rel[rows, order, 0], rel[rows, order, 1]
+            c, s = cs[0][:, None], cs[1][:, None]
+            slots[:, :kk, 0] = valid
+            slots[:, :kk, 1] = valid * (c * rx + s * ry)
+            slots[:, :kk, 2] = valid * (c * ry - s * rx)
+            slots[:, :kk, 3] = valid * cons.obstacle_radii[order]
+        return clear, n_viol
 
     def _infos(self, e, clear, d_rob, cost, collision, slot) -> dict[str, dict]:
         k = self._k
-        cl, dr, co, col, sl = clear.tolist(), d_rob.tolist(), cost.tolist(), collision.tolist(), slot.tolist()
-        return {a: {"step": k, "cost": co[i], "collision": col[i], "obstacle_clearance": cl[i],
-                    "robot_distance": dr[i], "formation_error": sl[i], "error": e[i]}
-                for i, a in enumerate(self.possible_agents)}
+        return {a: {"step": k, "cost": co, "collision": col, "obstacle_clearance": cl, "robot_distance": dr,
+                    "formation_error": sl, "error": ei}
+                for a, co, col, cl, dr, sl, ei in zip(self.possible_agents, cost.tolist(), collision.tolist(),
+                                                      clear.tolist(), d_rob.tolist(), slot.tolist(), e)}
 
     # ------------------------------------------------------------------ observers
     @property

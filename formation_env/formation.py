@@ -32,7 +32,12 @@ def rotation(theta: np.ndarray | float) -> np.ndarray:
 
 def _rotate(theta_r: float, d: np.ndarray) -> np.ndarray:
     c, s = np.cos(theta_r), np.sin(theta_r)
-    return np.stack((c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]), -1)
+    x = c * d[..., 0] - s * d[..., 1]
+    y = s * d[..., 0] + c * d[..., 1]
+    out = np.empty(x.shape + (2,), x.dtype)             # cheaper than np.stack for the env's small arrays
+    out[..., 0] = x
+    out[..., 1] = y
+    return out
 
 
 def slot_positions(p_r: np.ndarray, theta_r: float, offsets: np.ndarray) -> np.ndarray:
@@ -65,16 +70,28 @@ def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, 
     Returns:
         (M, 4) errors, e_theta wrapped to [-pi, pi).
     """
-    dr = _rotate(theta_r, offsets)
+    return _formation_error(q, p_r, theta_r, v_r, _rotate(theta_r, offsets), graph, neighbor_q)
+
+
+def _formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, dr: np.ndarray, graph: Graph,
+                     neighbor_q: np.ndarray | None = None, cos_sin: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> np.ndarray:
+    """:func:`formation_error` given the rotated offsets ``dr = R(theta_r) d`` (M, 2) and optionally
+    ``(cos theta_i, sin theta_i)``, so that the env computes them once per step."""
     y = q[:, :2] - dr                                  # robot position minus its rotated slot offset
     if neighbor_q is None:
-        nbr = graph.neighbor_sum(y)
+        nbr = graph._adj_op @ y                        # == graph.neighbor_sum(y)
     else:
         nbr = graph.edge_sum(neighbor_q[:, :2] - dr[graph.edge_src])
-    eps = nbr - graph.eta[:, None] * y + graph.pinning[:, None] * p_r
-    c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
-    return np.stack((c * eps[:, 0] + s * eps[:, 1], -s * eps[:, 0] + c * eps[:, 1],
-                     wrap_angle(theta_r - q[:, 2]), v_r - q[:, 3]), axis=-1)
+    eps = nbr - graph._eta_col * y + graph._pin_col * p_r
+    c, s = (np.cos(q[:, 2]), np.sin(q[:, 2])) if cos_sin is None else cos_sin
+    e0, e1 = eps[:, 0], eps[:, 1]
+    out = np.empty((q.shape[0], 4), np.result_type(eps, c))   # cheaper than np.stack for small M
+    out[:, 0] = c * e0 + s * e1
+    out[:, 1] = c * e1 - s * e0                        # == -s e0 + c e1, bitwise
+    out[:, 2] = wrap_angle(theta_r - q[:, 2])
+    out[:, 3] = v_r - q[:, 3]
+    return out
 
 
 def error_model(e: np.ndarray, graph: Graph, dt: float, v_r: float, omega_r: float = 0.0, a_r: float = 0.0,

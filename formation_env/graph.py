@@ -13,6 +13,10 @@ import scipy.sparse as sp
 
 __all__ = ["Graph"]
 
+# Up to this many robots a dense matmul beats scipy.sparse's per-call overhead (the env calls these
+# sums several times per step; the results are bitwise identical for 0/1 matrices).
+_DENSE_MAX = 64
+
 
 @dataclass(frozen=True, eq=False)
 class Graph:
@@ -42,6 +46,15 @@ class Graph:
         # Receiver incidence (M, E): sums per-edge values onto receivers in one sparse product.
         inc = sp.csr_matrix((np.ones(len(dst)), (dst, np.arange(len(dst)))), shape=(a.shape[0], len(dst)))
         object.__setattr__(self, "_incidence", inc)
+        dense = a.shape[0] <= _DENSE_MAX
+        object.__setattr__(self, "_adj_op", a if dense else self._csr)
+        object.__setattr__(self, "_inc_op", inc.toarray() if dense else inc)
+        # cached eta_i (the property returns a fresh copy) for the hot paths of formation.py
+        eta = a.sum(axis=1) + s
+        eta.setflags(write=False)
+        object.__setattr__(self, "_eta", eta)
+        object.__setattr__(self, "_eta_col", eta[:, None])
+        object.__setattr__(self, "_pin_col", s[:, None])
 
     @property
     def num_robots(self) -> int:
@@ -92,11 +105,15 @@ class Graph:
         return np.diag(self.in_degree) - self.adjacency
 
     def neighbor_sum(self, values: np.ndarray) -> np.ndarray:
-        """sum_j c_ij values_j for every i; ``values`` of shape (M, ...) -> (M, ...). O(E)."""
+        """sum_j c_ij values_j for every i; ``values`` of shape (M, ...) -> (M, ...). O(E) (a dense O(M^2)
+        product up to 64 robots, where it is the faster one)."""
+        if values.ndim == 1:
+            return np.asarray(self._adj_op @ values)
         flat = values.reshape(values.shape[0], -1)
-        return np.asarray(self._csr @ flat).reshape(values.shape)
+        return np.asarray(self._adj_op @ flat).reshape(values.shape)
 
     def edge_sum(self, edge_values: np.ndarray) -> np.ndarray:
         """Sum per-edge values (E, ...) onto receivers: (M, ...)."""
-        flat = edge_values.reshape(edge_values.shape[0], -1)
-        return np.asarray(self._incidence @ flat).reshape((self.num_robots,) + edge_values.shape[1:])
+        # explicit trailing size: reshape(0, -1) is ambiguous when there are no edges
+        flat = edge_values.reshape(edge_values.shape[0], int(np.prod(edge_values.shape[1:])))
+        return np.asarray(self._inc_op @ flat).reshape((self.num_robots,) + edge_values.shape[1:])

@@ -226,7 +226,7 @@ class FormationModel:
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """Clip inputs to [-u_max, u_max]."""
-        return np.clip(u, -self.u_max, self.u_max)
+        return np.minimum(np.maximum(u, -self.u_max), self.u_max)     # np.clip, without its call overhead
 
     # ------------------------------------------------------------------ reference
     def reference(self, k: int) -> np.ndarray:

@@ -1,0 +1,149 @@
+"""A centralised single-agent Gymnasium view of the formation ParallelEnv.
+
+``gymnasium.make`` can only build a :class:`gymnasium.Env`, so the Gymnasium id ``formation_env/Formation-v0``
+points here: one agent observes every robot and commands all of them. Use it with single-agent RL libraries
+(e.g. Stable-Baselines3) as a centralised baseline; the decentralised API is :class:`FormationEnv`.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from .env import FormationEnv
+from .scenario import Scenario
+
+__all__ = ["CentralizedFormationEnv"]
+
+
+class CentralizedFormationEnv(gymnasium.Env):
+    """All robots of a :class:`FormationEnv` as one agent (Gymnasium ``Env``).
+
+    ## Description
+
+    The leader-follower formation task of :class:`FormationEnv` (M unicycle robots holding their slots
+    around a virtual leader while avoiding obstacles and each other), seen by a single centralised
+    controller: it receives every robot's local observation and sends every robot's input. Dynamics,
+    observations, rewards and costs are exactly those of the wrapped ParallelEnv (``self.parallel_env``);
+    robot i is ``parallel_env.possible_agents[i]`` (``robot_{i+1}``) and occupies block i of the joint vectors.
+
+    ## Action Space
+
+    ``Box(low, high, (2 M,), float64)``: the per-robot action ``(a, ω)`` of :class:`FormationEnv` tiled over
+    the robots, ``[a_1, ω_1, a_2, ω_2, ...]``:
+
+    | index | action | unit | default bound |
+    |---|---|---|---|
+    | 2i | longitudinal acceleration a of robot i+1 | m/s² | ±3 |
+    | 2i + 1 | yaw rate ω of robot i+1 | rad/s | ±3 |
+
+    Out-of-range values are clipped by the ParallelEnv. A NaN/inf entry raises the ParallelEnv's
+    ``ValueError`` naming the robot; an action with other than 2 M entries raises ``ValueError``.
+
+    ## Observation Space
+
+    ``Box(low, high, (M D,), float64)``: the concatenation of the robots' observations (D =
+    ``model.observation.size``, the layout of :class:`FormationEnv`: formation error, own pose, leader
+    information, in-neighbour states, nearest robots, nearest obstacles). Block i, entries ``[i D, (i + 1) D)``,
+    is robot i+1's observation; ``model.observation.unpack(obs.reshape(M, D))`` gives named arrays.
+
+    ## Rewards
+
+    ``reward = sum_i reward_i = -sum_i (||x_Ni||²_Q + ||u_i||²_R)``: the sum of the robots' rewards, i.e.
+    minus the total stage cost of eq. (5) (each robot's cost includes its in-neighbours' errors).
+
+    ## Costs and info
+
+    ``info["cost"]``: the summed safety cost (> 0 iff some robot violates an obstacle or an inter-robot
+    constraint; the count of violations over all robots). ``info["collision"]``: any robot in physical contact.
+    ``info["agents"]``: the per-robot info dicts of :class:`FormationEnv` (``cost``, ``collision``,
+    ``obstacle_clearance``, ``robot_distance``, ``formation_error``, ``error``, ``step``), keyed by agent name.
+
+    ## Starting State
+
+    The scenario's initial condition, as :class:`FormationEnv`. ``reset(seed=s)`` resets the ParallelEnv with
+    the same seed, so the adapter and ``FormationEnv.reset(seed=s)`` start identically; ``reset()`` without a
+    seed continues the random stream (the first unseeded reset draws a seed from ``self.np_random``).
+
+    ## Episode End
+
+    * Termination: only with ``terminate_on_collision = true``, at the first physical collision of any robot.
+    * Truncation: after ``round(duration / dt)`` steps (the ParallelEnv truncates itself, so the registered
+      id has no ``max_episode_steps`` and ``gymnasium.make`` adds no ``TimeLimit``).
+
+    ## Arguments
+
+    ``CentralizedFormationEnv(scenario="paper_sim", render_mode=None, **overrides)``, or
+    ``gymnasium.make("formation_env/Formation-v0", scenario=..., render_mode=..., **overrides)``: the same
+    arguments as :class:`FormationEnv` (a built-in scenario name, a TOML path or a :class:`Scenario`; field
+    overrides such as ``dt=0.1``). ``render_mode``: ``"rgb_array"`` or ``"human"``, forwarded.
+
+    ## Attributes
+
+    ``parallel_env``: the wrapped :class:`FormationEnv`. ``model``: its published :class:`FormationModel`.
+    ``agents``: the robot names in block order.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": list(FormationEnv.metadata["render_modes"]),
+                "render_fps": FormationEnv.metadata["render_fps"]}
+
+    def __init__(self, scenario: str | os.PathLike | Scenario = "paper_sim", render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        self.parallel_env = FormationEnv(scenario, render_mode=render_mode, **overrides)
+        self.model = self.parallel_env.model
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": self.parallel_env.metadata["render_fps"]}
+        self.agents: tuple[str, ...] = tuple(self.parallel_env.possible_agents)
+        m = len(self.agents)
+        obs_space = self.parallel_env.observation_space(self.agents[0])
+        act_space = self.parallel_env.action_space(self.agents[0])
+        self.observation_space = gymnasium.spaces.Box(np.tile(obs_space.low, m), np.tile(obs_space.high, m),
+                                                      dtype=np.float64)
+        self.action_space = gymnasium.spaces.Box(np.tile(act_space.low, m), np.tile(act_space.high, m),
+                                                 dtype=np.float64)
+        self._act_shape = (m, 2)
+        self._seeded = False
+
+    def _joint(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([obs[a] for a in self.agents])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode: joint observation (M D,) and info (see the class docstring)."""
+        super().reset(seed=seed)
+        if seed is None and not self._seeded:
+            # never seeded: derive the ParallelEnv's seed from Gymnasium's (entropy-seeded) generator
+            seed = int(self.np_random.integers(2**63))
+        self._seeded = True
+        obs, infos = self.parallel_env.reset(seed=seed, options=options)
+        return self._joint(obs), self._info(infos)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the joint action (2 M,): joint observation, summed reward, terminated, truncated, info."""
+        u = np.asarray(action, dtype=float)
+        if u.size != 2 * len(self.agents):
+            raise ValueError(f"action must have shape ({2 * len(self.agents)},) = (a, omega) per robot, "
+                             f"got {u.shape}")
+        u = u.reshape(self._act_shape)
+        obs, rewards, terms, truncs, infos = self.parallel_env.step(dict(zip(self.agents, u)))
+        return (self._joint(obs), float(sum(rewards.values())), any(terms.values()), any(truncs.values()),
+                self._info(infos))
+
+    @staticmethod
+    def _info(infos: dict[str, dict]) -> dict[str, Any]:
+        return {"cost": float(sum(i["cost"] for i in infos.values())),
+                "collision": any(i["collision"] for i in infos.values()), "agents": infos}
+
+    def render(self):
+        """The ParallelEnv's frame: (H, W, 3) uint8 for ``"rgb_array"``, None for ``"human"``."""
+        return self.parallel_env.render()
+
+    def close(self) -> None:
+        self.parallel_env.close()
