@@ -37,15 +37,16 @@ def integrate(q: np.ndarray, u: np.ndarray, dt: float, method: str = "euler", su
     Returns:
         (..., 4) next states, theta wrapped to [-pi, pi).
     """
-    if method == "euler":
-        th, v = q[..., 2], q[..., 3]
-        out = np.stack((q[..., 0] + dt * v * np.cos(th), q[..., 1] + dt * v * np.sin(th),
-                        th + dt * u[..., 1], v + dt * u[..., 0]), axis=-1)
-    elif method == "semi_implicit":
+    if method == "euler" or method == "semi_implicit":
+        # element-wise assignment into one array: np.stack costs as much as the arithmetic at small M
+        out = np.empty(np.broadcast_shapes(np.shape(q), np.shape(u)[:-1] + (4,)))
         th = q[..., 2]
         v2 = q[..., 3] + dt * u[..., 0]
-        out = np.stack((q[..., 0] + dt * v2 * np.cos(th), q[..., 1] + dt * v2 * np.sin(th),
-                        th + dt * u[..., 1], v2), axis=-1)
+        v = q[..., 3] if method == "euler" else v2
+        out[..., 0] = q[..., 0] + dt * v * np.cos(th)
+        out[..., 1] = q[..., 1] + dt * v * np.sin(th)
+        out[..., 2] = th + dt * u[..., 1]
+        out[..., 3] = v2
     elif method == "rk4":
         h = dt / substeps
         out = np.array(q, dtype=float)

@@ -221,24 +221,24 @@ class Formation:
                 _fail(f"pinning[{i}]", f"must be 0 or 1, got {s!r}")
         # Every follower must be reachable from the leader, or L + D_s is singular and e = 0 does not
         # imply formation (spec §1.4).
-        reached = {i for i in range(m) if self.pinning[i]}
-        frontier = list(reached)
-        while frontier:
-            j = frontier.pop()
-            for i in range(m):
-                if self.adjacency[i][j] and i not in reached:
-                    reached.add(i)
-                    frontier.append(i)
-        missing = sorted(set(range(m)) - reached)
-        if missing:
-            names = ", ".join(f"robot_{i + 1}" for i in missing)
+        adj = np.asarray(self.adjacency, dtype=bool)
+        reached = np.asarray(self.pinning, dtype=bool)
+        while True:  # breadth-first over "i listens to j", vectorised: O(M^2 / 64) per level
+            grown = reached | adj[:, reached].any(axis=1)
+            if grown.sum() == reached.sum():
+                break
+            reached = grown
+        missing = np.flatnonzero(~reached)
+        if len(missing):
+            names = ", ".join(f"robot_{i + 1}" for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
             _fail("adjacency", f"graph is disconnected: {names} cannot be reached from the leader "
                                "(pin one of them or add an edge towards it)")
-        ds = np.asarray(self.offsets, dtype=float)
-        for i in range(m):
-            for j in range(i + 1, m):
-                if np.allclose(ds[i], ds[j]):
-                    _fail("offsets", f"robot_{i + 1} and robot_{j + 1} have the same slot {tuple(ds[i].tolist())}")
+        ds = np.round(np.asarray(self.offsets, dtype=float), 9)
+        _, first, counts = np.unique(ds, axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            slot = ds[first[np.argmax(counts > 1)]]
+            dup = np.flatnonzero(np.all(ds == slot, axis=1))
+            _fail("offsets", f"robot_{dup[0] + 1} and robot_{dup[1] + 1} have the same slot {tuple(slot.tolist())}")
 
     @property
     def num_robots(self) -> int:

@@ -1,16 +1,22 @@
 """The ``sldmpc`` command line: run a controller on a scenario and write its metrics, plots and video;
-train an offline SL-DMPC policy.
+train an offline SL-DMPC policy or the PPO baseline; compare every controller on the same seeds.
 
 Examples::
 
     sldmpc run --scenario paper_sim --controller sldmpc --out runs/s1_online
     sldmpc run --scenario paper_sim --controller lqr --steps 600 --no-gif --out runs/s1_lqr
+    sldmpc run --scenario paper_sim --controller dmpc --mode sqp-p3 --no-gif --out runs/s1_dmpc3
     sldmpc train --scenario paper_real --episodes 20 --seed 0 --out policies/s2.npz
     sldmpc run --scenario paper_real --controller sldmpc --mode offline --policy policies/s2.npz --out runs/s2
+    sldmpc train-ppo --scenario paper_sim --timesteps 500000 --out policies/ppo.zip --tensorboard runs/tb
+    sldmpc run --scenario paper_sim --controller ppo --policy policies/ppo.zip --out runs/s1_ppo
+    sldmpc compare --scenario paper_sim --controllers sldmpc,dmpc,cbf,ppo,shaped-ac,lqr --seeds 0-9 \\
+        --ppo-model policies/ppo.zip --out runs/compare
 
 ``run`` writes ``metrics.json`` (:func:`formation_env.metrics.episode_metrics`), ``trajectories.png``,
 ``errors.png``, ``rollout.gif`` (unless ``--no-gif``) and ``trajectory.npz``
-(:meth:`formation_env.evaluation.Trajectory.save`) into ``--out``.
+(:meth:`formation_env.evaluation.Trajectory.save`) into ``--out``. ``compare`` is
+:func:`baselines.compare.run_comparison` (see there for the files it writes).
 
 A user's mistake (unknown scenario or controller, malformed scenario file, missing policy file, bad
 argument) prints one line ``sldmpc: error: <message>`` on stderr and exits with status 2, never a
@@ -98,23 +104,63 @@ def _make_sldmpc(env, mode: str | None, policy: Path | None):
     return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(), mode=mode)
 
 
+def _make_dmpc(env, mode: str | None, policy: Path | None):
+    from baselines.dmpc import DMPCConfig, DMPCController
+
+    # mode "<solver>-p<p_max>", e.g. "sqp-p1" (the real-time variant, the default) or "ipopt-p3"
+    solver, _, p_max = (mode or "sqp-p1").partition("-p")
+    return DMPCController.from_env(env, DMPCConfig(solver=solver, max_iterations=int(p_max)))
+
+
+def _make_cbf(env, mode: str | None, policy: Path | None):
+    from baselines.cbf import CBFController
+
+    return CBFController.from_env(env)
+
+
+def _make_ppo(env, mode: str | None, policy: Path | None):
+    if policy is None:
+        raise UsageError("controller 'ppo' needs --policy MODEL.zip (a trained SB3 model, e.g. from "
+                         "`sldmpc train-ppo`)")
+    import pickle
+    import zipfile
+
+    from baselines.ppo import PPOController
+
+    try:
+        return PPOController.from_env(env, policy)
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+        # a file that is not an SB3 model, or one trained on another observation layout
+        raise UsageError(f"cannot load PPO model {str(policy)!r}: {err}") from None
+
+
+def _make_shaped_ac(env, mode: str | None, policy: Path | None):
+    from baselines.shaped_ac import ShapedACController
+
+    return ShapedACController.from_env(env, shaping=mode or "ipf", kappa=100.0)
+
+
 CONTROLLERS: dict[str, ControllerEntry] = {
     "sldmpc": ControllerEntry(_make_sldmpc, modes=("online", "offline"), uses_policy=True,
                               help="SL-DMPC (online learning, or offline-trained and deployed)"),
     "lqr": ControllerEntry(_make_lqr, help="nominal local LQR on the formation error (no avoidance)"),
+    "dmpc": ControllerEntry(_make_dmpc, modes=("sqp-p1", "sqp-p3", "ipopt-p1", "ipopt-p3"),
+                            help="cooperative DMPC (CasADi NLP per robot; --mode SOLVER-pP_MAX, default sqp-p1, "
+                                 "the real-time variant)"),
+    "cbf": ControllerEntry(_make_cbf, help="CBF-QP safety filter around the local LQR"),
+    "ppo": ControllerEntry(_make_ppo, uses_policy=True,
+                           help="shaped-cost PPO; needs --policy MODEL.zip from `sldmpc train-ppo`"),
+    "shaped-ac": ControllerEntry(_make_shaped_ac, modes=("ipf", "apf"),
+                                 help="SL-DMPC's learner without the barrier structure, penalty in the cost "
+                                      "(--mode ipf or apf, κ = 100)"),
 }
-"""Controllers known to ``sldmpc run --controller NAME``.
+"""Controllers known to ``sldmpc run --controller NAME`` (baselines are imported only when used).
 
-Hooks for the baselines, registered once their modules exist (each module calls
-:func:`register_controller` or an entry is added here), e.g.::
-
-    "dmpc": ControllerEntry(lambda env, mode, policy: baselines.dmpc.DMPCController.from_env(env)),
-    "cbf":  ControllerEntry(lambda env, mode, policy: baselines.cbf.CBFController.from_env(env)),
-    "ppo":  ControllerEntry(..., uses_policy=True),   # a trained SB3 policy via --policy
+A new controller joins with :func:`register_controller`.
 """
 
-# Baselines the project plans; named in the error message so a user knows they are coming, not misspelt.
-PLANNED_CONTROLLERS = ("dmpc", "cbf", "ppo")
+# Controllers the project plans but has not built; named in the error message so a user knows they are coming.
+PLANNED_CONTROLLERS: tuple[str, ...] = ()
 
 
 def register_controller(name: str, entry: ControllerEntry) -> None:
@@ -151,6 +197,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 
 
@@ -266,6 +322,71 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_ppo(args: argparse.Namespace) -> int:
+    import formation_env
+
+    out = Path(args.out)
+    if out.suffix != ".zip":
+        raise UsageError(f"--out must name a .zip file (a Stable-Baselines3 model), got {args.out!r}")
+    formation_env.load_scenario(args.scenario)  # fail fast, before importing torch
+    if args.tensorboard is not None:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise UsageError("--tensorboard needs the 'tensorboard' package, which is not installed") from None
+    from baselines.ppo import train_ppo
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = train_ppo(args.scenario, args.timesteps, seed=args.seed, shaping=args.shaping, kappa=args.kappa,
+                      tensorboard_log=args.tensorboard, progress=True, torch_threads=1)
+    model.save(out)
+    print(f"trained shaped-cost PPO ({args.shaping}, kappa {args.kappa:g}) on {args.scenario} for "
+          f"{args.timesteps} robot-steps (seed {args.seed}); wrote {out}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import os
+
+    # Before numpy is imported (a no-op when it already is): fair timings are single-threaded.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    import formation_env
+    from baselines.compare import CompareOptions, parse_controllers, parse_seeds, run_comparison
+
+    try:
+        names = parse_controllers(args.controllers)
+    except ValueError as err:
+        raise UsageError(f"--controllers: {err}") from None
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds: {err}") from None
+    ppo_model = _existing_file(args.ppo_model, "--ppo-model file")
+    policy = _existing_file(args.sldmpc_policy, "--sldmpc-policy file")
+    if "sldmpc-deployed" in names and policy is None:
+        raise UsageError("controller 'sldmpc-deployed' needs --sldmpc-policy FILE (a policy from `sldmpc train`)")
+    if ppo_model is not None and "ppo" not in names:
+        print(f"{PROG}: note: 'ppo' is not among --controllers; --ppo-model ignored", file=sys.stderr)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {args.out!r} exists and is not a directory")
+    scn = formation_env.load_scenario(args.scenario)
+    options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
+                             ppo_model=None if ppo_model is None else str(ppo_model),
+                             sldmpc_policy=None if policy is None else str(policy))
+    if "ppo" in names and ppo_model is None:
+        print(f"{PROG}: note: no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps",
+              file=sys.stderr)
+    result = run_comparison(scn, names, seeds, out, start=args.start, steps=args.steps, workers=args.workers,
+                            options=options, ppo_timesteps=args.ppo_timesteps, progress=True)
+    for line in result.markdown.splitlines():
+        if line.startswith(("* collisions", "* deployed", "* online")):
+            print(line)
+    print(f"wrote {out}/{{{', '.join(result.files)}}} and {len(result.metrics)} run directories")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of ``sldmpc`` (errors raise :class:`UsageError` instead of exiting)."""
     parser = _Parser(prog=PROG, description="Safe formation control with SL-DMPC and baselines.")
@@ -277,8 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
     controllers = "; ".join(f"{k}: {v.help}" for k, v in CONTROLLERS.items())
     run.add_argument("--controller", default="sldmpc", help=f"controller (default sldmpc). {controllers}")
     run.add_argument("--mode", default=None, help="sldmpc: online (learn while running; the default without "
-                     "--policy) or offline (frozen weights; the default with --policy)")
-    run.add_argument("--policy", default=None, metavar="FILE", help="trained policy (.npz from `sldmpc train`)")
+                     "--policy) or offline (frozen weights; the default with --policy); dmpc: sqp-p1 (default), "
+                     "sqp-p3, ipopt-p1, ipopt-p3; shaped-ac: ipf (default) or apf")
+    run.add_argument("--policy", default=None, metavar="FILE",
+                     help="trained policy (sldmpc: .npz from `sldmpc train`; ppo: .zip from `sldmpc train-ppo`)")
     run.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
     run.add_argument("--start", choices=("fixed", "random"), default="fixed",
                      help="the scenario's initial condition, or a seeded random start (spec §2.1)")
@@ -295,6 +418,47 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
     train.add_argument("--out", required=True, metavar="FILE", help="policy file to write (.npz)")
     train.set_defaults(func=_cmd_train)
+
+    tppo = sub.add_parser("train-ppo", help="train the shaped-cost PPO baseline",
+                          description="Train the shared-parameter shaped-cost PPO baseline (spec §5.3) and save "
+                                      "the Stable-Baselines3 model.")
+    tppo.add_argument("--scenario", required=True, help="built-in name or a .toml file")
+    tppo.add_argument("--timesteps", type=_positive_int, default=200_000, metavar="T",
+                      help="training budget in robot-steps (default 200000)")
+    tppo.add_argument("--out", required=True, metavar="FILE", help="model file to write (.zip)")
+    tppo.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
+    tppo.add_argument("--shaping", choices=("ipf", "apf"), default="ipf", help="penalty (default ipf)")
+    tppo.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K", help="penalty weight (default 100)")
+    tppo.add_argument("--tensorboard", default=None, metavar="DIR", help="write TensorBoard logs to DIR")
+    tppo.set_defaults(func=_cmd_train_ppo)
+
+    cmp_ = sub.add_parser("compare", help="run several controllers on the same seeds and compare them",
+                          description="Run every controller on the same seeds/initial conditions of one scenario "
+                                      "and write results.csv, results.md, compare_trajectories.png, "
+                                      "compare_bars.png and one directory per run (baselines.compare).")
+    cmp_.add_argument("--scenario", required=True, help="built-in name or a .toml file")
+    cmp_.add_argument("--controllers", default="sldmpc,dmpc,cbf,ppo,shaped-ac,lqr", metavar="LIST",
+                      help="comma-separated: sldmpc, sldmpc-deployed, dmpc, dmpc-p3, cbf, ppo, shaped-ac, lqr "
+                           "(default sldmpc,dmpc,cbf,ppo,shaped-ac,lqr)")
+    cmp_.add_argument("--seeds", default="0-9", metavar="SPEC", help="seeds, e.g. 0-9 or 0,3,5 (default 0-9)")
+    cmp_.add_argument("--start", choices=("random", "fixed", "both"), default="random",
+                      help="random: a seeded random start per seed (default); fixed: the scenario's own start "
+                           "only (one run); both: the fixed start plus the seeded ones (spec §7)")
+    cmp_.add_argument("--steps", type=_positive_int, default=None, metavar="K",
+                      help="stop every run after K steps (default: the whole episode)")
+    cmp_.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                      help="parallel processes (default 1; timings are only fair with 1)")
+    cmp_.add_argument("--ppo-model", default=None, metavar="FILE", help="trained PPO model (.zip) for 'ppo'")
+    cmp_.add_argument("--ppo-timesteps", type=_positive_int, default=50_000, metavar="T",
+                      help="without --ppo-model: train PPO here for T robot-steps (default 50000)")
+    cmp_.add_argument("--sldmpc-policy", default=None, metavar="FILE",
+                      help="offline SL-DMPC policy (.npz from `sldmpc train`): adds 'sldmpc-deployed' (AC10)")
+    cmp_.add_argument("--shaping", choices=("ipf", "apf"), default="ipf",
+                      help="penalty of shaped-ac and of PPO trained here (default ipf)")
+    cmp_.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K",
+                      help="penalty weight of shaped-ac and of PPO trained here (default 100)")
+    cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    cmp_.set_defaults(func=_cmd_compare)
     return parser
 
 
