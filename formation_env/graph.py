@@ -71,8 +71,8 @@ class Graph:
 
     @property
     def eta(self) -> np.ndarray:
-        """eta_i = h_i + s_i (>= 1 for every robot of a valid scenario), shape (M,)."""
-        return self.in_degree + self.pinning
+        """eta_i = h_i + s_i (>= 1 for every robot of a valid scenario), shape (M,), read-only."""
+        return self._eta
 
     @property
     def max_in_degree(self) -> int:

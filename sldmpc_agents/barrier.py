@@ -78,38 +78,35 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     th = q[:, 2]
     c, sn = np.cos(th), np.sin(th)
     p = q[:, :2]
-    diffs, spans, radii2 = [], [], []
     k = cons.num_obstacles
+    npart = partners.shape[1]
+    span, r2 = _constants(cons, lookahead, npart)
+    diffs = []
     if k:
-        span_o, r2_o = _obstacle_constants(cons, lookahead)
-        dp = p[:, None, :] - cons.obstacle_centers[None]
-        diffs.append(dp)
+        diffs.append(p[:, None, :] - cons.obstacle_centers[None])
         if lookahead > 0:
             pla = p + lookahead * np.stack((c, sn), -1)
             diffs.append(pla[:, None, :] - cons.obstacle_centers[None])
-        spans.append(np.broadcast_to(span_o, (m, len(span_o))))
-        radii2.append(np.broadcast_to(r2_o, (m, len(r2_o))))
-    npart = partners.shape[1]
     if npart:
-        rc, rhoc = cons.robot_constraint_radius, cons.robot_activation_radius
         diffs.append(p[:, None, :] - partners)
-        spans.append(np.full((m, npart), rhoc * rhoc - rc * rc))
-        radii2.append(np.full((m, npart), rc * rc))
     if not diffs:
         return BarrierValues(np.zeros(m), np.zeros((m, 4)), np.full(m, np.inf))
-    diff = np.concatenate(diffs, axis=1)                         # (M, T, 2)
-    span = np.concatenate(spans, axis=1)
+    diff = np.concatenate(diffs, axis=1) if len(diffs) > 1 else diffs[0]      # (M, T, 2)
     w = diff[..., 0] ** 2 + diff[..., 1] ** 2
-    s = (w - np.concatenate(radii2, axis=1)) / span
+    s = (w - r2) / span
     if npart:
         s[:, -npart:] = np.where(partner_mask > 0, s[:, -npart:], np.inf)   # padded partners: inactive
     b, db = beta(s, delta)
     # real constraints for the guard: obstacle positions and robots, not the look-ahead shaping terms
-    real = s if not (k and lookahead > 0) else np.concatenate((s[:, :k], s[:, 2 * k:]), axis=1)
-    min_s = real.min(axis=1) if real.shape[1] else np.full(m, np.inf)
+    if k and lookahead > 0:
+        min_s = s[:, :k].min(axis=1)
+        if npart:
+            min_s = np.minimum(min_s, s[:, 2 * k:].min(axis=1))
+    else:
+        min_s = s.min(axis=1)
     if not db.any():
         return BarrierValues(b.sum(axis=1), np.zeros((m, 4)), min_s)
-    coef = 2.0 * db / span                                       # dβ/dw per constraint
+    coef = 2.0 * db / span                                       # dβ/dw per constraint (span broadcasts)
     gpos = np.einsum("mt,mtc->mc", coef, diff)                   # ∇_p B (both points move with p)
     gth = np.zeros(m)
     if k and lookahead > 0:
@@ -130,17 +127,23 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
 _CONSTANTS: dict = {}
 
 
-def _obstacle_constants(cons, lookahead: float) -> tuple[np.ndarray, np.ndarray]:
-    """(ρ² − r², r²) of the obstacle constraints (positions, then look-ahead points), cached per constraint set."""
-    key = (id(cons), lookahead)
+def _constants(cons, lookahead: float, npart: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ρ² − r², r²) per constraint column — obstacle positions, look-ahead points, partners — cached."""
+    key = (id(cons), lookahead, npart)
     hit = _CONSTANTS.get(key)
     if hit is None or hit[0] is not cons:
         r, rho = cons.obstacle_constraint_radii, cons.obstacle_activation_radii
-        span, r2 = [rho * rho - r * r], [r * r]
-        if lookahead > 0:
-            rl, rhol = r + lookahead, rho + lookahead
-            span.append(rhol * rhol - rl * rl)
-            r2.append(rl * rl)
+        span, r2 = [], []
+        if cons.num_obstacles:
+            span.append(rho * rho - r * r)
+            r2.append(r * r)
+            if lookahead > 0:
+                rl, rhol = r + lookahead, rho + lookahead
+                span.append(rhol * rhol - rl * rl)
+                r2.append(rl * rl)
+        rc, rhoc = cons.robot_constraint_radius, cons.robot_activation_radius
+        span.append(np.full(npart, rhoc * rhoc - rc * rc))
+        r2.append(np.full(npart, rc * rc))
         hit = (cons, np.concatenate(span), np.concatenate(r2))
         if len(_CONSTANTS) > 64:
             _CONSTANTS.clear()

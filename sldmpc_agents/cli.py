@@ -348,9 +348,10 @@ def _cmd_train_ppo(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     import os
 
-    # Before numpy is imported (a no-op when it already is): fair timings are single-threaded.
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = "1"
+    # Fair timings are single-threaded; the BLAS/OpenMP thread count is read when numpy is first imported.
+    if "numpy" not in sys.modules:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[var] = "1"
     import formation_env
     from baselines.compare import CompareOptions, parse_controllers, parse_seeds, run_comparison
 

@@ -209,6 +209,13 @@ class TeamLearner:
         j_hist = np.zeros((nhor, m))
         term = self._terminal
         dt = self.model.dt
+        c_bar = mu if cfg.barrier_policy else 1.0          # weight of B (or of the shaped penalty) in the costs
+        if term is not None and cfg.q_c2 > 0:
+            xt, zt, bt = term
+            # the terminal target is fixed during a sweep (x^prev(k+N) is held constant)
+            target_t = np.einsum("ma,mab,mb->m", xt, self.P, xt) + c_bar * bt
+            outer_t = zt[:, :, None] * zt[:, None, :] * self.mono_mask
+        ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
             u, sig = self._actor(xn, bar.grad_x, rho, w)
@@ -218,56 +225,55 @@ class TeamLearner:
             # critic at τ (parameters before this stage's update)
             zc = xn / sx
             oz = np.matmul(w.omega0 + rho * w.omega1, zc[:, :, None])[:, :, 0]
-            j_now = np.sum(zc * oz, axis=1) + w.barrier_weight * bar.value
+            j_now = (zc * oz).sum(1) + w.barrier_weight * bar.value
             if l < nhor - 1:
                 rho1 = (nhor - l - 1) / nhor
                 zc1 = xn1 / sx
                 oz1 = np.matmul(w.omega0 + rho1 * w.omega1, zc1[:, :, None])[:, :, 0]
-                j_next = np.sum(zc1 * oz1, axis=1) + w.barrier_weight * bar1.value
+                j_next = (zc1 * oz1).sum(1) + w.barrier_weight * bar1.value
                 grad = (2.0 / sx) * oz1.reshape(m, self.nb, 4)
                 grad[:, 0] += w.barrier_weight[:, None] * bar1.grad_x
             else:  # τ + 1 = k + N: the exact terminal cost, own state only
                 px1 = np.matmul(self.P, x1[:, :, None])[:, :, 0]
-                j_next = np.sum(x1 * px1, axis=1) + (mu if cfg.barrier_policy else 1.0) * bar1.value
+                j_next = (x1 * px1).sum(1) + c_bar * bar1.value
                 grad = np.zeros((m, self.nb, 4))
                 grad[:, 0] = 2.0 * px1 + (mu * bar1.grad_x if cfg.barrier_policy else 0.0)
             # costates λ_{j->i}: own block plus the blocks sent back by the robots that listen to i
             lam = grad[:, 0] + self.net.scatter_sum(grad[:, 1:]) if self.nb > 1 else grad[:, 0]
-            r_bar = xn * xn @ self.q_pad + u * u @ self.r + (mu if cfg.barrier_policy else 1.0) * bar.value
+            r_bar = xn * xn @ self.q_pad + u * u @ self.r + c_bar * bar.value
             eps_c = r_bar + j_next - j_now
             # desired control (20): g_iᵀ λ with g_i = Δt [[0, e_y], [0, −e_x], [0, −1], [−1, 0]]
-            gl_a = -dt * lam[:, 3]
-            gl_w = dt * (x[:, 1] * lam[:, 0] - x[:, 0] * lam[:, 1] - lam[:, 2])
-            ud = self.model.saturate(-0.5 * self.r_inv * np.stack((gl_a, gl_w), axis=1))
+            ud[:, 0] = -dt * lam[:, 3]
+            ud[:, 1] = dt * (x[:, 1] * lam[:, 0] - x[:, 0] * lam[:, 1] - lam[:, 2])
+            ud = self.model.saturate(-0.5 * self.r_inv * ud)
             eps_a = ud - u
             # critic update (18), semi-gradient, NLMS-normalised
-            s2 = np.sum(zc * zc, axis=1)
-            phi2 = 0.5 * (s2 * s2 + np.sum(zc ** 4, axis=1))
+            zz = zc * zc
+            s2 = zz.sum(1)
+            phi2 = 0.5 * (s2 * s2 + (zz * zz).sum(1))
             hn = 1.0 + phi2 * (1.0 + rho * rho) + bar.value ** 2 if cfg.normalize else 1.0
             step = (cfg.gamma_c * cfg.q_c1) * eps_c / hn
             if term is not None and cfg.q_c2 > 0:
                 # ε^T with the same pre-update weights as ε_c: one joint step on the loss (17)
-                xt, zt, bt = term
                 ozt = np.matmul(w.omega0, zt[:, :, None])[:, :, 0]
-                jt = np.sum(zt * ozt, axis=1) + w.barrier_weight * bt
-                target = np.einsum("ma,mab,mb->m", xt, self.P, xt) + (mu if cfg.barrier_policy else 1.0) * bt
-                stept = (cfg.gamma_c * cfg.q_c2) * (target - jt) / hn
+                jt = (zt * ozt).sum(1) + w.barrier_weight * bt
+                stept = (cfg.gamma_c * cfg.q_c2) * (target_t - jt) / hn
             outer = zc[:, :, None] * zc[:, None, :] * self.mono_mask
             w.omega0 += step[:, None, None] * outer
             w.omega1 += (step * rho)[:, None, None] * outer
             if cfg.barrier_policy:
                 w.barrier_weight += step * bar.value
             if term is not None and cfg.q_c2 > 0:
-                w.omega0 += stept[:, None, None] * (zt[:, :, None] * zt[:, None, :] * self.mono_mask)
+                w.omega0 += stept[:, None, None] * outer_t
                 if cfg.barrier_policy:
                     w.barrier_weight += stept * bt
             np.maximum(w.barrier_weight, 0.0, out=w.barrier_weight)
             # actor update (21a), (21b)
-            sn = 1.0 + np.sum(sig * sig, axis=1) if cfg.normalize else 1.0
+            sn = 1.0 + (sig * sig).sum(1) if cfg.normalize else 1.0
             w.actor += (cfg.gamma_a / sn)[:, None, None] * sig[:, :, None] * eps_a[:, None, :] if cfg.normalize \
                 else cfg.gamma_a * sig[:, :, None] * eps_a[:, None, :]
             if cfg.learn_L and cfg.barrier_policy:
-                gn = 1.0 + np.sum(bar.grad_x ** 2, axis=1) if cfg.normalize else 1.0
+                gn = 1.0 + (bar.grad_x * bar.grad_x).sum(1) if cfg.normalize else 1.0
                 w.gain += (cfg.gamma_L / gn)[:, None, None] * eps_a[:, :, None] * bar.grad_x[:, None, :] \
                     if cfg.normalize else cfg.gamma_L * eps_a[:, :, None] * bar.grad_x[:, None, :]
             if cfg.weight_cap > 0:

@@ -51,8 +51,10 @@ class Network:
         self.neighbor_mask = (self.neighbor_index >= 0).astype(float)
         self._nbr_safe = np.where(self.neighbor_index >= 0, self.neighbor_index, 0)
         import scipy.sparse as sp
-        self._src_incidence = sp.csr_matrix(
+        inc = sp.csr_matrix(
             (np.ones(graph.num_edges), (graph.edge_src, np.arange(graph.num_edges))), shape=(m, graph.num_edges))
+        # a dense product beats scipy.sparse's per-call overhead for small teams (same result for 0/1 entries)
+        self._src_incidence = inc.toarray() if m <= 64 else inc
         self.max_partners = max_partners
         self.partner_index = np.full((m, max_partners), -1, dtype=int)
         self.partner_mask = np.zeros((m, max_partners))
