@@ -85,7 +85,9 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     if k:
         diffs.append(p[:, None, :] - cons.obstacle_centers[None])
         if lookahead > 0:
-            pla = p + lookahead * np.stack((c, sn), -1)
+            pla = np.empty((m, 2))
+            pla[:, 0] = p[:, 0] + lookahead * c
+            pla[:, 1] = p[:, 1] + lookahead * sn
             diffs.append(pla[:, None, :] - cons.obstacle_centers[None])
     if npart:
         diffs.append(p[:, None, :] - partners)

@@ -41,7 +41,7 @@ def run_episode(scenario: str, seed: int | None, config: dict, mode: str = "onli
         over.setdefault("initial", {"kind": "random"})
     env = formation_env.parallel_env(scenario, **over)
     if policy:
-        ctrl = SLDMPC.load(policy, env)
+        ctrl = SLDMPC.load(policy, env, mode=mode)
     else:
         ctrl = SLDMPC.from_env(env, SLDMPCConfig(**config), mode=mode, seed=0 if seed is None else seed)
     traj = rollout(env, ctrl, seed=0 if seed is None else seed)
@@ -108,6 +108,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=20, help="offline training episodes for paper_real")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-ablations", action="store_true")
+    ap.add_argument("--pretrain-episodes", type=int, default=5, help="offline pre-training episodes (ablation)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -142,6 +143,15 @@ def main(argv=None) -> int:
                 for s in [None] + list(range(args.ablation_seeds)):
                     ab_jobs.append(("paper_sim", s, cfg, "online", None, None))
                     ab_names.append(name)
+            # Does offline pre-training lower the online closed-loop cost? Train on random starts and obstacles
+            # (seeds never used for evaluation), then keep learning online from those weights.
+            pre = out / "paper_sim_pretrained.npz"
+            ctrl_pre = train_offline("paper_sim", episodes=args.pretrain_episodes, seed=777, progress=True)
+            ctrl_pre.save(pre, extra={"episodes": args.pretrain_episodes, "training_history": ctrl_pre.training_history})
+            for mode_ in ("online", "offline"):
+                for s in [None] + list(range(args.ablation_seeds)):
+                    ab_jobs.append(("paper_sim", s, {}, mode_, str(pre), None))
+                    ab_names.append(f"pre-trained {args.pretrain_episodes} ep, then {mode_}")
             ab = list(tqdm(pool.map(_run, ab_jobs), total=len(ab_jobs), desc="ablations"))
             results["ablations"] = [{"variant": n, **r} for n, r in zip(ab_names, ab)]
     # AC14: messages per agent per step vs M
@@ -161,7 +171,8 @@ def main(argv=None) -> int:
 def _write_markdown(path: Path, results: dict, args) -> None:
     lines = ["# SL-DMPC reproduction (spec §7)", "",
              f"Command: `python -m sldmpc_agents.experiments --out {args.out} --seeds {args.seeds} "
-             f"--ablation-seeds {args.ablation_seeds} --episodes {args.episodes}`", "",
+             f"--ablation-seeds {args.ablation_seeds} --episodes {args.episodes} --pretrain-episodes "
+             f"{args.pretrain_episodes}`", "",
              "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
              "| id | check | measured | pass |", "|---|---|---|---|"]
     for ac in _ac_s1(results["S1"]):

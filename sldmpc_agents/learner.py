@@ -106,6 +106,9 @@ class TeamLearner:
         valid = np.concatenate((np.ones((m, 1)), network.neighbor_mask), axis=1)      # (M, nb)
         self.valid = np.repeat(valid, 4, axis=1)                                      # (M, n)
         self.rng = np.random.default_rng() if rng is None else rng
+        # fused Euler prediction (see _predict) unless the model predicts otherwise or clips speeds
+        self._fast = model.prediction_integrator == "euler" and model.speed_limits == (None, None)
+        self._eta_col = model.graph.eta[:, None]
         self.initial = self._initial_weights()
         self.w = self.initial.copy() if weights is None else weights.copy()
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -177,12 +180,50 @@ class TeamLearner:
         return self.model.saturate(u), sig
 
     def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
-        """Own pose one step ahead, then the error from the in-neighbours' predicted poses (spec §1.6)."""
-        q1 = self.model.predict(q, u)
-        qr1 = ctx.plan[l + 1]
-        pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
-        x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1)
+        """Own pose one step ahead, then the error from the in-neighbours' predicted poses (spec §1.6).
+
+        With the Euler prediction model (the default) this is a fused version of ``model.predict`` followed
+        by ``model.formation_error`` — the hot path of every stage, so it avoids their generality; a test
+        checks both give the same numbers. The in-neighbour terms arrive through the network.
+        """
+        if not self._fast:
+            q1 = self.model.predict(q, u)
+            qr1 = ctx.plan[l + 1]
+            pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
+            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1)
+            return q1, x1
+        dr, spr = self._stage_offsets(ctx)
+        dt = self.model.dt
+        th = q[:, 2]
+        dtv = dt * q[:, 3]
+        q1 = np.empty_like(q)
+        q1[:, 0] = q[:, 0] + dtv * np.cos(th)
+        q1[:, 1] = q[:, 1] + dtv * np.sin(th)
+        th1 = (th + dt * u[:, 1] + np.pi) % (2.0 * np.pi) - np.pi
+        q1[:, 2] = th1
+        q1[:, 3] = q[:, 3] + dt * u[:, 0]
+        y = q1[:, :2] - dr[l + 1]                                   # position minus rotated slot offset
+        eps = self.net.neighbor_sum(y) - self._eta_col * y + spr[l + 1]
+        c1, s1 = np.cos(th1), np.sin(th1)
+        x1 = np.empty_like(q)
+        x1[:, 0] = c1 * eps[:, 0] + s1 * eps[:, 1]
+        x1[:, 1] = c1 * eps[:, 1] - s1 * eps[:, 0]
+        x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
+        x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
         return q1, x1
+
+    def _stage_offsets(self, ctx: StepContext) -> tuple[np.ndarray, np.ndarray]:
+        """Per stage: rotated offsets R(θ_r) d_i (N+1, M, 2) and s_i p̂_r (N+1, M, 2), cached on the context."""
+        cache = ctx.__dict__.get("_offsets")
+        if cache is None:
+            th = ctx.plan[:, 2]
+            c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+            d = self.model.offsets
+            dr = np.stack((c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]), -1)
+            pr = ctx.leader_pos[None] + (ctx.plan[:, None, :2] - ctx.plan[0, :2])
+            cache = (dr, self.model.graph.pinning[None, :, None] * pr)
+            ctx.__dict__["_offsets"] = cache
+        return cache
 
     # ------------------------------------------------------------------ rollouts
     def forward(self, ctx: StepContext, w: Weights | None = None) -> float:

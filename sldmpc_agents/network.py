@@ -55,6 +55,7 @@ class Network:
             (np.ones(graph.num_edges), (graph.edge_src, np.arange(graph.num_edges))), shape=(m, graph.num_edges))
         # a dense product beats scipy.sparse's per-call overhead for small teams (same result for 0/1 entries)
         self._src_incidence = inc.toarray() if m <= 64 else inc
+        self._adjacency = graph.adjacency if m <= 64 else sp.csr_matrix(graph.adjacency)
         self.max_partners = max_partners
         self.partner_index = np.full((m, max_partners), -1, dtype=int)
         self.partner_mask = np.zeros((m, max_partners))
@@ -133,6 +134,12 @@ class Network:
         out *= mask.reshape(mask.shape + (1,) * (values.ndim - 1))
         self._count(kind, n, math.prod(values.shape[1:]))
         return out
+
+    def neighbor_sum(self, values: np.ndarray) -> np.ndarray:
+        """sum_j c_ij values_j at every receiver i: the senders' ``values`` (M, k) delivered along the graph
+        links and summed on arrival, (M, k)."""
+        self._count("graph", self.graph.num_edges, math.prod(values.shape[1:]))
+        return self._adjacency @ values
 
     def gather_edges(self, values: np.ndarray) -> np.ndarray:
         """Senders' ``values`` (M, ...) delivered along each graph edge: (E, ...) ordered like
