@@ -539,3 +539,32 @@ def test_random_initialisation_ablation_has_finite_weights_of_the_right_shapes()
     rng = np.random.default_rng(12)
     ctx = _context(ln, 0, rng)
     assert np.isfinite(ln.forward(ctx))
+
+
+@pytest.mark.parametrize("scenario", ["paper_sim", "paper_real"])
+def test_fused_prediction_equals_the_model_path(scenario):
+    """The learner's fused Euler step (its hot path) gives the numbers of model.predict + model.formation_error."""
+    import formation_env as fe
+    from sldmpc_agents.controller import SLDMPC
+    from sldmpc_agents.learner import StepContext
+
+    env = fe.parallel_env(scenario, duration=2.0)
+    ctrl = SLDMPC.from_env(env)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(0)
+    for _ in range(5):
+        obs, *_ = env.step(ctrl.act(obs))
+    lrn = ctrl.learner
+    assert lrn._fast
+    ob = env.model.observation.unpack(np.stack([obs[a] for a in env.model.agents]))
+    ctx = StepContext(5, ob.pose, ob.error, ob.reference[:, :2], env.model.reference_window(5)[0])
+    rng = np.random.default_rng(1)
+    for stage in range(env.model.horizon):
+        u = rng.uniform(-3, 3, (env.model.num_robots, 2))
+        q = ob.pose + rng.normal(0, 0.3, ob.pose.shape)
+        lrn._fast = True
+        q_fast, x_fast = lrn._predict(q, u, ctx, stage)
+        lrn._fast = False
+        q_ref, x_ref = lrn._predict(q, u, ctx, stage)
+        np.testing.assert_allclose(q_fast, q_ref, atol=1e-12)
+        np.testing.assert_allclose(x_fast, x_ref, atol=1e-10)
