@@ -79,10 +79,12 @@ class SLDMPC:
         except KeyError as err:
             raise ValueError(f"no observation for agent {err.args[0]!r}") from None
         ob = self.model.observation.unpack(obs)
-        plan, _ = self.model.reference_window(self._k)
+        learning = self.mode == "online" and self.config.learn
+        # deployment needs only the current leader state; the horizon's plan only when learning
+        plan = self.model.reference_window(self._k)[0] if learning else self.model.reference(self._k)[None]
         ctx = StepContext(self._k, ob.pose, ob.error, ob.reference[:, :2], plan)
         self.network.connect_collision_sets(ob.pose[:, :2])
-        if self.mode == "online" and self.config.learn:
+        if learning:
             self.learner.learn_step(ctx)
             if self._k % 20 == 0:
                 self.weight_history.append({"step": self._k, **self.learner.w.max_abs()})
