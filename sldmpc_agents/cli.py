@@ -460,7 +460,30 @@ def build_parser() -> argparse.ArgumentParser:
                       help="penalty weight of shaped-ac and of PPO trained here (default 100)")
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
     cmp_.set_defaults(func=_cmd_compare)
+
+    rep = sub.add_parser("reproduce", help="run the paper's acceptance checks and the ablations",
+                         description="Reproduce the paper: spec §7 acceptance criteria AC1-AC9, AC12, AC14 and the "
+                                     "§5.3 ablations; writes results.md and results.json "
+                                     "(sldmpc_agents.experiments).")
+    rep.add_argument("--out", default="runs/reproduce", metavar="DIR", help="output directory")
+    rep.add_argument("--seeds", type=_positive_int, default=10, help="random-start seeds 0..n-1 (default 10)")
+    rep.add_argument("--ablation-seeds", type=_positive_int, default=2, help="seeds per ablation (default 2)")
+    rep.add_argument("--episodes", type=_positive_int, default=20, help="offline training episodes (default 20)")
+    rep.add_argument("--pretrain-episodes", type=_positive_int, default=5,
+                     help="offline pre-training episodes of the pre-training ablation (default 5)")
+    rep.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
+    rep.add_argument("--skip-ablations", action="store_true", help="acceptance checks only")
+    rep.set_defaults(func=_cmd_reproduce)
     return parser
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from sldmpc_agents.experiments import main as reproduce
+
+    argv = ["--out", args.out, "--seeds", str(args.seeds), "--ablation-seeds", str(args.ablation_seeds),
+            "--episodes", str(args.episodes), "--pretrain-episodes", str(args.pretrain_episodes),
+            "--workers", str(args.workers)] + (["--skip-ablations"] if args.skip_ablations else [])
+    return reproduce(argv)
 
 
 def _one_line(err: BaseException) -> str:

@@ -38,6 +38,9 @@ class SLDMPCConfig:
     """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
     guard: bool = True
     """Reject a sweep whose forward rollout violates a constraint (spec §4.7)."""
+    guard_backup: bool = True
+    """When even u⁰ is predicted unsafe, let the flagged robots weaken their formation term, then brake
+    (beyond the spec, which applies u⁰ regardless; False restores the spec's behaviour)."""
     init: Literal["lqr", "random"] = "lqr"
     """Initial actor/critic: the safe LQR actor and P critic (spec §4.6) or the paper-literal random weights."""
     init_noise: float = 0.02

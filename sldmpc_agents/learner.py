@@ -112,7 +112,8 @@ class TeamLearner:
         self.initial = self._initial_weights()
         self.w = self.initial.copy() if weights is None else weights.copy()
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0,
+        self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
+        self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0, "guard_backups": 0, "guard_brakes": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
 
     # ------------------------------------------------------------------ initialisation (spec §4.6)
@@ -173,11 +174,24 @@ class TeamLearner:
                              self.cfg.shaping_kappa)
         return BarrierValues(pen, np.zeros_like(bv.grad_x), bv.min_s)
 
-    def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights) -> tuple[np.ndarray, np.ndarray]:
+    def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
+               backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """u = sat(W_aᵀ σ_a + L̂ ∇B) (eq. 19) and σ_a. ``backup = (alpha (M,), brake (M,) bool)`` scales the
+        learned term of some robots and makes others brake (the guard's last resorts; needs the poses q)."""
         z = np.tanh(xn / self.cfg.scale_x)
         sig = np.concatenate((z, rho * z), axis=1)                                   # (M, 2n)
-        u = np.matmul(sig[:, None, :], w.actor)[:, 0, :] + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
-        return self.model.saturate(u), sig
+        learned = np.matmul(sig[:, None, :], w.actor)[:, 0, :]
+        if backup is not None:
+            learned *= backup[0][:, None]
+        u = self.model.saturate(learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0])
+        if backup is not None and backup[1].any():
+            brake = backup[1]
+            # stop as fast as the limits allow, heading held: a safe manoeuvre among static obstacles and
+            # robots that also brake or move away
+            u[brake, 0] = np.clip(-q[brake, 3] / self.model.dt, -self.model.u_max[0], self.model.u_max[0])
+            u[brake, 1] = 0.0
+        return u, sig
 
     def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
         """Own pose one step ahead, then the error from the in-neighbours' predicted poses (spec §1.6).
@@ -229,15 +243,20 @@ class TeamLearner:
     def forward(self, ctx: StepContext, w: Weights | None = None) -> float:
         """Forward-only rollout over the horizon with weights ``w``; the smallest constraint margin s seen
         at predicted stages k+1..k+N over all robots (the guard's check, Definition 3)."""
+        return float(self.forward_margins(ctx, w).min())
+
+    def forward_margins(self, ctx: StepContext, w: Weights | None = None,
+                        backup: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Each robot's smallest margin s of its own real constraints over the predicted stages, (M,)."""
         w = self.w if w is None else w
         q, x = ctx.pose, ctx.error
         bar = self._barrier(q, x, ctx.plan[0])
-        worst = np.inf
+        worst = np.full(self.m, np.inf)
         for l in range(self.horizon):
-            u, _ = self._actor(self._neigh(x), bar.grad_x, (self.horizon - l) / self.horizon, w)
+            u, _ = self._actor(self._neigh(x), bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q)
             q, x = self._predict(q, u, ctx, l)
             bar = self._barrier(q, x, ctx.plan[l + 1])
-            worst = min(worst, float(bar.min_s.min()))
+            np.minimum(worst, bar.min_s, out=worst)
         return worst
 
     def sweep(self, ctx: StepContext) -> np.ndarray:
@@ -330,6 +349,7 @@ class TeamLearner:
     def learn_step(self, ctx: StepContext) -> None:
         """T_max sweeps with the convergence test and the guard (spec §4.7)."""
         cfg = self.cfg
+        self._backup_action = None
         snapshot = self.w.copy()
         prev = None
         for _ in range(cfg.sweeps):
@@ -356,11 +376,39 @@ class TeamLearner:
             return
         self.stats["guard_fallbacks"] += 1
         self.w.restore_rows(self.initial, actor_only=True)
-        if self.forward(ctx) <= 0.0:
+        margins = self.forward_margins(ctx)
+        if margins.min() > 0.0:
+            return
+        if cfg.guard_backup:
+            margins = self._backup(ctx, margins)
+        if margins.min() <= 0.0:
             self.stats["guard_unsafe"] += 1
+            self.stats["predicted_violations_accepted"] += 1
+
+    def _backup(self, ctx: StepContext, margins: np.ndarray) -> np.ndarray:
+        """Last resorts when even u⁰ is predicted to violate a constraint (beyond the spec, which applies u⁰
+        anyway): the robots whose own constraints are flagged first weaken their formation term — so the
+        barrier term dominates — and, if that is not enough, brake to a stop. Robots flagged by a check join
+        the set; each check is one more forward rollout, done only in this rare case."""
+        flagged = margins <= 0.0
+        alpha = np.ones(self.m)
+        brake = np.zeros(self.m, dtype=bool)
+        for level in (0.5, 0.2, 0.0, "brake", "brake"):
+            if level == "brake":
+                brake = brake | flagged
+            else:
+                alpha = np.where(flagged, level, alpha)
+            margins = self.forward_margins(ctx, backup=(alpha, brake))
+            if margins.min() > 0.0:
+                break
+            flagged = flagged | (margins <= 0.0)
+        self._backup_action = (alpha, brake)
+        self.stats["guard_backups"] += 1
+        self.stats["guard_brakes"] += int(brake.any())
+        return margins
 
     def act(self, ctx: StepContext) -> np.ndarray:
         """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""
         bar = self._barrier(ctx.pose, ctx.error, ctx.plan[0])
-        u, _ = self._actor(self._neigh(ctx.error), bar.grad_x, 1.0, self.w)
+        u, _ = self._actor(self._neigh(ctx.error), bar.grad_x, 1.0, self.w, self._backup_action, ctx.pose)
         return u

@@ -219,3 +219,27 @@ def test_controller_rejects_bad_mode_and_missing_observations():
     del obs["robot_2"]
     with pytest.raises(ValueError, match="robot_2"):
         ctrl.act(obs)
+
+
+def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
+    """Robot 1 must overtake robot 2, which sits slowly in its lane: u⁰ alone (the spec's last resort) drives it
+    inside r_c; the guard's backup (weaker formation term, then braking, for the flagged robots) does not."""
+    import formation_env as fe
+    from formation_env.evaluation import rollout
+    from formation_env.metrics import episode_metrics
+    from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
+
+    scn = fe.make_scenario(2, columns=1, duration=6.0, initial={
+        "kind": "fixed", "poses": [[-9.6, 1.0, 0.0, 1.6], [-8.5, 1.05, 0.0, 0.1]]})
+    out = {}
+    for backup in (False, True):
+        env = fe.parallel_env(scn)
+        ctrl = SLDMPC.from_env(env, SLDMPCConfig(guard_backup=backup))
+        traj = rollout(env, ctrl, seed=0)
+        out[backup] = (episode_metrics(traj, env.model, scenario="swap", controller="sldmpc", mode="online",
+                                       seed=0), ctrl.stats())
+    assert out[False][0]["robot_constraint_violations"] > 0
+    assert out[False][1]["guard_unsafe"] > 0
+    assert out[True][0]["robot_constraint_violations"] == 0
+    assert out[True][0]["min_robot_distance_m"] >= 0.5
+    assert out[True][1]["guard_backups"] > 0
