@@ -4,11 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench reproduce clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
 	# torch first, pinned: a bare `torch` (pulled by SB3) would fetch a multi-GB CUDA build.
 	$(BIN)/pip install --quiet torch==2.13.0
 	$(BIN)/pip install --quiet -e ".[baselines,dev]"
@@ -23,8 +22,15 @@ demo: $(STAMP)
 test: $(STAMP)
 	SDL_VIDEODRIVER=dummy SDL_AUDIODRIVER=dummy OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
+# Timing figures of the README (single-threaded; run on an otherwise idle machine).
 bench: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/env_throughput.py
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/controller_cost.py
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/compare_cost.py
+
+# The paper's acceptance checks and ablations (about 10 minutes on 2 cores) -> runs/reproduce/results.md
+reproduce: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/sldmpc reproduce --out runs/reproduce
 
 clean:
 	rm -rf $(VENV) runs

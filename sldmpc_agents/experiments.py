@@ -136,6 +136,7 @@ def main(argv=None) -> int:
         ab_jobs, ab_names = [], []
         if not args.skip_ablations:
             variants = {"defaults (T_max=1)": {}, "u0 only (no learning)": {"learn": False},
+                        "no guard backup (spec-literal guard)": {"guard_backup": False},
                         "ℓ = 0 (position barrier)": {"lookahead": 0.0}, "no guard": {"guard": False},
                         "random init": {"init": "random"}, "γ_L = 0": {"learn_L": False},
                         "T_max = 3": {"sweeps": 3}, "T_max = 5": {"sweeps": 5}}
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
             results["ablations"] = [{"variant": n, **r} for n, r in zip(ab_names, ab)]
     # AC14: messages per agent per step vs M
     msgs = {}
-    for m_ in (8, 32):
+    for m_ in (8, 32, 128):
         env = formation_env.parallel_env(formation_env.make_scenario(m_, duration=2.0))
         c = SLDMPC.from_env(env)
         rollout(env, c, seed=0)
@@ -191,9 +192,11 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin} | "
               f"{'yes' if ok else '**no**'} |"]
     msgs = results["AC14_messages_per_agent_per_step"]
-    lines += [f"| AC14 | messages per agent per step independent of M | M=8: {msgs[8]:.1f}, M=32: {msgs[32]:.1f}; "
-              f"non-neighbour reads: impossible by construction (tests/agents/test_distributed.py) | "
-              f"{'yes' if abs(msgs[32] - msgs[8]) / msgs[8] < 0.25 else '**no**'} |"]
+    # Boundary rows have fewer neighbours, so the per-agent load is compared where interior robots dominate.
+    lines += [f"| AC14 | messages per agent per step independent of M | M=8: {msgs[8]:.1f}, M=32: {msgs[32]:.1f}, "
+              f"M=128: {msgs[128]:.1f} (32 vs 128: {abs(msgs[128] - msgs[32]) / msgs[32]:.0%}); non-neighbour "
+              f"reads raise (tests/agents/test_distributed.py) | "
+              f"{'yes' if abs(msgs[128] - msgs[32]) / msgs[32] < 0.15 else '**no**'} |"]
     lines += ["", "Per run (S1 then S2):", "",
               "| scenario | seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | "
               "J_cl | guard rej/fallback | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
