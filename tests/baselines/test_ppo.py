@@ -372,14 +372,12 @@ def test_train_ppo_validates_and_seeds():
     assert a.formation_shaping["kind"] == "ipf" and a.formation_shaping["kappa"] == 100.0
 
 
-def test_tensorboard_without_the_package_is_a_clear_error(tmp_path):
-    try:
-        import tensorboard  # noqa: F401
-        pytest.skip("tensorboard is installed")
-    except ImportError:
-        pass
-    with pytest.raises(ImportError, match="'tensorboard' package"):
-        build_ppo(_scn(), tensorboard_log=tmp_path)
+def test_tensorboard_logs_are_written(tmp_path):
+    """tensorboard is a pinned dependency of the baselines extra: training with a log dir writes event files."""
+    kw = dict(n_steps=16, batch_size=32, n_epochs=1)
+    train_ppo(_scn(steps=10), 64, seed=0, progress=False, n_copies=1, ppo_kwargs=kw, tensorboard_log=str(tmp_path))
+    events = list(tmp_path.rglob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
 
 
 def test_training_vec_env_randomises_a_fixed_start():
