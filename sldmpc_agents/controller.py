@@ -99,6 +99,9 @@ class SLDMPC:
         steps = max(self._k, 1)
         s["messages_per_agent_per_step"] = sum(self.network.messages.values()) / steps / self.model.num_robots
         s["floats_per_agent_per_step"] = sum(self.network.floats.values()) / steps / self.model.num_robots
+        # per rollout stage: the load of one predicted stage, independent of how often the guard re-checks
+        stages = max(1, (s["sweeps"] + s["forward_rollouts"]) * self.model.horizon)
+        s["messages_per_agent_per_stage"] = sum(self.network.messages.values()) / stages / self.model.num_robots
         return s
 
     # ------------------------------------------------------------------ persistence

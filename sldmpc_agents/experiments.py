@@ -158,11 +158,17 @@ def main(argv=None) -> int:
     # AC14: messages per agent per step vs M
     msgs = {}
     for m_ in (8, 32, 128):
-        env = formation_env.parallel_env(formation_env.make_scenario(m_, duration=2.0))
+        # a start near the formation, no obstacles: the load of steady operation (the guard re-checks of a
+        # chaotic start would add rollouts, counted separately per stage below)
+        scn = formation_env.make_scenario(m_, duration=2.0, initial={
+            "kind": "random", "lag": 0.0, "lag_spread": 0.1, "lateral_spread": 0.1, "heading_spread": 0.05,
+            "speed_range": [0.9, 1.0], "min_robot_distance": 0.5})
+        env = formation_env.parallel_env(scn)
         c = SLDMPC.from_env(env)
         rollout(env, c, seed=0)
-        msgs[m_] = c.stats()["messages_per_agent_per_step"]
-    results["AC14_messages_per_agent_per_step"] = msgs
+        st = c.stats()
+        msgs[m_] = (st["messages_per_agent_per_step"], st["messages_per_agent_per_stage"])
+    results["AC14_messages_per_agent"] = msgs
     (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
     _write_markdown(out / "results.md", results, args)
     print((out / "results.md").read_text())
@@ -191,12 +197,13 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               f"| AC12 | 0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite | "
               f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin} | "
               f"{'yes' if ok else '**no**'} |"]
-    msgs = results["AC14_messages_per_agent_per_step"]
+    msgs = results["AC14_messages_per_agent"]
     # Boundary rows have fewer neighbours, so the per-agent load is compared where interior robots dominate.
-    lines += [f"| AC14 | messages per agent per step independent of M | M=8: {msgs[8]:.1f}, M=32: {msgs[32]:.1f}, "
-              f"M=128: {msgs[128]:.1f} (32 vs 128: {abs(msgs[128] - msgs[32]) / msgs[32]:.0%}); non-neighbour "
-              f"reads raise (tests/agents/test_distributed.py) | "
-              f"{'yes' if abs(msgs[128] - msgs[32]) / msgs[32] < 0.15 else '**no**'} |"]
+    rel = abs(msgs[128][0] - msgs[32][0]) / msgs[32][0]
+    lines += [f"| AC14 | messages per agent per step independent of M | per step: M=8 {msgs[8][0]:.0f}, M=32 "
+              f"{msgs[32][0]:.0f}, M=128 {msgs[128][0]:.0f} (32 vs 128: {rel:.0%}); per rollout stage: "
+              f"{msgs[8][1]:.1f}, {msgs[32][1]:.1f}, {msgs[128][1]:.1f}; non-neighbour reads raise "
+              f"(tests/agents/test_distributed.py) | {'yes' if rel < 0.15 else '**no**'} |"]
     lines += ["", "Per run (S1 then S2):", "",
               "| scenario | seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | "
               "J_cl | guard rej/fallback | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|"]

@@ -114,6 +114,7 @@ class TeamLearner:
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
         self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0, "guard_backups": 0, "guard_brakes": 0,
+                      "forward_rollouts": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
 
     # ------------------------------------------------------------------ initialisation (spec §4.6)
@@ -249,6 +250,7 @@ class TeamLearner:
                         backup: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Each robot's smallest margin s of its own real constraints over the predicted stages, (M,)."""
         w = self.w if w is None else w
+        self.stats["forward_rollouts"] += 1
         q, x = ctx.pose, ctx.error
         bar = self._barrier(q, x, ctx.plan[0])
         worst = np.full(self.m, np.inf)
