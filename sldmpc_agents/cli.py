@@ -180,32 +180,28 @@ def _controller_entry(name: str) -> ControllerEntry:
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _seed(text: str) -> int:
+def _parse_number(text: str, kind: type, minimum: float, what: str):
+    """argparse type: ``kind(text)``, finite and >= ``minimum``, or an error saying ``what`` was expected."""
     try:
-        value = int(text)
+        value = kind(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+    if not (math.isfinite(value) and value >= minimum):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
     return value
+
+
+def _seed(text: str) -> int:
+    return _parse_number(text, int, 0, "a non-negative integer")
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+    return _parse_number(text, int, 1, "a positive integer")
 
 
 def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
+    value = _parse_number(text, float, 0.0, "a positive number")
+    if value == 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 
