@@ -100,6 +100,38 @@ def _ac_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
     return rows
 
 
+def shaped_grid(out: Path, seeds: list, workers: int = 2) -> str:
+    """AC13's κ grid: the shaped-cost actor-critic (IPF) with κ ∈ {10, 100, 1000}, without the guard (so that what
+    it learns, not SL-DMPC's guard, decides), against SL-DMPC on the same starts. Returns a markdown table."""
+    jobs, names = [], []
+    for kappa in (10.0, 100.0, 1000.0):
+        for s in seeds:
+            jobs.append(("paper_sim", s, {"barrier_policy": False, "shaping": "ipf", "shaping_kappa": kappa,
+                                          "guard": False}, "online", None, None))
+            names.append(f"shaped-ac ipf κ={kappa:g}, no guard")
+    for s in seeds:
+        jobs.append(("paper_sim", s, {}, "online", None, None))
+        names.append("SL-DMPC (defaults)")
+    with ProcessPoolExecutor(workers) as pool:
+        from tqdm.auto import tqdm
+        res = list(tqdm(pool.map(_run, jobs), total=len(jobs), desc="shaped-cost κ grid"))
+    by: dict[str, list] = {}
+    for n, r in zip(names, res):
+        by.setdefault(n, []).append(r)
+    lines = ["| variant | runs | collisions (sum) | violations (sum) | final ε_p [m] (worst) | J_cl (mean) | "
+             "max |W_a| | max |W_c| | non-finite |", "|---|---|---|---|---|---|---|---|---|"]
+    for n, rs in by.items():
+        cs = [r["controller_stats"] for r in rs]
+        lines.append(f"| {n} | {len(rs)} | {sum(r['collisions'] for r in rs)} | "
+                     f"{sum(r['constraint_violations'] for r in rs)} | {max(r['final_formation_error_m'] for r in rs):.3f} | "
+                     f"{np.mean([r['closed_loop_cost'] for r in rs]):.1f} | {max(c['max_abs_actor'] for c in cs):.1f} | "
+                     f"{max(c['max_abs_critic'] for c in cs):.1f} | {sum(c['nonfinite_events'] for c in cs)} |")
+    table = "\n".join(lines) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "shaped_grid.md").write_text(table)
+    return table
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sldmpc reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/reproduce")
@@ -109,10 +141,15 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-ablations", action="store_true")
     ap.add_argument("--pretrain-episodes", type=int, default=5, help="offline pre-training episodes (ablation)")
+    ap.add_argument("--shaped-grid-only", action="store_true",
+                    help="only AC13's κ grid of the shaped-cost actor-critic (fixed start + --ablation-seeds seeds)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.shaped_grid_only:
+        print(shaped_grid(out, [None] + list(range(args.ablation_seeds)), args.workers))
+        return 0
     seeds = [None] + list(range(args.seeds))
     jobs = [("paper_sim", s, {}, "online", None, None) for s in seeds]
     results: dict = {}
