@@ -252,22 +252,31 @@ class TeamLearner:
         w = self.w if w is None else w
         self.stats["forward_rollouts"] += 1
         q, x = ctx.pose, ctx.error
-        bar = self._barrier(q, x, ctx.plan[0])
+        xn, bar = self._stage0(ctx)
         worst = np.full(self.m, np.inf)
         for l in range(self.horizon):
-            u, _ = self._actor(self._neigh(x), bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q)
+            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q)
             q, x = self._predict(q, u, ctx, l)
+            xn = self._neigh(x)
             bar = self._barrier(q, x, ctx.plan[l + 1])
             np.minimum(worst, bar.min_s, out=worst)
         return worst
+
+    def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
+        """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied
+        control of a step, so exchanged and computed once per step (cached on the context)."""
+        hit = ctx.__dict__.get("_stage0")
+        if hit is None:
+            hit = (self._neigh(ctx.error), self._barrier(ctx.pose, ctx.error, ctx.plan[0]))
+            ctx.__dict__["_stage0"] = hit
+        return hit
 
     def sweep(self, ctx: StepContext) -> np.ndarray:
         """One learning sweep over the horizon (Algorithm 1 inner loop); returns Ĵ_i(τ) of shape (N, M)."""
         cfg, w, m, nhor = self.cfg, self.w, self.m, self.horizon
         sx, mu = cfg.scale_x, cfg.mu
         q, x = ctx.pose, ctx.error
-        xn = self._neigh(x)
-        bar = self._barrier(q, x, ctx.plan[0])
+        xn, bar = self._stage0(ctx)
         j_hist = np.zeros((nhor, m))
         term = self._terminal
         dt = self.model.dt
@@ -411,6 +420,6 @@ class TeamLearner:
 
     def act(self, ctx: StepContext) -> np.ndarray:
         """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""
-        bar = self._barrier(ctx.pose, ctx.error, ctx.plan[0])
-        u, _ = self._actor(self._neigh(ctx.error), bar.grad_x, 1.0, self.w, self._backup_action, ctx.pose)
+        xn, bar = self._stage0(ctx)
+        u, _ = self._actor(xn, bar.grad_x, 1.0, self.w, self._backup_action, ctx.pose)
         return u
