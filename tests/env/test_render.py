@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import sys
 
@@ -277,7 +276,12 @@ def test_save_video_rejects_bad_input(tmp_path):
     assert not list(tmp_path.iterdir())                             # nothing written on error
 
 
-@pytest.mark.skipif(importlib.util.find_spec("imageio_ffmpeg") is not None, reason="imageio-ffmpeg installed")
-def test_mp4_without_ffmpeg_says_what_to_install(tmp_path):
-    with pytest.raises(ValueError, match="pip install imageio-ffmpeg"):
-        fe.save_video([np.zeros((32, 48, 3), np.uint8)], tmp_path / "a.mp4")
+def test_mp4_is_written_and_reads_back(tmp_path):
+    """imageio-ffmpeg is a pinned dependency (it ships its ffmpeg binary in the wheel)."""
+    import imageio.v3 as iio
+
+    frames = [np.full((32, 48, 3), 25 * i, np.uint8) for i in range(8)]
+    path = fe.save_video(frames, tmp_path / "a.mp4", fps=10)
+    back = iio.imread(path)
+    assert back.shape == (8, 32, 48, 3)
+    assert back[0].mean() < back[-1].mean()                      # the frames kept their order
