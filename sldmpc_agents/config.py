@@ -38,6 +38,9 @@ class SLDMPCConfig:
     """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
     guard: bool = True
     """Reject a sweep whose forward rollout violates a constraint (spec §4.7)."""
+    costate_gradient: Literal["error_model", "prediction"] = "error_model"
+    """∂x_i(τ+1)/∂u_i(τ) in the desired control (20): g_i(x_i(τ)) of eq. (25) as the spec says, or the exact
+    derivative of the pose-based prediction (the ω column evaluated at x_i(τ+1))."""
     guard_backup: bool = True
     """When even u⁰ is predicted unsafe, let the flagged robots weaken their formation term, then brake
     (beyond the spec, which applies u⁰ regardless; False restores the spec's behaviour)."""
@@ -76,6 +79,9 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
         if self.init not in ("lqr", "random"):
             raise ValueError(f"SLDMPCConfig.init must be 'lqr' or 'random', got {self.init!r}")
+        if self.costate_gradient not in ("error_model", "prediction"):
+            raise ValueError(f"SLDMPCConfig.costate_gradient must be 'error_model' or 'prediction', "
+                             f"got {self.costate_gradient!r}")
         if self.shaping not in ("none", "ipf", "apf"):
             raise ValueError(f"SLDMPCConfig.shaping must be 'none', 'ipf' or 'apf', got {self.shaping!r}")
         if not self.terminal_scale > 0:

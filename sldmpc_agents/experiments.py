@@ -176,7 +176,9 @@ def main(argv=None) -> int:
                         "no guard backup (spec-literal guard)": {"guard_backup": False},
                         "ℓ = 0 (position barrier)": {"lookahead": 0.0}, "no guard": {"guard": False},
                         "random init": {"init": "random"}, "γ_L = 0": {"learn_L": False},
-                        "T_max = 3": {"sweeps": 3}, "T_max = 5": {"sweeps": 5}}
+                        "T_max = 3": {"sweeps": 3}, "T_max = 5": {"sweeps": 5},
+                        "features: s_x = 1": {"scale_x": 1.0}, "features: s_x = 5": {"scale_x": 5.0},
+                        "exact ∂x(τ+1)/∂u in (20)": {"costate_gradient": "prediction"}}
             for name, cfg in variants.items():
                 for s in [None] + list(range(args.ablation_seeds)):
                     ab_jobs.append(("paper_sim", s, cfg, "online", None, None))

@@ -281,6 +281,7 @@ class TeamLearner:
         term = self._terminal
         dt = self.model.dt
         c_bar = mu if cfg.barrier_policy else 1.0          # weight of B (or of the shaped penalty) in the costs
+        exact_costate = cfg.costate_gradient == "prediction"
         if term is not None and cfg.q_c2 > 0:
             xt, zt, bt = term
             # the terminal target is fixed during a sweep (x^prev(k+N) is held constant)
@@ -315,7 +316,8 @@ class TeamLearner:
             eps_c = r_bar + j_next - j_now
             # desired control (20): g_iᵀ λ with g_i = Δt [[0, e_y], [0, −e_x], [0, −1], [−1, 0]]
             ud[:, 0] = -dt * lam[:, 3]
-            ud[:, 1] = dt * (x[:, 1] * lam[:, 0] - x[:, 0] * lam[:, 1] - lam[:, 2])
+            xg = x1 if exact_costate else x      # where the ω column of ∂x(τ+1)/∂u(τ) is evaluated
+            ud[:, 1] = dt * (xg[:, 1] * lam[:, 0] - xg[:, 0] * lam[:, 1] - lam[:, 2])
             ud = self.model.saturate(-0.5 * self.r_inv * ud)
             eps_a = ud - u
             # critic update (18), semi-gradient, NLMS-normalised

@@ -568,3 +568,29 @@ def test_fused_prediction_equals_the_model_path(scenario):
         q_ref, x_ref = lrn._predict(q, u, ctx, stage)
         np.testing.assert_allclose(q_fast, q_ref, atol=1e-12)
         np.testing.assert_allclose(x_fast, x_ref, atol=1e-10)
+
+
+def test_prediction_costate_gradient_matches_finite_differences():
+    """costate_gradient="prediction" evaluates g's ω column at x_i(τ+1): the exact derivative of the prediction."""
+    import formation_env as fe
+    from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
+    from sldmpc_agents.learner import StepContext
+
+    env = fe.parallel_env("paper_sim", duration=2.0)
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(costate_gradient="prediction"))
+    obs, _ = env.reset(seed=0)
+    ob = env.model.observation.unpack(np.stack([obs[a] for a in env.model.agents]))
+    lrn = ctrl.learner
+    ctx = StepContext(0, ob.pose, ob.error, ob.reference[:, :2], env.model.reference_window(0)[0])
+    u = np.random.default_rng(0).uniform(-1, 1, (8, 2))
+    q1, x1 = lrn._predict(ob.pose, u, ctx, 0)
+    h = 1e-6
+    up = u.copy()
+    up[:, 1] += h
+    _, x1p = lrn._predict(ob.pose, up, ctx, 0)
+    fd = (x1p - x1) / h                                   # ∂x_i(τ+1)/∂ω_i (own robot; Euler: no cross terms)
+    dt = env.model.dt
+    exact = np.stack((dt * x1[:, 1], -dt * x1[:, 0], np.full(8, -dt), np.zeros(8)), axis=1)
+    np.testing.assert_allclose(fd, exact, atol=1e-6)
+    with pytest.raises(ValueError, match="costate_gradient"):
+        SLDMPCConfig(costate_gradient="other")
