@@ -486,6 +486,9 @@ def _one_line(err: BaseException) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
+_EXTRA_MODULES = {"torch", "stable_baselines3", "casadi", "osqp", "tensorboard"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sldmpc`` console script.
 
@@ -502,6 +505,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except (UsageError, ScenarioError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as err:
+        # the baselines need the optional extra (torch, SB3, CasADi, OSQP); anything else is a bug
+        if (err.name or "").split(".")[0] not in _EXTRA_MODULES:
+            raise
+        print(f"{PROG}: error: this needs the '{err.name}' package of the baselines extra: "
+              f"pip install torch==2.13.0 && pip install -e '.[baselines]' (or `make setup`)", file=sys.stderr)
         return 2
     except OSError as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)

@@ -202,3 +202,25 @@ def test_run_real_sldmpc_briefly(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["controller"] == "sldmpc" and m["mode"] == "online" and m["steps"] == 5
     assert isinstance(m["controller_stats"], dict) and isinstance(m["guard_rejections"], int)
+
+
+def test_missing_baselines_extra_is_one_line(monkeypatch, capsys, tmp_path):
+    """Without the optional extra (e.g. CasADi), a baseline controller prints what to install, no traceback."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_casadi(name, *args, **kwargs):
+        if name == "casadi" or name.startswith("casadi."):
+            raise ModuleNotFoundError("No module named 'casadi'", name="casadi")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_casadi)
+    import sys
+    monkeypatch.delitem(sys.modules, "baselines.dmpc", raising=False)
+    from sldmpc_agents.cli import main
+
+    code = main(["run", "--scenario", "paper_sim", "--controller", "dmpc", "--steps", "2", "--no-gif",
+                 "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "casadi" in err[0] and "baselines" in err[0]
