@@ -96,7 +96,7 @@ def _ac_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
     cs = [r.get("controller_stats", {}) for r in runs]
     wmax = max(max(c.get("max_abs_actor", 0), c.get("max_abs_critic", 0), c.get("max_abs_gain", 0)) for c in cs)
     fin = all(c.get("weights_finite", True) for c in cs) and sum(c.get("nonfinite_events", 0) for c in cs) == 0
-    rows.append(("AC9", "weights finite, max |W| ≤ 1e3", f"finite={fin}, max |W| = {wmax:.1f}", fin and wmax <= 1e3))
+    rows.append(("AC9", "weights finite, max ‖W‖ ≤ 1e3", f"finite={fin}, max ‖W‖ = {wmax:.1f}", fin and wmax <= 1e3))
     return rows
 
 
@@ -119,7 +119,7 @@ def shaped_grid(out: Path, seeds: list, workers: int = 2) -> str:
     for n, r in zip(names, res):
         by.setdefault(n, []).append(r)
     lines = ["| variant | runs | collisions (sum) | violations (sum) | final ε_p [m] (worst) | J_cl (mean) | "
-             "max |W_a| | max |W_c| | non-finite |", "|---|---|---|---|---|---|---|---|---|"]
+             "max ‖W_a‖ | max ‖W_c‖ | non-finite |", "|---|---|---|---|---|---|---|---|---|"]
     for n, rs in by.items():
         cs = [r["controller_stats"] for r in rs]
         lines.append(f"| {n} | {len(rs)} | {sum(r['collisions'] for r in rs)} | "
@@ -256,7 +256,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     if "ablations" in results:
         lines += ["", "## Ablations on `paper_sim` (fixed start + seeds 0-%d)" % (args.ablation_seeds - 1), "",
                   "| variant | runs | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] (worst) "
-                  "| J_cl (mean) | guard rej/fallback | max actor |W| | ms/step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| J_cl (mean) | guard rej/fallback | max actor ‖W‖ | ms/step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         by: dict[str, list] = {}
         for r in results["ablations"]:
             by.setdefault(r["variant"], []).append(r)
