@@ -170,6 +170,14 @@ def main(argv=None) -> int:
             s2_jobs.append(("paper_real", s, {}, "offline", str(policy), {"obstacles": obst}))
         s2 = list(tqdm(pool.map(_run, s2_jobs), total=len(s2_jobs), desc="S2 paper_real deployed"))
         results["S2"] = s2
+        # the same starts and obstacles for two references: u⁰ deployed (no training), and the trained policy
+        # without the message delay (what the delay costs)
+        ref_jobs = [(sc, s, {}, "offline", None, ov) for sc, s, _, _, _, ov in s2_jobs]
+        ref_jobs += [(sc, s, {}, "offline", pol, {**ov, "imperfections": {"delay_max": 0}})
+                     for sc, s, _, _, pol, ov in s2_jobs]
+        refs = list(tqdm(pool.map(_run, ref_jobs), total=len(ref_jobs), desc="S2 references"))
+        results["S2_references"] = {"u0 deployed (no training)": refs[:10],
+                                    "trained policy, no message delay": refs[10:]}
         ab_jobs, ab_names = [], []
         if not args.skip_ablations:
             variants = {"defaults (T_max=1)": {}, "u0 only (no learning)": {"learn": False},
@@ -243,6 +251,14 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               f"{msgs[32][0]:.0f}, M=128 {msgs[128][0]:.0f} (32 vs 128: {rel:.0%}); per rollout stage: "
               f"{msgs[8][1]:.1f}, {msgs[32][1]:.1f}, {msgs[128][1]:.1f}; non-neighbour reads raise "
               f"(tests/agents/test_distributed.py) | {'yes' if rel < 0.15 else '**no**'} |"]
+    lines += ["", "S2 references on the same starts and obstacles:", "",
+              "| deployed policy | collisions | min obs dist [m] | worst ε_p during avoidance [m] | final ε_p (mean) [m] |",
+              "|---|---|---|---|---|"]
+    for name, rs in [("trained (AC12 above)", s2)] + list(results.get("S2_references", {}).items()):
+        lines.append(f"| {name} | {sum(r['collisions'] for r in rs)} | "
+                     f"{_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} | "
+                     f"{_fmt(max((r.get('max_formation_error_during_avoidance_m') or 0.0) for r in rs))} | "
+                     f"{_fmt(float(np.mean([r['final_formation_error_m'] for r in rs])))} |")
     lines += ["", "Per run (S1 then S2):", "",
               "| scenario | seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | "
               "J_cl | guard rej/fallback | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
