@@ -472,18 +472,25 @@ class Scenario:
     def _check_start(self, poses: np.ndarray) -> None:
         """Reject a start inside an obstacle or with overlapping robots."""
         r = self.safety.robot_radius
-        for i, (px, py, _, _) in enumerate(poses):
-            for k, ob in enumerate(self.obstacles):
-                d = math.hypot(px - ob.center[0], py - ob.center[1])
-                if d < ob.radius + r:
-                    _fail(f"initial.poses[{i}]",
-                          f"robot_{i + 1} starts inside obstacles[{k}] (distance {d:.3f} m < {ob.radius + r:.3f} m)")
-        for i in range(len(poses)):
-            for j in range(i + 1, len(poses)):
-                d = math.hypot(*(poses[i, :2] - poses[j, :2]))
-                if d < 2 * r:
-                    _fail(f"initial.poses[{i}]",
-                          f"robot_{i + 1} overlaps robot_{j + 1} at start (distance {d:.3f} m < {2 * r:.3f} m)")
+        p = poses[:, :2]
+        if self.obstacles:
+            centers = np.array([o.center for o in self.obstacles], dtype=float)
+            limit = np.array([o.radius for o in self.obstacles]) + r
+            d = np.hypot(*(p[:, None, :] - centers[None]).transpose(2, 0, 1))           # (M, K)
+            bad = np.argwhere(d < limit)
+            if len(bad):
+                i, k = bad[0]
+                _fail(f"initial.poses[{i}]", f"robot_{i + 1} starts inside obstacles[{k}] "
+                                             f"(distance {d[i, k]:.3f} m < {limit[k]:.3f} m)")
+        # the nearest pair only (a KD-tree, so a 1000-robot start is checked in milliseconds)
+        if len(p) > 1:
+            from scipy.spatial import cKDTree
+            dist, idx = cKDTree(p).query(p, k=2)
+            i = int(np.argmin(dist[:, 1]))
+            if dist[i, 1] < 2 * r:
+                a, b = sorted((i, int(idx[i, 1])))
+                _fail(f"initial.poses[{a}]", f"robot_{a + 1} overlaps robot_{b + 1} at start "
+                                             f"(distance {dist[i, 1]:.3f} m < {2 * r:.3f} m)")
 
     @property
     def num_robots(self) -> int:
