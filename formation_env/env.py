@@ -81,10 +81,12 @@ class FormationEnv(ParallelEnv):
     | 15 + 5h .. | in-neighbour slot h < H: (valid, px, py, θ, v) as received, ascending robot index | -, m, m, rad, m/s |
     | then 3 per slot | nearest robots within ``sensing_radius``: (valid, dx, dy) in the body frame | -, m, m |
     | then 4 per slot | nearest obstacles within ``obstacle_sensing_radius``: (valid, dx, dy, radius), body frame | -, m, m, m |
+    | last 1 + H | age of the received leader position (0 unless pinned), then of each in-neighbour slot | steps |
 
     Invalid slots are all zeros. With ``imperfections`` on, received states are delayed by
-    ``U{0..delay_max}`` steps, lost with ``drop_prob`` (the last received one is kept), and every
-    measured pose carries Gaussian noise.
+    ``U{0..delay_max}`` steps, lost with ``drop_prob`` (the last received one is kept, one step older), and
+    every measured pose carries Gaussian noise; the ages say how old each received message is (as a timestamp
+    on a real radio message would), so a controller can compensate.
 
     ## Rewards
 
@@ -225,6 +227,8 @@ class FormationEnv(ParallelEnv):
             self._hist_pr = np.repeat(self._q_r[None, :2], imp.delay_max + 1, axis=0)
             self._recv_q = meas[self.model.graph.edge_src].copy()
             self._recv_pr = np.repeat(self._q_r[None, :2], self.model.num_robots, axis=0)
+            self._age_e = np.zeros(self.model.graph.num_edges)
+            self._age_r = np.zeros(self.model.num_robots)
         obs, self._e_true, safety = self._sense(meas)
         infos = self._infos(self._e_true, *safety)
         return obs, infos
@@ -348,12 +352,19 @@ class FormationEnv(ParallelEnv):
         d_r = self._rng.integers(0, imp.delay_max + 1, size=m)
         new_q = self._hist[d_e, g.edge_src]
         new_pr = self._hist_pr[d_r]
+        # the history starts filled with the first measurement, so nothing is older than the episode
+        age_e = np.minimum(d_e, self._k).astype(float)
+        age_r = np.minimum(d_r, self._k).astype(float)
         if imp.drop_prob > 0:
             keep_e = self._rng.random(ne) < imp.drop_prob
             keep_r = self._rng.random(m) < imp.drop_prob
             new_q = np.where(keep_e[:, None], self._recv_q, new_q)
             new_pr = np.where(keep_r[:, None], self._recv_pr, new_pr)
+            # a lost message leaves the last one received, one step older
+            age_e = np.where(keep_e, self._age_e + 1.0, age_e)
+            age_r = np.where(keep_r, self._age_r + 1.0, age_r)
         self._recv_q, self._recv_pr = new_q, new_pr
+        self._age_e, self._age_r = age_e, age_r
 
     def _sense(self, meas: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, tuple]:
         """Observations, true errors and the safety quantities (see :meth:`_infos`) of the current state.
@@ -388,6 +399,10 @@ class FormationEnv(ParallelEnv):
         if g.num_edges:
             np.put(obs, self._nb_flat, nbr_q)
         sl = self._obs_slices
+        if self._imperfect:
+            a0 = sl["ages"].start
+            obs[:, a0] = g.pinning * self._age_r
+            obs[g.edge_dst, a0 + 1 + self._edge_slot] = self._age_e
         p_meas = meas[:, :2]
         # the sensing slots are written straight into (M, K, width) views of the observation rows
         rb = obs[:, sl["robots"]].reshape(n, -1, 3)

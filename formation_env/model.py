@@ -40,6 +40,8 @@ class ObservationBatch:
         obstacle_valid: (M, Ko) 1 where the slot holds an obstacle within the obstacle sensing radius.
         obstacle_rel: (M, Ko, 2) body-frame positions of the nearest obstacle centres [m].
         obstacle_radius: (M, Ko) their physical radii [m].
+        leader_age: (M,) how many steps old the received leader position is (0 for unpinned robots).
+        neighbor_age: (M, H) how many steps old each received in-neighbour pose is (0 in padded slots).
     """
 
     error: np.ndarray
@@ -53,6 +55,8 @@ class ObservationBatch:
     obstacle_valid: np.ndarray
     obstacle_rel: np.ndarray
     obstacle_radius: np.ndarray
+    leader_age: np.ndarray
+    neighbor_age: np.ndarray
 
     def robot_world_positions(self) -> np.ndarray:
         """Sensed robots' world positions (M, Kr, 2) (invalid slots are meaningless)."""
@@ -67,7 +71,8 @@ class ObservationLayout:
     """Where each field sits in an agent's flat observation vector.
 
     ``[error(4) | pose(4) | reference(6) | pinned(1) | H x (valid, px, py, theta, v) |
-    Kr x (valid, dx, dy) | Ko x (valid, dx, dy, radius)]``
+    Kr x (valid, dx, dy) | Ko x (valid, dx, dy, radius) | ages (1 + H)]``; the ages, in steps, of the received
+    leader position and in-neighbour poses come last (all 0 without message delays or drops).
     """
 
     max_neighbors: int
@@ -76,7 +81,7 @@ class ObservationLayout:
 
     @property
     def size(self) -> int:
-        return 15 + 5 * self.max_neighbors + 3 * self.max_robots + 4 * self.max_obstacles
+        return 16 + 6 * self.max_neighbors + 3 * self.max_robots + 4 * self.max_obstacles
 
     @property
     def slices(self) -> dict[str, slice]:
@@ -84,7 +89,8 @@ class ObservationLayout:
         o1 = 15 + 5 * h
         o2 = o1 + 3 * kr
         return {"error": slice(0, 4), "pose": slice(4, 8), "reference": slice(8, 14), "pinned": slice(14, 15),
-                "neighbors": slice(15, o1), "robots": slice(o1, o2), "obstacles": slice(o2, o2 + 4 * ko)}
+                "neighbors": slice(15, o1), "robots": slice(o1, o2), "obstacles": slice(o2, o2 + 4 * ko),
+                "ages": slice(o2 + 4 * ko, o2 + 4 * ko + 1 + h)}
 
     def names(self) -> list[str]:
         """One label per observation entry, for documentation and debugging."""
@@ -97,6 +103,7 @@ class ObservationLayout:
             out += [f"robot{k}.{c}" for c in ("valid", "dx", "dy")]
         for k in range(self.max_obstacles):
             out += [f"obstacle{k}.{c}" for c in ("valid", "dx", "dy", "radius")]
+        out += ["leader.age"] + [f"neighbor{k}.age" for k in range(self.max_neighbors)]
         return out
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -108,7 +115,7 @@ class ObservationLayout:
                 lo[i], hi[i] = 0.0, 1.0
             elif n in ("error.theta", "pose.theta", "reference.theta") or n.endswith(".theta"):
                 lo[i], hi[i] = -np.pi, np.pi
-            elif n.endswith("radius"):
+            elif n.endswith("radius") or n.endswith(".age"):
                 lo[i] = 0.0
         return lo, hi
 
@@ -126,7 +133,8 @@ class ObservationLayout:
             error=obs[:, sl["error"]], pose=obs[:, sl["pose"]], reference=obs[:, sl["reference"]],
             pinned=obs[:, 14], neighbor_valid=nb[..., 0], neighbor_pose=nb[..., 1:],
             robot_valid=rb[..., 0], robot_rel=rb[..., 1:], obstacle_valid=ob[..., 0],
-            obstacle_rel=ob[..., 1:3], obstacle_radius=ob[..., 3])
+            obstacle_rel=ob[..., 1:3], obstacle_radius=ob[..., 3], leader_age=obs[:, sl["ages"].start],
+            neighbor_age=obs[:, sl["ages"]][:, 1:])
 
 
 @dataclass(frozen=True, eq=False)

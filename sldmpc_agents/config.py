@@ -41,6 +41,10 @@ class SLDMPCConfig:
     costate_gradient: Literal["error_model", "prediction"] = "error_model"
     """∂x_i(τ+1)/∂u_i(τ) in the desired control (20): g_i(x_i(τ)) of eq. (25) as the spec says, or the exact
     derivative of the pose-based prediction (the ω column evaluated at x_i(τ+1))."""
+    delay_compensation: bool = True
+    """Advance delayed messages to the current step before computing e_i: the leader's position by the plan,
+    in-neighbours' poses by dead reckoning at their received speed and heading (uses the message ages of the
+    observation; nothing changes without delays)."""
     guard_backup: bool = True
     """When even u⁰ is predicted unsafe, let the flagged robots weaken their formation term, then brake
     (beyond the spec, which applies u⁰ regardless; False restores the spec's behaviour)."""

@@ -82,7 +82,10 @@ class SLDMPC:
         learning = self.mode == "online" and self.config.learn
         # deployment needs only the current leader state; the horizon's plan only when learning
         plan = self.model.reference_window(self._k)[0] if learning else self.model.reference(self._k)[None]
-        ctx = StepContext(self._k, ob.pose, ob.error, ob.reference[:, :2], plan)
+        error, leader_pos = ob.error, ob.reference[:, :2]
+        if self.config.delay_compensation and (ob.leader_age.any() or ob.neighbor_age.any()):
+            error, leader_pos = self._compensate(ob)
+        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if learning:
             self.learner.learn_step(ctx)
@@ -91,6 +94,24 @@ class SLDMPC:
         u = self.learner.act(ctx)
         self._k += 1
         return dict(zip(self.agents, u))
+
+    def _compensate(self, ob) -> tuple[np.ndarray, np.ndarray]:
+        """e_i(k) and the leader position from messages advanced to step k by their ages (each robot uses only
+        its own observation: the received poses, their ages and the plan)."""
+        m = self.model
+        k = self._k
+        age_r = ob.leader_age.astype(int)
+        moved = m.reference(k)[:2] - m.reference_states[np.clip(k - age_r, 0, len(m.reference_states) - 1), :2]
+        leader = ob.reference[:, :2] + m.graph.pinning[:, None] * moved
+        nb = ob.neighbor_pose
+        ahead = ob.neighbor_age * m.dt * nb[..., 3]
+        nbc = nb.copy()
+        nbc[..., 0] += ahead * np.cos(nb[..., 2])
+        nbc[..., 1] += ahead * np.sin(nb[..., 2])
+        g = m.graph
+        error = m.formation_error(ob.pose, m.reference(k), neighbor_q=nbc[g.edge_dst, self.network.edge_slot],
+                                  p_r=leader)
+        return error, leader
 
     def stats(self) -> dict:
         s = dict(self.learner.stats)

@@ -243,3 +243,30 @@ def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     assert out[True][0]["robot_constraint_violations"] == 0
     assert out[True][0]["min_robot_distance_m"] >= 0.5
     assert out[True][1]["guard_backups"] > 0
+
+
+def test_delay_compensation_brings_the_error_back_to_the_truth():
+    """With delayed messages (no noise) the advanced messages give an e_i(k) far closer to the true one than the
+    raw received data; without delays nothing is changed."""
+    import formation_env as fe
+    from sldmpc_agents.controller import SLDMPC
+
+    env = fe.parallel_env("paper_real", imperfections={"delay_max": 2, "noise_std": [0.0, 0.0, 0.0]})
+    ctrl = SLDMPC.from_env(env, mode="offline")
+    obs, infos = env.reset(seed=1)
+    ctrl.reset(1)
+    raw_err, comp_err = [], []
+    for _ in range(60):
+        ob = env.model.observation.unpack(np.stack([obs[a] for a in env.model.agents]))
+        true_e = np.stack([infos[a]["error"] for a in env.model.agents])
+        if ob.leader_age.any() or ob.neighbor_age.any():
+            comp, _ = ctrl._compensate(ob)
+            raw_err.append(np.abs(ob.error - true_e)[:, :2].max())
+            comp_err.append(np.abs(comp - true_e)[:, :2].max())
+        obs, _, _, _, infos = env.step(ctrl.act(obs))
+    assert len(raw_err) > 20
+    assert np.mean(comp_err) < 0.2 * np.mean(raw_err)
+    clean = fe.parallel_env("paper_sim")
+    obs, _ = clean.reset(seed=0)
+    ob = clean.model.observation.unpack(np.stack([obs[a] for a in clean.model.agents]))
+    assert not ob.neighbor_age.any() and not ob.leader_age.any()      # so act() leaves e_i as observed

@@ -536,3 +536,34 @@ def test_imperfections_do_not_touch_the_true_world_or_reward():
         _, r2, *_ = e2.step(acts)
         assert _same(r1, r2)
     np.testing.assert_array_equal(e1.world.poses, e2.world.poses)
+
+
+def test_message_ages_say_how_old_each_received_pose_is():
+    """With delays and drops, each in-neighbour slot's pose is the sender's true pose exactly `age` steps ago and
+    the leader position the leader's `age` steps ago; without imperfections every age is 0."""
+    env = FormationEnv("paper_real", imperfections={"delay_max": 2, "drop_prob": 0.3, "noise_std": [0.0, 0.0, 0.0]})
+    obs, _ = env.reset(seed=4)
+    lay = env.model.observation
+    g = env.model.graph
+    rng = np.random.default_rng(0)
+    history, leader = [env.world.poses], [env.world.reference]
+    ages_seen = set()
+    for _ in range(60):
+        obs, *_ = env.step(_random_actions(env, rng, scale=1.0))
+        history.append(env.world.poses)
+        leader.append(env.world.reference)
+        b = lay.unpack(np.stack([obs[a] for a in env.possible_agents]))
+        for e, (i, j) in enumerate(zip(g.edge_dst, g.edge_src)):
+            slot = list(g.in_neighbors(i)).index(j)
+            age = int(b.neighbor_age[i, slot])
+            ages_seen.add(age)
+            np.testing.assert_allclose(b.neighbor_pose[i, slot], history[-1 - age][j], atol=1e-12)
+        for i in np.flatnonzero(g.pinning):
+            age = int(b.leader_age[i])
+            np.testing.assert_allclose(b.reference[i, :2], leader[-1 - age][:2], atol=1e-12)
+    assert max(ages_seen) > 2                      # a dropped message keeps ageing beyond delay_max
+    clean = FormationEnv("paper_sim")
+    obs, _ = clean.reset(seed=0)
+    obs, *_ = clean.step(_random_actions(clean, rng))
+    b = clean.model.observation.unpack(np.stack([obs[a] for a in clean.possible_agents]))
+    assert not b.neighbor_age.any() and not b.leader_age.any()
