@@ -42,6 +42,15 @@ class SaturateSpy:
         return self._model.saturate(u)
 
 
+def _sweep_spied(ln, ctx) -> SaturateSpy:
+    """One sweep of ``ln`` with its model's ``saturate`` recorded (the spy is removed afterwards)."""
+    spy = SaturateSpy(ln.model)
+    ln.model = spy
+    ln.sweep(ctx)
+    ln.model = spy._model
+    return spy
+
+
 def _learner(scn, config: SLDMPCConfig | None = None, seed: int = 0) -> TeamLearner:
     model = FormationModel.from_scenario(scn)
     net = Network(model.graph, model.observation.max_robots)
@@ -304,10 +313,7 @@ def test_desired_control_matches_finite_differences(horizon, step):
         _random_critic(ln, rng, scale=0.5)       # random neighbour blocks: the reverse-edge costates matter
     ctx = _context(ln, step, rng, pos=0.03, th=0.02, dv=0.03)
     w = ln.w.copy()
-    spy = SaturateSpy(ln.model)
-    ln.model = spy
-    ln.sweep(ctx)
-    ln.model = spy._model
+    spy = _sweep_spied(ln, ctx)
     u = ln.model.saturate(spy.calls[0])
     ud_raw = spy.calls[1]                          # −½ R⁻¹ g_iᵀ Σ_{j∈N̄_i} λ_{j→i}(τ+1), before clipping
     r = ln.model.r_weights
@@ -348,10 +354,7 @@ def test_desired_control_includes_the_costates_of_the_listeners():
         ln.w.omega0[j, b:b + 4, b:b + 4] += sx * sx * ln.P[i]
     ctx = _context(ln, 0, rng, pos=0.03, th=0.02, dv=0.03)
     w = ln.w.copy()
-    spy = SaturateSpy(ln.model)
-    ln.model = spy
-    ln.sweep(ctx)
-    ln.model = spy._model
+    spy = _sweep_spied(ln, ctx)
     u = ln.model.saturate(spy.calls[0])
     q1, x1 = ln._predict(ctx.pose, u, ctx, 0)
     xn1 = ln._neigh(x1)
@@ -377,10 +380,7 @@ def test_critic_step_reduces_the_squared_td_error(normalize):
     ln = _learner(_paper(horizon=1), SLDMPCConfig(normalize=normalize, gamma_c=gamma, gamma_a=0.0, gamma_L=0.0))
     ctx = _context(ln, NEAR_OBSTACLE_STEP, rng, pos=0.3, th=0.2, dv=0.3)
     w = ln.w.copy()
-    spy = SaturateSpy(ln.model)
-    ln.model = spy
-    ln.sweep(ctx)
-    ln.model = spy._model
+    spy = _sweep_spied(ln, ctx)
     u = ln.model.saturate(spy.calls[0])
     xn0, bar0, q1, x1, xn1, bar1 = _stage0(ln, ctx, u)
     mu = ln.cfg.mu
@@ -436,10 +436,7 @@ def test_actor_step_reduces_the_desired_control_error():
     ln = _learner(_paper(horizon=1), SLDMPCConfig(gamma_c=0.0, gamma_a=ga, gamma_L=gl))
     ctx = _context(ln, NEAR_OBSTACLE_STEP, rng, pos=0.3, th=0.2, dv=0.3)
     w = ln.w.copy()
-    spy = SaturateSpy(ln.model)
-    ln.model = spy
-    ln.sweep(ctx)
-    ln.model = spy._model
+    spy = _sweep_spied(ln, ctx)
     u_raw = spy.calls[0]
     ud = ln.model.saturate(spy.calls[1])
     xn0 = ln._neigh(ctx.error)
