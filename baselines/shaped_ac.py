@@ -93,7 +93,8 @@ class ShapedACController(SLDMPC):
             raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, got {shaping!r}")
         if not (isinstance(kappa, (int, float)) and math.isfinite(kappa) and kappa > 0):
             raise ValueError(f"kappa must be a finite number > 0, got {kappa!r}")
-        cfg = replace(config or SLDMPCConfig(), barrier_policy=False, shaping=shaping, shaping_kappa=float(kappa))
+        cfg = replace(config or SLDMPCConfig(), learner="paper", barrier_policy=False, shaping=shaping,
+                      shaping_kappa=float(kappa))
         super().__init__(model, cfg, mode, weights, seed)
 
     @classmethod

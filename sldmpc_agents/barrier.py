@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .features import NUM_FEATURES, relative_terms
+
 __all__ = ["BarrierValues", "beta", "evaluate_barrier"]
 
 
@@ -48,15 +50,26 @@ class BarrierValues:
         min_s: (M,) smallest normalised margin s over the robot's real constraints — obstacle constraints at the
             robot position and inter-robot constraints, not the look-ahead terms, which are a shaping device of
             the barrier (≤ 0: violated; inf if none).
+        grad_pos, grad_theta: (M, 2), (M,) ∇_q B_i in pose coordinates (position and heading; None when no
+            constraint is active) — what the adjoint pass of the descent learner needs.
+        pair_grad: (M, C, 2) ∂β_ic/∂p_i of each collision-set term (None when none is active); the term also
+            depends on the partner's position with the opposite sign, which the partner receives back.
+        features: (M, F) obstacle- and neighbour-relative actor features (:mod:`sldmpc_agents.features`), or
+            None when the policy does not use them.
     """
 
     value: np.ndarray
     grad_x: np.ndarray
     min_s: np.ndarray
+    grad_pos: np.ndarray | None = None
+    grad_theta: np.ndarray | None = None
+    pair_grad: np.ndarray | None = None
+    features: np.ndarray | None = None
 
 
 def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partners: np.ndarray,
-                     partner_mask: np.ndarray, lookahead: float, delta: float) -> BarrierValues:
+                     partner_mask: np.ndarray, lookahead: float, delta: float,
+                     feature_ranges: tuple[float, float] | None = None) -> BarrierValues:
     """B_i and ∇_x B_i for every robot (vectorised over robots and constraints).
 
     All constraints of a robot — obstacles at its position, obstacles at its look-ahead point, the robots of
@@ -72,6 +85,8 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         partner_mask: (M, C) 1 for a real partner, 0 for padding.
         lookahead: ℓ of the obstacle look-ahead point [m] (0: position-only barrier).
         delta: relaxation threshold δ.
+        feature_ranges: (obstacle, robot) ranges of the actor's relative features (:mod:`sldmpc_agents.features`),
+            computed from the same distances; None: no features.
     """
     cons = model.constraints
     m = q.shape[0]
@@ -91,10 +106,22 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
             diffs.append(pla[:, None, :] - cons.obstacle_centers[None])
     if npart:
         diffs.append(p[:, None, :] - partners)
+    feats = np.zeros((m, NUM_FEATURES)) if feature_ranges is not None else None
     if not diffs:
-        return BarrierValues(np.zeros(m), np.zeros((m, 4)), np.full(m, np.inf))
+        return BarrierValues(np.zeros(m), np.zeros((m, 4)), np.full(m, np.inf), features=feats)
     diff = np.concatenate(diffs, axis=1) if len(diffs) > 1 else diffs[0]      # (M, T, 2)
     w = diff[..., 0] ** 2 + diff[..., 1] ** 2
+    if feats is not None:
+        if k:
+            part = relative_terms(diff[:, :k], w[:, :k], cons.obstacle_constraint_radii, feature_ranges[0], None,
+                                  c, sn)
+            if part is not None:
+                feats[:, :5] = part
+        if npart:
+            part = relative_terms(diff[:, -npart:], w[:, -npart:], cons.robot_constraint_radius, feature_ranges[1],
+                                  partner_mask, c, sn)
+            if part is not None:
+                feats[:, 5:] = part
     s = (w - r2) / span
     if npart:
         s[:, -npart:] = np.where(partner_mask > 0, s[:, -npart:], np.inf)   # padded partners: inactive
@@ -107,7 +134,7 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     else:
         min_s = s.min(axis=1)
     if not db.any():
-        return BarrierValues(b.sum(axis=1), np.zeros((m, 4)), min_s)
+        return BarrierValues(b.sum(axis=1), np.zeros((m, 4)), min_s, features=feats)
     coef = 2.0 * db / span                                       # dβ/dw per constraint (span broadcasts)
     gpos = np.einsum("mt,mtc->mc", coef, diff)                   # ∇_p B (both points move with p)
     gth = np.zeros(m)
@@ -123,7 +150,8 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     rsx = c * -e[:, 1] - sn * e[:, 0]
     rsy = sn * -e[:, 1] + c * e[:, 0]
     grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
-    return BarrierValues(b.sum(axis=1), grad_x, min_s)
+    pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
+    return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats)
 
 
 _CONSTANTS: dict = {}

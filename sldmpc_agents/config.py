@@ -12,6 +12,13 @@ __all__ = ["SLDMPCConfig"]
 class SLDMPCConfig:
     """Hyper-parameters of the barrier-based distributed actor-critic (paper eqs. 7-21)."""
 
+    learner: Literal["descent", "paper", "none"] = "descent"
+    """How the actor learns. ``"descent"`` (default): each robot's horizon cost J̄_N is differentiated exactly
+    by an adjoint pass through the prediction and the barrier (costates along reverse graph links), the actor
+    takes a trust-region step along that gradient and a backtracking line search keeps it only if J̄_N falls
+    and every predicted margin stays positive (:mod:`sldmpc_agents.descent`). ``"paper"``: the paper-literal
+    actor-critic (critic eqs. 14-18, actor regressed on the desired control of eq. 20). ``"none"``: the initial
+    policy u⁰ with the same guard and no learning (the reference that shows what learning adds)."""
     mu: float = 0.5
     """Barrier weight μ in the stage and terminal costs (eq. 7)."""
     scale_x: float = 2.0
@@ -68,6 +75,36 @@ class SLDMPCConfig:
     """κ of the shaped penalty."""
     learn: bool = True
     """Learn online; False deploys the current weights (one forward pass per robot per step)."""
+    obstacle_features: bool = True
+    """Give the actor the obstacle- and neighbour-relative features of :mod:`sldmpc_agents.features` (their
+    weights start at zero, so u⁰ is unchanged)."""
+    feature_range_obstacle: float = 2.0
+    """How far beyond an obstacle's constraint radius its features start [m]."""
+    feature_range_robot: float = 0.4
+    """How far beyond the inter-robot constraint radius a neighbour's features start [m] (below the 1 m
+    formation spacing, so they are silent in formation)."""
+    trust_radius: float = 0.5
+    """Descent learner: initial bound on the change of any input over the horizon per update [input units]."""
+    trust_radius_max: float = 2.0
+    """Descent learner: the trust radius grows after full steps up to this bound."""
+    descent_iterations: int = 1
+    """Descent learner: accepted descent steps per control step at most (the next starts from the last)."""
+    line_search_steps: int = 3
+    """Descent learner: step halvings tried before an update is rejected."""
+    descent_tolerance: float = 1e-4
+    """Descent learner: skip the line search when the predicted decrease is below this fraction of J̄_N."""
+    closed_loop_gradient: bool = True
+    """Descent learner: differentiate through the policy's feedback on the formation errors (the gradient of
+    the predicted cost with respect to the weights) rather than through an open-loop input sequence."""
+    stage_features: bool = True
+    """The actor's time-to-go features ρ·z inside the horizon (spec §4.2). False: the descent learner predicts
+    with the stationary policy it applies (ρ = 1 at every stage), so J̄_N is the closed-loop cost of the next
+    N steps under the current weights."""
+    reset_to_initial: bool = True
+    """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
+    (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""
+    gain_step_scale: float = 0.2
+    """Descent learner: relative step size of L̂ against the other actor weights (∇B is large and rare)."""
 
     def __post_init__(self) -> None:
         for name in ("mu", "scale_x", "delta"):
@@ -79,6 +116,19 @@ class SLDMPCConfig:
                 raise ValueError(f"SLDMPCConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 < self.delta < 1:
             raise ValueError(f"SLDMPCConfig.delta must be in (0, 1), got {self.delta!r}")
+        if self.learner not in ("descent", "paper", "none"):
+            raise ValueError(f"SLDMPCConfig.learner must be 'descent', 'paper' or 'none', got {self.learner!r}")
+        for name in ("feature_range_obstacle", "feature_range_robot", "trust_radius", "trust_radius_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.gain_step_scale >= 0 or not self.descent_tolerance >= 0:
+            raise ValueError("SLDMPCConfig.gain_step_scale and descent_tolerance must be >= 0")
+        if self.descent_iterations < 1:
+            raise ValueError(f"SLDMPCConfig.descent_iterations must be >= 1, got {self.descent_iterations!r}")
+        if self.line_search_steps < 1:
+            raise ValueError(f"SLDMPCConfig.line_search_steps must be >= 1, got {self.line_search_steps!r}")
+        if not self.barrier_policy and self.learner == "descent":
+            raise ValueError("SLDMPCConfig.barrier_policy=False (the shaped-cost ablation) needs learner='paper'")
         if self.sweeps < 1:
             raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
         if self.init not in ("lqr", "random"):

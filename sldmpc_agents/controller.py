@@ -21,12 +21,15 @@ import formation_env
 from formation_env.evaluation import rollout
 
 from .config import SLDMPCConfig
-from .learner import StepContext, TeamLearner, Weights
+from .descent import DescentLearner
+from .learner import StepContext, Weights
 from .network import Network
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
 
 POLICY_FORMAT = "sldmpc-policy-v1"
+MODES = ("online", "offline", "shielded")
+Mode = Literal["online", "offline", "shielded"]
 
 
 class SLDMPC:
@@ -35,29 +38,31 @@ class SLDMPC:
     Args:
         model: the env's published :class:`formation_env.FormationModel`.
         config: hyper-parameters.
-        mode: ``"online"`` (learn and deploy at every step) or ``"offline"`` (deploy frozen weights).
+        mode: ``"online"`` (learn and deploy at every step), ``"offline"`` (deploy the frozen weights: the
+            explicit policy alone, no rollout, no guard) or ``"shielded"`` (frozen weights behind a
+            one-rollout shield that falls back to u⁰ or a brake when the policy's prediction is unsafe).
         weights: start from these weights instead of the safe initial policy.
         seed: seed of the initial-weight noise.
     """
 
     name = "sldmpc"
 
-    def __init__(self, model, config: SLDMPCConfig | None = None, mode: Literal["online", "offline"] = "online",
+    def __init__(self, model, config: SLDMPCConfig | None = None, mode: Mode = "online",
                  weights: Weights | None = None, seed: int | None = 0) -> None:
-        if mode not in ("online", "offline"):
-            raise ValueError(f"mode must be 'online' or 'offline', got {mode!r}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(map(repr, MODES))}, got {mode!r}")
         self.model = model
         self.config = config or SLDMPCConfig()
         self.mode = mode
         self.agents = list(model.agents)
         self.network = Network(model.graph, model.observation.max_robots)
         self.network.set_sensing_radius(model.constraints.sensing_radius)
-        self.learner = TeamLearner(model, self.config, self.network, weights, np.random.default_rng(seed))
+        self.learner = DescentLearner(model, self.config, self.network, weights, np.random.default_rng(seed))
         self._k = 0
         self.weight_history: list[dict[str, float]] = []
 
     @classmethod
-    def from_env(cls, env, config: SLDMPCConfig | None = None, mode: Literal["online", "offline"] = "online",
+    def from_env(cls, env, config: SLDMPCConfig | None = None, mode: Mode = "online",
                  weights: Weights | None = None, seed: int | None = 0) -> "SLDMPC":
         return cls(env.model, config, mode, weights, seed)
 
@@ -80,14 +85,17 @@ class SLDMPC:
             raise ValueError(f"no observation for agent {err.args[0]!r}") from None
         ob = self.model.observation.unpack(obs)
         learning = self.mode == "online" and self.config.learn
-        # deployment needs only the current leader state; the horizon's plan only when learning
-        plan = self.model.reference_window(self._k)[0] if learning else self.model.reference(self._k)[None]
+        shielded = self.mode == "shielded"
+        # deployment needs only the current leader state; the horizon's plan only when predicting
+        plan = self.model.reference_window(self._k)[0] if learning or shielded else self.model.reference(self._k)[None]
         error, leader_pos = ob.error, ob.reference[:, :2]
         if self.config.delay_compensation and (ob.leader_age.any() or ob.neighbor_age.any()):
             error, leader_pos = self._compensate(ob)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan)
         self.network.connect_collision_sets(ob.pose[:, :2])
-        if learning:
+        if shielded:
+            self.learner.shield_step(ctx)
+        elif learning:
             self.learner.learn_step(ctx)
             if self._k % 20 == 0:
                 self.weight_history.append({"step": self._k, **self.learner.w.max_abs()})
@@ -137,12 +145,12 @@ class SLDMPC:
                 "agents": self.agents, "adjacency": self.model.graph.adjacency.astype(int).tolist(),
                 "pinning": self.model.graph.pinning.astype(int).tolist(), **(extra or {})}
         np.savez(path, actor=w.actor, gain=w.gain, omega0=w.omega0, omega1=w.omega1,
-                 barrier_weight=w.barrier_weight, meta=np.array(json.dumps(meta)))
+                 barrier_weight=w.barrier_weight, obstacle=w.obstacle, meta=np.array(json.dumps(meta)))
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
         return path
 
     @classmethod
-    def load(cls, path: str | Path, env, mode: Literal["online", "offline"] = "offline") -> "SLDMPC":
+    def load(cls, path: str | Path, env, mode: Mode = "offline") -> "SLDMPC":
         """A controller for ``env`` with weights from ``path`` (the graph must match the training one)."""
         path = Path(path)
         if not path.exists():
@@ -150,7 +158,8 @@ class SLDMPC:
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
-                w = Weights(z["actor"], z["gain"], z["omega0"], z["omega1"], z["barrier_weight"])
+                w = Weights(z["actor"], z["gain"], z["omega0"], z["omega1"], z["barrier_weight"],
+                            z["obstacle"] if "obstacle" in z.files else None)
         except (KeyError, ValueError, OSError) as err:
             raise ValueError(f"{str(path)!r} is not an SL-DMPC policy file ({err})") from None
         if meta.get("format") != POLICY_FORMAT:

@@ -21,6 +21,7 @@ import numpy as np
 
 from .barrier import BarrierValues, evaluate_barrier, shaped_penalty
 from .config import SLDMPCConfig
+from .features import NUM_FEATURES
 from .network import Network
 
 __all__ = ["Weights", "TeamLearner", "StepContext"]
@@ -40,27 +41,34 @@ class Weights:
     omega0: np.ndarray
     omega1: np.ndarray
     barrier_weight: np.ndarray
+    obstacle: np.ndarray | None = None
+    """(M, F, 2) W_o on the relative features of :mod:`sldmpc_agents.features` (None: zeros, filled in by the
+    learner; policy files written before these features existed have none)."""
 
     def copy(self) -> "Weights":
         return Weights(self.actor.copy(), self.gain.copy(), self.omega0.copy(), self.omega1.copy(),
-                       self.barrier_weight.copy())
+                       self.barrier_weight.copy(), None if self.obstacle is None else self.obstacle.copy())
 
     def restore_rows(self, other: "Weights", rows: np.ndarray | slice = slice(None), actor_only: bool = False) -> None:
         self.actor[rows] = other.actor[rows]
         self.gain[rows] = other.gain[rows]
+        if self.obstacle is not None and other.obstacle is not None:
+            self.obstacle[rows] = other.obstacle[rows]
         if not actor_only:
             self.omega0[rows] = other.omega0[rows]
             self.omega1[rows] = other.omega1[rows]
             self.barrier_weight[rows] = other.barrier_weight[rows]
 
     def max_abs(self) -> dict[str, float]:
-        return {"actor": float(np.abs(self.actor).max()), "gain": float(np.abs(self.gain).max()),
+        actor = max(np.abs(self.actor).max(), 0.0 if self.obstacle is None else np.abs(self.obstacle).max())
+        return {"actor": float(actor), "gain": float(np.abs(self.gain).max()),
                 "critic": float(max(np.abs(self.omega0).max(), np.abs(self.omega1).max(),
                                     np.abs(self.barrier_weight).max()))}
 
     def finite(self) -> bool:
         return all(np.all(np.isfinite(a)) for a in (self.actor, self.gain, self.omega0, self.omega1,
-                                                     self.barrier_weight))
+                                                     self.barrier_weight) + (() if self.obstacle is None else
+                                                                             (self.obstacle,)))
 
 
 @dataclass
@@ -111,8 +119,14 @@ class TeamLearner:
         self._eta_col = model.graph.eta[:, None]
         self.initial = self._initial_weights()
         self.w = self.initial.copy() if weights is None else weights.copy()
+        if self.w.obstacle is None:
+            self.w.obstacle = np.zeros_like(self.initial.obstacle)
+        self._features = config.obstacle_features and config.barrier_policy
+        self._feature_ranges = (config.feature_range_obstacle, config.feature_range_robot) if self._features \
+            else None
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
+        self._step_weights: Weights | None = None      # weights for this step only (the deployment shield)
         self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0, "guard_backups": 0, "guard_brakes": 0,
                       "forward_rollouts": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
@@ -151,7 +165,7 @@ class TeamLearner:
             omega0 += self._sym(self.rng.uniform(-a, a, (m, n, n))) * vv
             omega1 = self._sym(self.rng.uniform(-a, a, (m, n, n))) * vv
             bw = np.full(m, cfg.mu if cfg.barrier_policy else 0.0)
-        return Weights(actor, self.initial_gain(), omega0, omega1, bw)
+        return Weights(actor, self.initial_gain(), omega0, omega1, bw, np.zeros((m, NUM_FEATURES, 2)))
 
     def _sym(self, w: np.ndarray) -> np.ndarray:
         """Ω(w) from a monomial weight array (upper triangle used): Ω_aa = w_aa, Ω_ab = w_ab / 2."""
@@ -167,7 +181,7 @@ class TeamLearner:
         partners = self.net.gather("collision", q[:, :2])
         if self.cfg.barrier_policy:
             return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                                    self.cfg.delta)
+                                    self.cfg.delta, self._feature_ranges)
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.
@@ -176,22 +190,28 @@ class TeamLearner:
         return BarrierValues(pen, np.zeros_like(bv.grad_x), bv.min_s)
 
     def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
-               backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """u = sat(W_aᵀ σ_a + L̂ ∇B) (eq. 19) and σ_a. ``backup = (alpha (M,), brake (M,) bool)`` scales the
-        learned term of some robots and makes others brake (the guard's last resorts; needs the poses q)."""
+               backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None,
+               features: np.ndarray | None = None, raw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """u = sat(W_aᵀ σ_a + L̂ ∇B + W_oᵀ φ) (eq. 19 plus the relative features) and σ_a. ``backup = (alpha
+        (M,), brake (M,) bool)`` scales the formation term of some robots and makes others brake (the guard's
+        last resorts; needs the poses q). ``raw`` also returns the unsaturated ũ: (u, σ_a, ũ)."""
         z = np.tanh(xn / self.cfg.scale_x)
         sig = np.concatenate((z, rho * z), axis=1)                                   # (M, 2n)
         learned = np.matmul(sig[:, None, :], w.actor)[:, 0, :]
         if backup is not None:
             learned *= backup[0][:, None]
-        u = self.model.saturate(learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0])
+        pre = learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
+        if features is not None:
+            pre += np.matmul(features[:, None, :], w.obstacle)[:, 0, :]
+        u = self.model.saturate(pre)
         if backup is not None and backup[1].any():
             brake = backup[1]
             # stop as fast as the limits allow, heading held: a safe manoeuvre among static obstacles and
             # robots that also brake or move away
             u[brake, 0] = np.clip(-q[brake, 3] / self.model.dt, -self.model.u_max[0], self.model.u_max[0])
             u[brake, 1] = 0.0
+        if raw:
+            return u, sig, pre
         return u, sig
 
     def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +275,7 @@ class TeamLearner:
         xn, bar = self._stage0(ctx)
         worst = np.full(self.m, np.inf)
         for l in range(self.horizon):
-            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q)
+            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features)
             q, x = self._predict(q, u, ctx, l)
             xn = self._neigh(x)
             bar = self._barrier(q, x, ctx.plan[l + 1])
@@ -290,7 +310,7 @@ class TeamLearner:
         ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
-            u, sig = self._actor(xn, bar.grad_x, rho, w)
+            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features)
             q1, x1 = self._predict(q, u, ctx, l)
             xn1 = self._neigh(x1)
             bar1 = self._barrier(q1, x1, ctx.plan[l + 1])
@@ -423,5 +443,6 @@ class TeamLearner:
     def act(self, ctx: StepContext) -> np.ndarray:
         """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""
         xn, bar = self._stage0(ctx)
-        u, _ = self._actor(xn, bar.grad_x, 1.0, self.w, self._backup_action, ctx.pose)
+        w = self.w if self._step_weights is None else self._step_weights
+        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features)
         return u

@@ -162,6 +162,32 @@ class Network:
         flat = msgs.reshape(len(msgs), -1)
         return np.asarray(self._src_incidence @ flat).reshape((self.num_robots,) + msgs.shape[1:])
 
+    def reverse_sum(self, values: np.ndarray) -> np.ndarray:
+        """sum_j c_ji values_j at every i: each robot j sends its ``values`` (M, k) back along its graph links to
+        the robots it listens to (Assumption 1's reverse direction), summed on arrival, (M, k)."""
+        self._count("reverse", self.graph.num_edges, math.prod(values.shape[1:]))
+        return np.asarray(self._adjacency.T @ values)
+
+    def collision_reverse_sum(self, blocks: np.ndarray) -> np.ndarray:
+        """Messages back along the collision links, summed at their receivers.
+
+        Args:
+            blocks: (M, C, k) where ``blocks[j, c]`` is what robot j sends to the robot in its collision slot c.
+
+        Returns:
+            (M, k): row i sums what the robots that sense i sent it (padded slots send nothing).
+        """
+        k = blocks.shape[-1]
+        valid = self.partner_index >= 0
+        out = np.zeros((self.num_robots, k))
+        if self._num_partner_links:
+            idx = self.partner_index[valid]
+            vals = blocks[valid]
+            for c in range(k):
+                out[:, c] = np.bincount(idx, weights=vals[:, c], minlength=self.num_robots)
+        self._count("collision_reverse", self._num_partner_links, k)
+        return out
+
     def mailbox(self, receiver: int) -> "Mailbox":
         return Mailbox(self, receiver)
 

@@ -1,0 +1,394 @@
+"""SL-DMPC's actor learning by descent on the exact horizon cost: Theorem 1's monotone decrease, checked.
+
+At every step k each robot i predicts the horizon with its current explicit policy (eq. 19 plus the relative
+features), exchanging predicted poses with its neighbours as in the paper's learner, and accumulates its share
+of the barrier-augmented horizon cost of eq. (7)
+
+    J̄_N = Σ_{l=0}^{N−1} Σ_i ( |N̄_i| ‖x_i(l)‖²_Q + ‖u_i(l)‖²_R + μ B_i(l) ) + Σ_i ( ‖x_i(N)‖²_{P_i} + μ B_i(N) )
+
+(Σ_i ‖x_Ni‖²_{Q_i} = Σ_i |N̄_i| ‖x_i‖²_Q; the l = 0 state term is a constant and left out). A backward
+(adjoint) pass then gives every robot the exact gradient of J̄_N with respect to its own control sequence:
+
+    λ_i(N) = ∂c_N/∂q_i(N),   λ_i(l) = ∂c_l/∂q_i(l) + A_i(l)ᵀ λ_i(l+1),   ∂J̄_N/∂u_i(l) = 2 R u_i(l) + B_iᵀ λ_i(l+1)
+
+in pose coordinates (A_i, B_i the Jacobians of the Euler prediction). The cost of robot j depends on the
+positions of the robots it listens to (eq. 23) and an inter-robot barrier on both robots of the pair, so the
+parts of ∂c/∂q_i that belong to neighbours arrive as messages: j sends R(θ_j) ∂c_j/∂e_j,xy back along each
+reverse graph link, and the negative pair-barrier gradient back along each collision link (both counted in
+the network audit). Nothing is differentiated by a framework: every term is vectorised numpy.
+
+The update: each robot turns its gradient into a target change of its inputs, Δu(l) = −∂J̄_N/∂u(l) / (2R)
+(the Newton step of the input cost), clipped to its trust radius and zeroed where an input is saturated; it
+maps that target onto its weights by the chain rule through the features (W_a: σ_a, L̂: ∇B, W_o: φ), scaled to
+match the target in the least-squares sense. A backtracking line search over the step then predicts the
+horizon again with the candidate weights: the update is accepted only if J̄_N decreases (Armijo) and every
+predicted constraint margin stays positive — or, for a robot already inside a constraint, does not get
+worse. Otherwise the previous weights are kept. Every step logs J̄_N before and after.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .learner import StepContext, TeamLearner, Weights
+
+__all__ = ["DescentLearner", "Rollout"]
+
+
+@dataclass
+class Rollout:
+    """One predicted horizon: the team cost, the margins, and (when recorded) what the adjoint pass needs.
+
+    Attributes:
+        cost: (M,) each robot's share of J̄_N. margins: (M,) each robot's smallest margin s over stages 1..N.
+        stages: per stage l = 0..N: (q, x, barrier values); per l < N also (u, ũ, σ_a).
+    """
+
+    cost: np.ndarray
+    margins: np.ndarray
+    q: list | None = None
+    x: list | None = None
+    bars: list | None = None
+    u: list | None = None
+    pre: list | None = None
+    sig: list | None = None
+
+    @property
+    def total(self) -> float:
+        return float(self.cost.sum())
+
+
+class DescentLearner(TeamLearner):
+    """All robots' descent learners (see the module docstring); the guard and initialisation are the
+    paper learner's, the critic is not used."""
+
+    def __init__(self, model, config, network, weights: Weights | None = None, rng=None) -> None:
+        super().__init__(model, config, network, weights, rng)
+        self.trust = np.full(self.m, config.trust_radius)
+        self.state_weight = model.graph.num_users[:, None] * model.q_weights[None]     # |N̄_i| Q, (M, 4)
+        # Priority for the yield rule of the guard: the robot further ahead in the formation keeps going.
+        order = np.lexsort((np.arange(self.m), -model.offsets[:, 0]))
+        self.rank = np.empty(self.m, dtype=int)
+        self.rank[order] = np.arange(self.m)
+        self.log: list[tuple[int, float, float]] = []
+        """(k, J̄_N before, J̄_N after) of every learning step (after = before when nothing was accepted)."""
+        self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
+                           "descent_decrease": 0.0, "guard_yields": 0})
+
+    # ------------------------------------------------------------------ prediction
+    def rollout(self, ctx: StepContext, w: Weights | None = None, record: bool = False,
+                backup: tuple[np.ndarray, np.ndarray] | None = None, perturb: np.ndarray | None = None) -> Rollout:
+        """Predict the horizon with weights ``w`` (default: the current ones) and cost it; ``perturb``
+        (N, M, 2) is added to the policy's unsaturated output at each stage (for gradient checks)."""
+        w = self.w if w is None else w
+        self.stats["forward_rollouts"] += 1
+        mu, r, nhor = self.cfg.mu, self.r, self.horizon
+        q, x = ctx.pose, ctx.error
+        xn, bar = self._stage0(ctx)
+        cost = np.zeros(self.m)
+        worst = np.full(self.m, np.inf)
+        out = Rollout(cost, worst)
+        if record:
+            out.q, out.x, out.bars, out.u, out.pre, out.sig = [q], [x], [bar], [], [], []
+        for l in range(nhor):
+            rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
+            u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True)
+            if perturb is not None:
+                pre = pre + perturb[l]
+                u = self.model.saturate(pre)
+            cost += (u * u) @ r
+            if l:
+                cost += (x * x * self.state_weight).sum(1) + mu * bar.value
+            if record:
+                out.u.append(u)
+                out.pre.append(pre)
+                out.sig.append(sig)
+            q, x = self._predict(q, u, ctx, l)
+            xn = self._neigh(x)
+            bar = self._barrier(q, x, ctx.plan[l + 1])
+            np.minimum(worst, bar.min_s, out=worst)
+            if record:
+                out.q.append(q)
+                out.x.append(x)
+                out.bars.append(bar)
+        px = np.matmul(self.P, x[:, :, None])[:, :, 0]
+        cost += (x * px).sum(1) + mu * bar.value
+        return out
+
+    def sequence_cost(self, ctx: StepContext, u_seq: np.ndarray) -> float:
+        """J̄_N of an open-loop input sequence (N, M, 2) (already within the limits): the function whose
+        gradient :meth:`gradient` returns (for tests)."""
+        mu, r, nhor = self.cfg.mu, self.r, self.horizon
+        q, x = ctx.pose, ctx.error
+        total = 0.0
+        bar = None
+        for l in range(nhor):
+            u = u_seq[l]
+            total += float(((u * u) @ r).sum())
+            if l:
+                total += float((x * x * self.state_weight).sum() + mu * bar.value.sum())
+            q, x = self._predict(q, u, ctx, l)
+            self._neigh(x)
+            bar = self._barrier(q, x, ctx.plan[l + 1])
+        px = np.matmul(self.P, x[:, :, None])[:, :, 0]
+        return total + float((x * px).sum() + mu * bar.value.sum())
+
+    # ------------------------------------------------------------------ adjoint
+    def _state_gradient(self, q: np.ndarray, x: np.ndarray, bar, terminal: bool,
+                        gx_extra: np.ndarray | None = None) -> np.ndarray:
+        """∂c/∂q_i (M, 4) of one stage's team cost c = Σ_j (state term of x_j + μ B_j), with the neighbours'
+        parts received over reverse graph and collision links; ``gx_extra`` (M, 4) adds further sensitivities
+        of the cost to each x_j (the policy's feedback) to be mapped the same way."""
+        gx = 2.0 * (np.matmul(self.P, x[:, :, None])[:, :, 0] if terminal else self.state_weight * x)
+        if gx_extra is not None:
+            gx = gx + gx_extra
+        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+        geps = np.empty((self.m, 2))                       # ∂c_i/∂ε_i in the world frame: R(θ_i) ∂c/∂e_xy
+        geps[:, 0] = c * gx[:, 0] - s * gx[:, 1]
+        geps[:, 1] = s * gx[:, 0] + c * gx[:, 1]
+        g = np.empty((self.m, 4))
+        g[:, :2] = -self._eta_col * geps
+        if self.nb > 1:
+            g[:, :2] += self.net.reverse_sum(geps)
+        g[:, 2] = gx[:, 0] * x[:, 1] - gx[:, 1] * x[:, 0] - gx[:, 2]
+        g[:, 3] = -gx[:, 3]
+        if bar.grad_pos is not None:
+            mu = self.cfg.mu
+            g[:, :2] += mu * bar.grad_pos
+            g[:, 2] += mu * bar.grad_theta
+            if bar.pair_grad is not None:
+                g[:, :2] -= mu * self.net.collision_reverse_sum(bar.pair_grad)
+        return g
+
+    def gradient(self, ctx: StepContext, ro: Rollout, w: Weights | None = None,
+                 closed_loop: bool = False) -> np.ndarray:
+        """∂J̄_N/∂u_i(l) (N, M, 2) of a recorded rollout.
+
+        ``closed_loop=False``: the inputs held as an open-loop sequence. ``closed_loop=True``: the gradient with
+        respect to the *unsaturated* policy output ũ_i(l) when the later inputs follow the policy, i.e. the
+        costates also carry the policy's feedback through the formation errors x_Ni (eq. 19's W_aᵀσ_a term;
+        each robot sends the blocks of its neighbours back along the reverse links). Zero on saturated inputs.
+        The feedback through L̂∇B and the relative features is not differentiated (it needs the barrier's
+        Hessian); the line search keeps every accepted step a descent step regardless.
+        """
+        w = self.w if w is None else w
+        dt, nhor, sx = self.model.dt, self.horizon, self.cfg.scale_x
+        lam = self._state_gradient(ro.q[nhor], ro.x[nhor], ro.bars[nhor], terminal=True)
+        grad = np.empty((nhor, self.m, 2))
+        two_r = 2.0 * self.r
+        umax = self.model.u_max
+        n = self.n
+        for l in range(nhor - 1, -1, -1):
+            grad[l, :, 0] = two_r[0] * ro.u[l][:, 0] + dt * lam[:, 3]
+            grad[l, :, 1] = two_r[1] * ro.u[l][:, 1] + dt * lam[:, 2]
+            if closed_loop:
+                grad[l] *= np.abs(ro.pre[l]) < umax
+            if l == 0:
+                break
+            extra = None
+            if closed_loop:
+                rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
+                z = ro.sig[l][:, :n]
+                wa = w.actor[:, :n] + rho * w.actor[:, n:]                      # (M, n, 2)
+                fb = (1.0 - z * z) / sx * np.matmul(wa, grad[l][:, :, None])[:, :, 0]   # ∂J/∂x_Ni via u_i
+                extra = fb[:, :4]
+                if self.nb > 1:
+                    extra = extra + self.net.scatter_sum(fb[:, 4:].reshape(self.m, self.nb - 1, 4))
+            q = ro.q[l]
+            c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+            lam_th = lam[:, 2] + dt * q[:, 3] * (c * lam[:, 1] - s * lam[:, 0])
+            lam_v = lam[:, 3] + dt * (c * lam[:, 0] + s * lam[:, 1])
+            lam = lam.copy()
+            lam[:, 2], lam[:, 3] = lam_th, lam_v
+            lam += self._state_gradient(q, ro.x[l], ro.bars[l], terminal=False, gx_extra=extra)
+        return grad
+
+    # ------------------------------------------------------------------ the update
+    def _direction(self, ro: Rollout, grad: np.ndarray) -> tuple[Weights, np.ndarray, float]:
+        """Weight step (as a Weights of increments), its first-order input change (N, M, 2) and the predicted
+        change of J̄_N."""
+        umax = self.model.u_max
+        pre = np.array(ro.pre)                                              # (N, M, 2)
+        free = np.abs(pre) < umax                                           # saturated inputs do not move
+        g = np.where(free, grad, 0.0)
+        target = np.clip(-g / (2.0 * self.r), -self.trust[None, :, None], self.trust[None, :, None])
+        sig = np.array(ro.sig)                                              # (N, M, 2n)
+        gx = np.array([b.grad_x for b in ro.bars[:-1]])                     # (N, M, 4)
+        d_actor = np.einsum("lmf,lmu->mfu", sig, target)
+        d_gain = self.cfg.gain_step_scale * np.einsum("lmu,lmf->muf", target, gx) if self.cfg.learn_L \
+            else np.zeros_like(self.w.gain)
+        pred = np.einsum("lmf,mfu->lmu", sig, d_actor) + np.einsum("muf,lmf->lmu", d_gain, gx)
+        d_obs = np.zeros_like(self.w.obstacle)
+        if self._features:
+            phi = np.array([b.features for b in ro.bars[:-1]])              # (N, M, F)
+            d_obs = np.einsum("lmf,lmu->mfu", phi, target)
+            pred += np.einsum("lmf,mfu->lmu", phi, d_obs)
+        pred = np.where(free, pred, 0.0)
+        # per robot, the multiple of the step that best reproduces the target, within the trust radius
+        num = (pred * target).sum(axis=(0, 2))
+        den = (pred * pred).sum(axis=(0, 2))
+        scale = np.where(den > 0, np.maximum(num, 0.0) / np.where(den > 0, den, 1.0), 0.0)
+        peak = np.abs(pred).max(axis=(0, 2)) * scale
+        scale *= np.minimum(1.0, self.trust / np.maximum(peak, 1e-12))
+        step = Weights(d_actor * scale[:, None, None], d_gain * scale[:, None, None], np.zeros(0), np.zeros(0),
+                       np.zeros(0), d_obs * scale[:, None, None])
+        pred *= scale[None, :, None]
+        return step, pred, float((g * pred).sum())
+
+    def _candidate(self, step: Weights, alpha: float) -> Weights:
+        w = self.w.copy()
+        w.actor += alpha * step.actor
+        w.gain += alpha * step.gain
+        w.obstacle += alpha * step.obstacle
+        if self.cfg.weight_cap > 0:
+            norm = np.sqrt(np.sum(w.actor ** 2, axis=(1, 2)))
+            w.actor *= np.minimum(1.0, self.cfg.weight_cap / np.maximum(norm, 1e-12))[:, None, None]
+        return w
+
+    @staticmethod
+    def _safe(margins: np.ndarray, now: np.ndarray) -> bool:
+        """Every robot's predicted margin stays positive, or, inside a constraint already, does not shrink."""
+        return bool(np.all((margins > 0.0) | ((now <= 0.0) & (margins >= now))))
+
+    def learn_step(self, ctx: StepContext) -> None:
+        """One step of learning and safety checking (the paper learner's sweeps and guard for
+        ``learner="paper"``)."""
+        cfg = self.cfg
+        if cfg.learner == "paper":
+            return super().learn_step(ctx)
+        self._backup_action = None
+        now = self._stage0(ctx)[1].min_s
+        learning = cfg.learner == "descent" and cfg.learn
+        ro = self.rollout(ctx, record=learning)
+        base_safe = self._safe(ro.margins, now)
+        if learning and cfg.reset_to_initial:
+            # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
+            w0 = self.w.copy()
+            w0.restore_rows(self.initial, actor_only=True)
+            r0 = self.rollout(ctx, w0, record=True)
+            if self._safe(r0.margins, now) and (r0.total < ro.total or not base_safe):
+                self.w, ro, base_safe = w0, r0, True
+                self.stats["initial_resets"] = self.stats.get("initial_resets", 0) + 1
+        if learning:
+            self.stats["sweeps"] += 1
+            accepted = None
+            for _ in range(cfg.descent_iterations):
+                nxt = self._descend(ctx, ro, base_safe, now)
+                if nxt is None:
+                    break
+                accepted, ro, base_safe = nxt, nxt, True
+            if accepted is not None:
+                return
+        if base_safe:
+            return
+        if not cfg.guard:
+            self.stats["predicted_violations_accepted"] += 1
+            return
+        # the guard: the current policy is predicted to violate a constraint
+        self.stats["guard_rejections"] += 1
+        w0 = self.w.copy()
+        w0.restore_rows(self.initial, actor_only=True)
+        r0 = self.rollout(ctx, w0)
+        if self._safe(r0.margins, now):
+            self.stats["guard_fallbacks"] += 1
+            self.w = w0
+            return
+        margins = self._backup(ctx, r0.margins, now, w0)
+        if not self._safe(margins, now):
+            self.stats["guard_unsafe"] += 1
+            self.stats["predicted_violations_accepted"] += 1
+
+    def shield_step(self, ctx: StepContext) -> None:
+        """The one-rollout shield of the ``shielded`` deployment mode: predict the horizon with the frozen
+        policy; if a constraint would be violated, use u⁰ for this step, or the guard's last resorts if u⁰ is
+        unsafe too. The frozen weights never change."""
+        self._backup_action = None
+        self._step_weights = None
+        now = self._stage0(ctx)[1].min_s
+        if self._safe(self.rollout(ctx).margins, now):
+            return
+        self.stats["shield_interventions"] = self.stats.get("shield_interventions", 0) + 1
+        w0 = self.w.copy()
+        w0.restore_rows(self.initial, actor_only=True)
+        r0 = self.rollout(ctx, w0)
+        frozen = self.w
+        if not self._safe(r0.margins, now):
+            margins = self._backup(ctx, r0.margins, now, w0)
+            if not self._safe(margins, now):
+                self.stats["guard_unsafe"] += 1
+        self._step_weights = w0
+        self.w = frozen
+
+    def _descend(self, ctx: StepContext, ro: Rollout, base_safe: bool, now: np.ndarray) -> Rollout | None:
+        """Try a descent step from the weights that produced ``ro``; the accepted candidate's (recorded)
+        rollout, or None (the weights are then unchanged)."""
+        cfg = self.cfg
+        if not np.isfinite(ro.total):
+            self.stats["nonfinite_events"] += 1
+            return None
+        grad = self.gradient(ctx, ro, closed_loop=cfg.closed_loop_gradient)
+        step, pred, dj = self._direction(ro, grad)
+        before = ro.total
+        if base_safe and -dj <= cfg.descent_tolerance * (1.0 + before):
+            self.stats["descent_converged"] += 1
+            self.log.append((ctx.k, before, before))
+            return None
+        alpha = 1.0
+        for _ in range(cfg.line_search_steps):
+            cand = self._candidate(step, alpha)
+            rc = self.rollout(ctx, cand, record=True)
+            ok = self._safe(rc.margins, now) and np.isfinite(rc.total)
+            if ok and (not base_safe or rc.total <= before + 1e-4 * alpha * dj):
+                if not cand.finite():
+                    self.stats["nonfinite_events"] += 1
+                    break
+                self.w = cand
+                grow = 1.5 if alpha == 1.0 else 1.0
+                moved = step.actor.any(axis=(1, 2)) | step.obstacle.any(axis=(1, 2))
+                self.trust = np.where(moved, np.minimum(self.trust * grow, cfg.trust_radius_max), self.trust)
+                self.stats["descent_accepted"] += 1
+                self.stats["descent_decrease"] += before - rc.total
+                self.log.append((ctx.k, before, rc.total))
+                return rc
+            alpha *= 0.5
+        self.trust = np.maximum(self.trust * 0.5, 1e-3)
+        self.stats["descent_rejected"] += 1
+        self.log.append((ctx.k, before, before))
+        return None
+
+    # ------------------------------------------------------------------ the guard's last resorts
+    def _backup(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
+        """When even u⁰ is predicted unsafe: the flagged robots weaken their formation term (so the barrier
+        term dominates); if that is not enough, in every flagged pair only the robot behind yields (brakes)
+        and the one ahead goes on, so a conflict resolves instead of halting the formation; braking every
+        flagged robot is the last resort. The choice holds for this step only: the next step starts again
+        from the learned policy."""
+        self.w = w0
+        bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
+        flagged = bad.copy()
+        alpha = np.ones(self.m)
+        brake = np.zeros(self.m, dtype=bool)
+        partners, valid = self.net.partner_index, self.net.partner_mask > 0
+        for level in (0.5, 0.0, "yield", "brake"):
+            if level == "yield":
+                # a flagged robot yields to a flagged partner of higher priority (further ahead)
+                pr = np.where(valid, self.rank[np.maximum(partners, 0)], self.m)
+                pf = np.where(valid, flagged[np.maximum(partners, 0)], False)
+                yields = flagged & np.any(pf & (pr < self.rank[:, None]), axis=1)
+                brake = brake | yields
+                self.stats["guard_yields"] += int(yields.sum())
+            elif level == "brake":
+                brake = brake | flagged
+            else:
+                alpha = np.where(flagged, level, alpha)
+            margins = self.rollout(ctx, w0, backup=(alpha, brake)).margins
+            bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
+            if not bad.any():
+                break
+            flagged = flagged | bad
+        self._backup_action = (alpha, brake)
+        self.stats["guard_backups"] += 1
+        self.stats["guard_brakes"] += int(brake.any())
+        return margins
