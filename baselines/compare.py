@@ -6,7 +6,8 @@ sensing), through :func:`formation_env.evaluation.rollout` (which times only the
 every run with :func:`formation_env.metrics.episode_metrics`. A fresh controller is built for every run
 (build time, e.g. DMPC's NLPs, is never timed), so no run sees another's learned weights.
 
-Controllers (:data:`CONTROLLER_NAMES`):
+Controllers: any registered name (:mod:`formation_env.registry`, the same names as ``sldmpc run
+--controller``); the project registers
 
 * ``sldmpc``: SL-DMPC learning online (T_max = 1), the default :class:`sldmpc_agents.SLDMPCConfig`;
 * ``sldmpc-deployed``: an offline-trained SL-DMPC policy (``sldmpc_policy=FILE`` from ``sldmpc train``),
@@ -18,6 +19,9 @@ Controllers (:data:`CONTROLLER_NAMES`):
   stated budget ``ppo_timesteps`` (same shaping and κ as ``shaped-ac``);
 * ``shaped-ac``: SL-DMPC's learner without the barrier structure (:mod:`baselines.shaped_ac`);
 * ``lqr``: the nominal local LQR (no avoidance).
+
+Every run is one call of :func:`formation_env.runner.run_episode`; this module adds only the loop and
+its own tables.
 
 Runs. ``start="random"`` (default): one run per seed s, a seeded random start
 (``initial.kind = "random"``, drawn by ``env.reset(seed=s)``), labelled ``s``. ``start="fixed"``: one run
@@ -49,7 +53,7 @@ Usage::
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 import multiprocessing
 import os
@@ -59,30 +63,38 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 
 import formation_env
-from formation_env.evaluation import Trajectory, rollout
-from formation_env.metrics import episode_metrics, jsonable
+from formation_env import registry, report
+from formation_env.evaluation import Trajectory
+from formation_env.runner import make_env, run_episode
 
-__all__ = ["CONTROLLER_NAMES", "CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "make_runs",
-           "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
-
-CONTROLLER_NAMES = ("sldmpc", "sldmpc-deployed", "dmpc", "dmpc-p3", "cbf", "ppo", "shaped-ac", "lqr")
-"""Controllers :func:`run_comparison` knows, in the order tables list them."""
+__all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
+           "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
 
 DEFAULT_CONTROLLERS = ("sldmpc", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
 """The ``sldmpc compare`` default."""
+
+
+def controller_names() -> tuple[str, ...]:
+    """The registered controller names (:func:`formation_env.registry.controllers`)."""
+    return tuple(registry.controllers())
+
 
 SINGLE_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 _START_TEXT = {"random": " (seeded random starts)", "fixed": " (the scenario's own start)",
                "both": " (the scenario's own start, then seeded random starts)"}
 
-# The learners whose weights can diverge (spec §5.3 divergence metrics).
-_LEARNERS = ("sldmpc", "sldmpc-deployed", "shaped-ac")
+
+
+def _is_learner(name: str) -> bool:
+    """Whether ``name``'s weights can diverge (spec §5.3 divergence metrics), as its spec says."""
+    spec = registry.controllers().get(name)
+    return spec is not None and spec.learner
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -115,7 +127,7 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def parse_controllers(names: str | Sequence[str]) -> list[str]:
-    """Controller names from ``"sldmpc,dmpc,lqr"`` or a sequence, checked against :data:`CONTROLLER_NAMES`.
+    """Controller names from ``"sldmpc,dmpc,lqr"`` or a sequence, checked against the registry.
 
     Raises:
         ValueError: empty list, unknown or repeated name.
@@ -125,8 +137,7 @@ def parse_controllers(names: str | Sequence[str]) -> list[str]:
     if not items:
         raise ValueError("no controllers given (e.g. 'sldmpc,dmpc,cbf,shaped-ac,lqr')")
     for n in items:
-        if n not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {n!r}; available: {', '.join(CONTROLLER_NAMES)}")
+        registry.get(n)            # ControllerError (a ValueError) naming the available ones
         if items.count(n) > 1:
             raise ValueError(f"controller {n!r} is listed more than once")
     return items
@@ -149,6 +160,12 @@ class CompareOptions:
     """Trained SB3 model (``.zip``) for ``ppo``."""
     sldmpc_policy: str | None = None
     """Offline-trained SL-DMPC policy (``.npz``) for ``sldmpc-deployed``."""
+    policies: Mapping[str, str] = field(default_factory=dict)
+    """Policy files of other controllers, name -> file (e.g. a third-party learner)."""
+
+    def policy_for(self, name: str) -> str | None:
+        """The policy file of controller ``name`` in this comparison, if any."""
+        return {"ppo": self.ppo_model, "sldmpc-deployed": self.sldmpc_policy}.get(name) or self.policies.get(name)
 
     def __post_init__(self) -> None:
         if self.shaping not in ("ipf", "apf"):
@@ -161,12 +178,35 @@ class CompareOptions:
             raise ValueError(f"CompareOptions.dmpc_p_max must be an integer >= 1, got {self.dmpc_p_max!r}")
 
 
+def controller_options(name: str, *, seed: int = 0, options: CompareOptions = CompareOptions()) -> dict:
+    """The registry options of controller ``name`` in a comparison.
+
+    Every controller gets the run's seed and its policy file (:meth:`CompareOptions.policy_for`); a
+    controller that declares the option gets ``solver`` / ``p_max`` (DMPC) or ``kappa``, and one that takes
+    ``kappa`` runs with the comparison's shaping as its mode.
+    """
+    spec = registry.get(name)
+    opts: dict[str, Any] = {"seed": seed, "policy": options.policy_for(name)}
+    if "solver" in spec.options:
+        opts["solver"] = options.dmpc_solver
+    if "p_max" in spec.options:
+        opts["p_max"] = options.dmpc_p_max
+    if "kappa" in spec.options:
+        opts["kappa"] = options.kappa
+        if options.shaping in spec.modes:
+            opts["mode"] = options.shaping
+    return opts
+
+
+_POLICY_OPTION = {"ppo": "ppo_model", "sldmpc-deployed": "sldmpc_policy"}
+
+
 def build_controller(name: str, env, *, seed: int = 0, options: CompareOptions = CompareOptions()
                      ) -> tuple[Any, str | None]:
     """A fresh controller ``name`` for ``env`` and its mode label (for the tables).
 
     Args:
-        name: one of :data:`CONTROLLER_NAMES`.
+        name: a registered controller name.
         env: the run's env (only its public model is read by the controllers).
         seed: seed of the controller's own randomness (SL-DMPC's initial-weight noise).
         options: :class:`CompareOptions`.
@@ -174,35 +214,9 @@ def build_controller(name: str, env, *, seed: int = 0, options: CompareOptions =
     Raises:
         ValueError: unknown name, or ``ppo`` / ``sldmpc-deployed`` without their model file.
     """
-    if name == "lqr":
-        from baselines.nominal import LQRController
-        return LQRController.from_env(env), None
-    if name == "sldmpc":
-        from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
-        return SLDMPC.from_env(env, SLDMPCConfig(), mode="online", seed=seed), "online"
-    if name == "sldmpc-deployed":
-        from sldmpc_agents.controller import SLDMPC
-        if options.sldmpc_policy is None:
-            raise ValueError("controller 'sldmpc-deployed' needs an SL-DMPC policy file (sldmpc_policy)")
-        return SLDMPC.load(options.sldmpc_policy, env, mode="offline"), "offline"
-    if name in ("dmpc", "dmpc-p3"):
-        from baselines.dmpc import DMPCConfig, DMPCController
-        p_max = 3 if name == "dmpc-p3" else options.dmpc_p_max
-        return (DMPCController.from_env(env, DMPCConfig(solver=options.dmpc_solver, max_iterations=p_max)),
-                f"{options.dmpc_solver}-p{p_max}")
-    if name == "cbf":
-        from baselines.cbf import CBFController
-        return CBFController.from_env(env), None
-    if name == "shaped-ac":
-        from baselines.shaped_ac import ShapedACController
-        ctrl = ShapedACController.from_env(env, options.shaping, options.kappa, seed=seed)
-        return ctrl, ctrl.label
-    if name == "ppo":
-        if options.ppo_model is None:
-            raise ValueError("controller 'ppo' needs a trained model file (ppo_model)")
-        from baselines.ppo import PPOController
-        return PPOController.from_env(env, options.ppo_model), "deterministic"
-    raise ValueError(f"unknown controller {name!r}; available: {', '.join(CONTROLLER_NAMES)}")
+    built = registry.build(name, env, controller_options(name, seed=seed, options=options),
+                           policy_option=_POLICY_OPTION.get(name, "CompareOptions.policies"))
+    return built.controller, built.label
 
 
 # ---------------------------------------------------------------------------------------------- runs
@@ -233,11 +247,6 @@ def make_runs(seeds: Sequence[int], start: Literal["random", "fixed", "both"] = 
     return runs
 
 
-def _env_for(scenario, run: RunSpec):
-    over = {"initial": {"kind": "random", "poses": []}} if run.random_start else {}
-    return formation_env.parallel_env(scenario, **over)
-
-
 def _torch_single_thread() -> None:
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
@@ -245,32 +254,13 @@ def _torch_single_thread() -> None:
 
 def _run_one(scenario, name: str, run: RunSpec, steps: int | None, options: CompareOptions,
              out_dir: str) -> tuple[dict, Trajectory]:
-    """One (controller, run): rollout, metrics, and its ``metrics.json`` / ``trajectory.npz``."""
-    if name == "ppo":
-        import torch
-        torch.set_num_threads(1)
-    env = _env_for(scenario, run)
-    try:
-        ctrl, mode = build_controller(name, env, seed=run.seed, options=options)
-        traj = rollout(env, ctrl, seed=run.seed, max_steps=steps)
-        model = env.model
-        met = episode_metrics(traj, model, scenario=model.scenario_name, controller=name, mode=mode,
-                              seed=run.seed)
-    finally:
-        env.close()
-    met["seed"] = run.label if not run.random_start else run.seed
-    if name in _LEARNERS:
-        from baselines.shaped_ac import divergence
-        met["divergence"] = divergence(met["controller_stats"])
-    met["run"] = {"label": run.label, "reset_seed": run.seed, "random_start": run.random_start,
-                  "controller_name": getattr(ctrl, "name", name)}
-    met = jsonable(met)
-    d = Path(out_dir) / name / f"seed_{run.label}"
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "metrics.json").write_text(json.dumps(met, indent=2, allow_nan=False) + "\n")
-    traj.save(d / "trajectory.npz")
-    traj.frames = []
-    return met, traj
+    """One (controller, run) through the one runner; writes ``<name>/seed_<label>/{metrics.json, trajectory.npz}``."""
+    ep = run_episode(scenario, name, controller_options(name, seed=run.seed, options=options), seed=run.seed,
+                     random_start=run.random_start, steps=steps,
+                     label=run.seed if run.random_start else run.label,
+                     out=Path(out_dir) / name / f"seed_{run.label}", files=("metrics", "trajectory"),
+                     run_info={"label": run.label}, policy_option=_POLICY_OPTION.get(name, "CompareOptions.policies"))
+    return ep.metrics, ep.trajectory
 
 
 def _run_task(args) -> tuple[dict, Trajectory]:
@@ -312,11 +302,12 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     fields: list[str] = []
     for r in rows:
         fields += [k for k in r if k not in fields]
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields, restval="")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=fields, restval="")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    report.atomic_write(path, lambda tmp: tmp.write_bytes(buf.getvalue().encode("utf-8")))
 
 
 def _values(runs: list[dict], key: str) -> np.ndarray:
@@ -473,7 +464,7 @@ def _markdown(scenario_name: str, info: dict, summary: dict[str, dict], options:
         lines.append(f"| {name} | {_cell(s['final_formation_error_m'])} | {_cell(s['rms_formation_error_m'])} | "
                      f"{_cell(s['closed_loop_cost'], 1)} | {_cell(s['compute_ms_median'])} | "
                      f"{_cell(s['compute_ms_p95'])} | {_cell(s['agent_ms_median'], 4)} |")
-    learners = [n for n in summary if n in _LEARNERS]
+    learners = [n for n in summary if _is_learner(n)]
     if learners:
         lines += ["", "## Learning health (spec §5.3 divergence metrics)", "",
                   "Largest over runs; diverged: a weight above 1e4 or non-finite.", "",
@@ -518,7 +509,7 @@ def _plot_bars(summary: dict[str, dict], path: Path, title: str) -> Path:
         ax.set_title(label, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    fig.savefig(path, dpi=110)
+    report.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     return path
 
 
@@ -551,7 +542,7 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
 
     Args:
         scenario: built-in name, ``.toml`` path or :class:`formation_env.Scenario`.
-        controllers: names from :data:`CONTROLLER_NAMES` (a list or ``"a,b,c"``). ``sldmpc-deployed`` is
+        controllers: names from the registry (a list or ``"a,b,c"``). ``sldmpc-deployed`` is
             added when ``options.sldmpc_policy`` is set.
         seeds: seeds of the random starts (a list or ``"0-9"`` / ``"0,3,5"``).
         out: output directory (created).
@@ -589,9 +580,15 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
             isinstance(ppo_timesteps, bool) or not isinstance(ppo_timesteps, int) or ppo_timesteps < 1):
         raise ValueError(f"ppo_timesteps must be a positive integer, got {ppo_timesteps!r}")
     scn = formation_env.load_scenario(scenario)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = report.prepare_out_dir(out, "out")
     _torch_single_thread()
+    with report.RunStatus(out, command="compare", controllers=", ".join(names)):
+        return _compare(scn, names, runs, out, start, steps, workers, options, ppo_timesteps, progress)
+
+
+def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, steps: int | None, workers: int,
+             options: CompareOptions, ppo_timesteps: int, progress: bool) -> ComparisonResult:
+    """The body of :func:`run_comparison` after validation: PPO training if needed, the runs, the files."""
 
     info: dict[str, Any] = {}
     if "ppo" in names and options.ppo_model is None:
@@ -600,7 +597,7 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
         ppo = train_ppo(scn, ppo_timesteps, seed=0, shaping=options.shaping, kappa=options.kappa,
                         progress=progress)
         ppo_path = out / "ppo_model.zip"
-        ppo.save(ppo_path)
+        report.atomic_write(ppo_path, ppo.save)
         options = CompareOptions(**{**asdict(options), "ppo_model": str(ppo_path)})
         info["PPO"] = (f"trained here: {ppo_timesteps:,} robot-steps (seed 0, {options.shaping}, κ = "
                        f"{options.kappa:g}, random starts and lane obstacles) in {time.perf_counter() - t0:.0f} s; "
@@ -649,7 +646,7 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
     for (met, tr), t in zip(results, tasks):
         trajs.setdefault(t[1], {})[t[2].label] = tr
     summary = summarize(metrics)
-    probe = _env_for(scn, runs[0])
+    probe = make_env(scn, random_start=runs[0].random_start)
     model = probe.model
     probe.close()
     k_run = metrics[0]["steps"]
@@ -674,9 +671,10 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
              "compare_trajectories.png": out / "compare_trajectories.png",
              "compare_bars.png": out / "compare_bars.png"}
     _write_csv(files["results.csv"], [_csv_row(m) for m in metrics])
-    files["results.md"].write_text(md + "\n")
+    report.write_text(files["results.md"], md + "\n")
     from formation_env.plotting import plot_compare_trajectories
     first = runs[0].label
-    plot_compare_trajectories({n: trajs[n][first] for n in names}, model, files["compare_trajectories.png"])
+    report.atomic_write(files["compare_trajectories.png"],
+                        lambda tmp: plot_compare_trajectories({n: trajs[n][first] for n in names}, model, tmp))
     _plot_bars(summary, files["compare_bars.png"], f"{model.scenario_name}: {len(runs)} runs per controller")
     return ComparisonResult(metrics, summary, md, files, trajs)

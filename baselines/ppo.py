@@ -25,7 +25,6 @@ Usage::
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import asdict
 from functools import partial
@@ -39,7 +38,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecMonitor
 
-from formation_env import FormationEnv, Obstacle, Scenario, load_scenario, wrap_angle
+from formation_env import FormationEnv, Scenario, load_scenario, wrap_angle
+from formation_env.randomization import lane_obstacles  # re-exported: its home is formation_env
 
 from .sb3_vec_env import ParallelVecEnv
 from .shaping import ShapedReward, Shaping
@@ -89,44 +89,6 @@ def policy_features(layout, obs: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- randomisation
-def lane_obstacles(scenario: Scenario, rng: np.random.Generator, *, min_ahead: float = 4.0,
-                   end_margin: float = 3.0, min_separation: float = 3.0) -> tuple[Obstacle, ...]:
-    """The scenario's obstacles (same count and radii) moved to random points on the formation lanes.
-
-    A lane is the path of a slot column: ``p_r(k) + R(θ_r(k)) (0, d_y)`` for a lateral offset d_y of the
-    formation. Each obstacle sits on a random lane at a random plan step k whose leader position is at
-    least ``min_ahead`` m of path ahead of the start (so random starts are not rejected) and which the
-    leader reaches ``end_margin`` s before the episode ends (so it is met). Obstacles are redrawn (up to
-    100 times) to keep ``min_separation`` m between centres.
-
-    Returns:
-        The new obstacles (empty if the scenario has none).
-    """
-    if not scenario.obstacles:
-        return ()
-    q_ref, _ = scenario.reference.plan(scenario.dt, scenario.num_steps)
-    step_len = np.hypot(*np.diff(q_ref[:, :2], axis=0).T)
-    path = np.concatenate(([0.0], np.cumsum(step_len)))
-    k_lo = int(np.searchsorted(path, min_ahead))
-    k_hi = scenario.num_steps - int(round(end_margin / scenario.dt))
-    k_lo = min(k_lo, scenario.num_steps)
-    k_hi = min(max(k_hi, k_lo), scenario.num_steps)
-    lanes = np.unique(np.asarray(scenario.formation.offsets, float)[:, 1])
-    placed: list[np.ndarray] = []
-    out = []
-    for ob in scenario.obstacles:
-        for _ in range(100):
-            k = int(rng.integers(k_lo, k_hi + 1))
-            y = float(rng.choice(lanes))
-            th = q_ref[k, 2]
-            centre = q_ref[k, :2] + y * np.array([-math.sin(th), math.cos(th)])
-            if all(np.hypot(*(centre - p)) >= min_separation for p in placed):
-                break
-        placed.append(centre)
-        out.append(Obstacle(center=(float(centre[0]), float(centre[1])), radius=ob.radius))
-    return tuple(out)
-
-
 class RandomObstacleEnv(ParallelEnv):
     """A :class:`formation_env.FormationEnv` whose obstacles move to random lane points at every reset.
 

@@ -23,6 +23,8 @@ from scipy.spatial import cKDTree
 from .kinematics import wrap_angle
 
 __all__ = [
+    "DIVERGENCE_THRESHOLD",
+    "divergence",
     "closed_loop_cost",
     "episode_metrics",
     "heading_error_series",
@@ -40,6 +42,31 @@ __all__ = [
 _DENSE_MAX = 64
 # Cap on the entries of one dense (T, M, M) block, to bound memory for long episodes.
 _BLOCK_ENTRIES = 2_000_000
+
+
+DIVERGENCE_THRESHOLD = 1e4
+"""A weight magnitude above this declares divergence (spec §5.3)."""
+
+def divergence(stats: dict) -> dict:
+    """Divergence summary of an SL-DMPC-family ``stats()`` dict (spec §5.3).
+
+    Args:
+        stats: :meth:`sldmpc_agents.controller.SLDMPC.stats` output (``max_abs_actor``, ``max_abs_critic``,
+            ``max_abs_gain``, ``weights_finite``, ``nonfinite_events``); missing keys count as absent.
+
+    Returns:
+        ``max_abs_weight`` (largest of the three maxima, None if none is present or finite) and
+        ``diverged`` (True if that exceeds :data:`DIVERGENCE_THRESHOLD`, a weight is non-finite, or a
+        non-finite update was rejected).
+    """
+    vals = [stats.get(k) for k in ("max_abs_actor", "max_abs_critic", "max_abs_gain")]
+    vals = [float(v) for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    finite = [v for v in vals if math.isfinite(v)]
+    biggest = max(finite) if finite else None
+    diverged = (len(finite) < len(vals) or stats.get("weights_finite") is False
+                or int(stats.get("nonfinite_events") or 0) > 0
+                or (biggest is not None and biggest > DIVERGENCE_THRESHOLD))
+    return {"max_abs_weight": biggest, "diverged": bool(diverged)}
 
 
 # ------------------------------------------------------------------------------------------ series

@@ -2,7 +2,8 @@
 
 ``SLDMPC.from_env(env)`` builds every robot's local actor-critic from the env's public API; see
 :mod:`sldmpc_agents.controller` (modes, save/load, offline training), :mod:`sldmpc_agents.learner` (eqs. 14-21),
-:mod:`sldmpc_agents.barrier`, :mod:`sldmpc_agents.network` (the information pattern) and the ``sldmpc`` CLI.
+:mod:`sldmpc_agents.barrier`, :mod:`sldmpc_agents.network` (the information pattern), :mod:`sldmpc_agents.plugin`
+(its controller-registry entries) and :mod:`sldmpc_agents.experiments` (``sldmpc reproduce``).
 """
 
 from .config import SLDMPCConfig

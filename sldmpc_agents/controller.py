@@ -19,6 +19,8 @@ import numpy as np
 
 import formation_env
 from formation_env.evaluation import rollout
+from formation_env.randomization import random_lane_obstacles  # re-exported: its home is formation_env
+from formation_env.report import atomic_paths
 
 from .config import SLDMPCConfig
 from .learner import StepContext, TeamLearner, Weights
@@ -136,9 +138,10 @@ class SLDMPC:
         meta = {"format": POLICY_FORMAT, "config": self.config.to_dict(), "scenario": self.model.scenario_name,
                 "agents": self.agents, "adjacency": self.model.graph.adjacency.astype(int).tolist(),
                 "pinning": self.model.graph.pinning.astype(int).tolist(), **(extra or {})}
-        np.savez(path, actor=w.actor, gain=w.gain, omega0=w.omega0, omega1=w.omega1,
-                 barrier_weight=w.barrier_weight, meta=np.array(json.dumps(meta)))
-        path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+        with atomic_paths(path, path.with_suffix(".json")) as (tmp, tmp_json):
+            np.savez(tmp, actor=w.actor, gain=w.gain, omega0=w.omega0, omega1=w.omega1,
+                     barrier_weight=w.barrier_weight, meta=np.array(json.dumps(meta)))
+            tmp_json.write_text(json.dumps(meta, indent=2))
         return path
 
     @classmethod
@@ -165,26 +168,6 @@ class SLDMPC:
 
 
 # ---------------------------------------------------------------------- offline training
-def random_lane_obstacles(model, rng: np.random.Generator, count: tuple[int, int] = (1, 2),
-                          radius: float = 0.25, ahead: tuple[float, float] = (0.25, 0.75)) -> list[tuple]:
-    """Obstacles on random formation lanes along the leader's plan (spec §4.9 randomisation).
-
-    Each obstacle sits on the slot of a random robot at a random time in the fraction ``ahead`` of the episode,
-    with a small lateral jitter, so it is on somebody's path whatever the reference and formation.
-    """
-    n = int(rng.integers(count[0], count[1] + 1))
-    out = []
-    ks = model.num_steps
-    for _ in range(n):
-        k = int(rng.uniform(*ahead) * ks)
-        qr = model.reference(k)
-        i = int(rng.integers(model.num_robots))
-        d = model.offsets[i] + (0.0, rng.uniform(-0.2, 0.2))
-        c, s = np.cos(qr[2]), np.sin(qr[2])
-        out.append((qr[0] + c * d[0] - s * d[1], qr[1] + s * d[0] + c * d[1], radius))
-    return out
-
-
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
                   randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None
                   ) -> SLDMPC:

@@ -15,39 +15,38 @@ and writes ``results.md`` (tables with pass/fail and the numbers) and ``results.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 import formation_env
 from formation_env.evaluation import rollout
-from formation_env.metrics import episode_metrics, jsonable
+from formation_env.metrics import jsonable
+from formation_env.randomization import random_lane_obstacles
+from formation_env.report import RunStatus, write_json, write_text
+from formation_env.runner import run_episode as _run_registered
 
-from .config import SLDMPCConfig
-from .controller import SLDMPC, random_lane_obstacles, train_offline
+from .controller import SLDMPC, train_offline
 
-__all__ = ["main", "run_episode"]
+__all__ = ["acceptance_s1", "main", "reproduce", "run_episode"]
 
 
 def run_episode(scenario: str, seed: int | None, config: dict, mode: str = "online", policy: str | None = None,
                 overrides: dict | None = None) -> dict:
-    """One episode -> its metrics (a plain dict). ``seed=None`` is the scenario's fixed start."""
-    over = dict(overrides or {})
-    if seed is not None:
-        over.setdefault("initial", {"kind": "random"})
-    env = formation_env.parallel_env(scenario, **over)
-    if policy:
-        ctrl = SLDMPC.load(policy, env, mode=mode)
-    else:
-        ctrl = SLDMPC.from_env(env, SLDMPCConfig(**config), mode=mode, seed=0 if seed is None else seed)
-    traj = rollout(env, ctrl, seed=0 if seed is None else seed)
-    met = episode_metrics(traj, env.model, scenario=scenario, controller="sldmpc", mode=mode,
-                          seed=seed)
-    met["weight_history_max"] = max((h["actor"] for h in ctrl.weight_history), default=None)
+    """One SL-DMPC episode through the one runner -> its metrics (a plain dict).
+
+    ``seed=None`` is the scenario's fixed start (reset and weight-noise seed 0, reported seed None); an
+    integer is a seeded random start. ``config`` holds :class:`SLDMPCConfig` fields (ignored with ``policy``).
+    """
+    ep = _run_registered(scenario, "sldmpc", {"mode": mode, "policy": policy, "config": config,
+                                              "seed": 0 if seed is None else seed},
+                         seed=0 if seed is None else seed, random_start=seed is not None, overrides=overrides,
+                         label=seed)
+    met = dict(ep.metrics)
+    met["weight_history_max"] = max((h["actor"] for h in ep.controller.weight_history), default=None)
     return jsonable(met)
 
 
@@ -63,12 +62,13 @@ def _fmt(v, nd=3):
     return str(v)
 
 
-def _ac_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
+def acceptance_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
+    """Spec §7 AC1-AC9 over the S1 runs' metrics: rows (id, check, measured, passed)."""
     def col(key):
         return [r.get(key) for r in runs]
     n = len(runs)
     rows = []
-    coll = [r["collisions_obstacle"] if "collisions_obstacle" in r else r["collisions"] for r in runs]
+    coll = [r["obstacle_collisions"] for r in runs]      # obstacle contacts only (robot-robot is AC3's)
     rows.append(("AC1", "obstacle collisions, all runs", f"{sum(coll)} robot-steps", sum(coll) == 0))
     viol = [r.get("obstacle_constraint_violations", r["constraint_violations"]) for r in runs]
     rows.append(("AC2", "obstacle constraint violations (d < r_o)", f"{sum(viol)} robot-steps", sum(viol) == 0))
@@ -128,11 +128,12 @@ def shaped_grid(out: Path, seeds: list, workers: int = 2) -> str:
                      f"{max(c['max_abs_critic'] for c in cs):.1f} | {sum(c['nonfinite_events'] for c in cs)} |")
     table = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "shaped_grid.md").write_text(table)
+    write_text(out / "shaped_grid.md", table)
     return table
 
 
 def main(argv=None) -> int:
+    """``python -m sldmpc_agents.experiments``: the same as ``sldmpc reproduce``, plus ``--shaped-grid-only``."""
     ap = argparse.ArgumentParser(prog="sldmpc reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--seeds", type=int, default=10, help="random-start seeds 0..n-1 (besides the fixed start)")
@@ -144,12 +145,33 @@ def main(argv=None) -> int:
     ap.add_argument("--shaped-grid-only", action="store_true",
                     help="only AC13's κ grid of the shaped-cost actor-critic (fixed start + --ablation-seeds seeds)")
     args = ap.parse_args(argv)
-    out = Path(args.out)
+    if args.shaped_grid_only:
+        print(shaped_grid(Path(args.out), [None] + list(range(args.ablation_seeds)), args.workers))
+        return 0
+    reproduce(args.out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
+              pretrain_episodes=args.pretrain_episodes, workers=args.workers, skip_ablations=args.skip_ablations)
+    return 0
+
+
+def reproduce(out, *, seeds: int = 10, ablation_seeds: int = 2, episodes: int = 20, pretrain_episodes: int = 5,
+              workers: int = 2, skip_ablations: bool = False) -> dict:
+    """Run S1, S2 (+ references), AC14 and the ablations; write ``results.md``, ``results.json`` into ``out``.
+
+    Returns:
+        The results dict (also ``results.json``).
+    """
+    args = SimpleNamespace(out=str(out), seeds=seeds, ablation_seeds=ablation_seeds, episodes=episodes,
+                           pretrain_episodes=pretrain_episodes, workers=workers, skip_ablations=skip_ablations)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    if args.shaped_grid_only:
-        print(shaped_grid(out, [None] + list(range(args.ablation_seeds)), args.workers))
-        return 0
+    with RunStatus(out, command="reproduce"):
+        results = _reproduce(out, args)
+    print((out / "results.md").read_text())
+    return results
+
+
+def _reproduce(out: Path, args) -> dict:
     seeds = [None] + list(range(args.seeds))
     jobs = [("paper_sim", s, {}, "online", None, None) for s in seeds]
     results: dict = {}
@@ -216,10 +238,9 @@ def main(argv=None) -> int:
         st = c.stats()
         msgs[m_] = (st["messages_per_agent_per_step"], st["messages_per_agent_per_stage"])
     results["AC14_messages_per_agent"] = msgs
-    (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
+    write_json(out / "results.json", jsonable(results), indent=1)
     _write_markdown(out / "results.md", results, args)
-    print((out / "results.md").read_text())
-    return 0
+    return results
 
 
 def _write_markdown(path: Path, results: dict, args) -> None:
@@ -229,7 +250,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
              f"{args.pretrain_episodes}`", "",
              "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
              "| id | check | measured | pass |", "|---|---|---|---|"]
-    for ac in _ac_s1(results["S1"]):
+    for ac in acceptance_s1(results["S1"]):
         lines.append(f"| {ac[0]} | {ac[1]} | {ac[2]} | {'yes' if ac[3] else '**no**'} |")
     s2 = results["S2"]
     coll = sum(r["collisions"] for r in s2)
@@ -285,7 +306,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
                 f"| {sum(c.get('guard_rejections', 0) for c in cs)}/{sum(c.get('guard_fallbacks', 0) for c in cs)} "
                 f"| {_fmt(max(c.get('max_abs_actor', 0) for c in cs), 1)} "
                 f"| {_fmt(float(np.median([r['compute_ms_per_step']['median'] for r in rs])), 2)} |")
-    path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 import formation_env
+from formation_env import registry
 from baselines.compare import (CompareOptions, build_controller, make_runs, parse_controllers, parse_seeds,
                                run_comparison)
 from baselines.shaped_ac import DIVERGENCE_THRESHOLD, ShapedACController, divergence
 from formation_env.evaluation import Trajectory, rollout
-from sldmpc_agents import cli
+from baselines import cli
 from sldmpc_agents.controller import SLDMPC
 
 CONTROLLERS = ["lqr", "cbf", "shaped-ac", "sldmpc"]
@@ -213,8 +214,9 @@ def test_cli_train_ppo_mistakes(tmp_path, capsys):
 
 
 def test_cli_registry_has_the_baselines():
-    assert {"sldmpc", "lqr", "dmpc", "cbf", "ppo", "shaped-ac"} <= set(cli.CONTROLLERS)
-    assert cli.CONTROLLERS["dmpc"].modes[0] == "sqp-p1" and cli.CONTROLLERS["ppo"].uses_policy
+    specs = registry.controllers()
+    assert {"sldmpc", "lqr", "dmpc", "cbf", "ppo", "shaped-ac"} <= set(specs)
+    assert specs["dmpc"].modes[0] == "sqp-p1" and specs["ppo"].policy == "required"
 
 
 # ------------------------------------------------------------------------------------------ shaped-cost AC

@@ -2,8 +2,11 @@
 
 Rules:
 
-1. ``formation_env`` imports nothing from ``sldmpc_agents`` or ``baselines`` (``import`` / ``from`` statements
-   and ``importlib.import_module("...")`` / ``__import__("...")`` calls with a literal name).
+1. Layers import one way: ``formation_env`` <- ``sldmpc_agents`` <- ``baselines`` (the top layer, which holds the
+   ``sldmpc`` command line). A package imports nothing from a layer above it (``import`` / ``from`` statements
+   and ``importlib.import_module("...")`` / ``__import__("...")`` calls with a literal name), checked for every
+   (lower, higher) pair. Controllers reach the command line only through the registry's entry points
+   (``[project.entry-points."safe_formation.controllers"]``), each in the package that owns the controller.
 2. ``sldmpc_agents`` and ``baselines`` use ``formation_env`` only through its public API:
 
    * ``from formation_env import X``: every X is in ``formation_env.__all__`` (or is a public module);
@@ -31,7 +34,9 @@ import formation_env
 
 ROOT = Path(formation_env.__file__).resolve().parent.parent
 CONTROLLER_PACKAGES = ("sldmpc_agents", "baselines")
-PUBLIC_MODULES = {"evaluation", "metrics", "plotting", "formation"}
+LAYERS = ("formation_env", "sldmpc_agents", "baselines")          # lowest first
+PUBLIC_MODULES = {"evaluation", "metrics", "plotting", "formation", "registry", "runner", "report",
+                  "randomization"}
 PUBLIC_NAMES = set(formation_env.__all__)
 
 
@@ -62,13 +67,16 @@ def imported_modules(tree: ast.AST):
         yield node.lineno, name
 
 
+def upward_imports(source: str, package: str) -> list[str]:
+    """Rule 1 for one module of ``package``: imports of any layer above it."""
+    above = LAYERS[LAYERS.index(package) + 1:]
+    return [f"line {line}: imports {mod}" for line, mod in imported_modules(ast.parse(source))
+            if mod.split(".")[0] in above]
+
+
 def env_package_violations(source: str) -> list[str]:
     """Rule 1 for one formation_env module."""
-    out = []
-    for line, mod in imported_modules(ast.parse(source)):
-        if mod.split(".")[0] in CONTROLLER_PACKAGES:
-            out.append(f"line {line}: imports {mod}")
-    return out
+    return upward_imports(source, "formation_env")
 
 
 def _is_private(name: str) -> bool:
@@ -149,6 +157,42 @@ def test_formation_env_is_self_contained():
     assert not problems, problems
 
 
+@pytest.mark.parametrize("lower, higher", [(lo, hi) for i, lo in enumerate(LAYERS) for hi in LAYERS[i + 1:]])
+def test_layers_import_one_way(lower, higher):
+    files = _py_files(lower)
+    assert files
+    problems = {str(p.relative_to(ROOT)): v for p in files
+                if (v := [x for x in upward_imports(p.read_text(), lower) if f"imports {higher}" in x])}
+    assert not problems, f"{lower} must not import {higher}: {problems}"
+
+
+def _declared_entry_points() -> dict[str, str]:
+    try:
+        import tomllib
+    except ModuleNotFoundError:          # Python 3.10
+        import tomli as tomllib
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    return data["project"]["entry-points"]["safe_formation.controllers"]
+
+
+def test_controllers_register_through_entry_points_of_their_own_package():
+    from formation_env import registry
+
+    declared = _declared_entry_points()
+    owners = {"sldmpc_agents": {"sldmpc", "sldmpc-deployed"},
+              "baselines": {"lqr", "dmpc", "dmpc-p3", "cbf", "ppo", "shaped-ac"}}
+    for package, names in owners.items():
+        for name in names:
+            assert declared[name].split(".")[0] == package, (name, declared[name])
+    # the installed metadata is the declared one (a stale editable install misses new controllers)
+    installed = {ep.name: ep.value for ep in registry._entry_points()}
+    assert installed == declared, "reinstall the project (`make setup`)"
+    specs = registry.controllers()
+    assert set(declared) <= set(specs)
+    for name in declared:
+        assert specs[name].name == name
+
+
 @pytest.mark.parametrize("package", CONTROLLER_PACKAGES)
 def test_controllers_use_only_the_public_api(package):
     files = _py_files(package)
@@ -176,6 +220,17 @@ def test_public_modules_and_names_exist():
 ])
 def test_checker_flags_env_importing_controllers(src):
     assert env_package_violations(src)
+
+
+@pytest.mark.parametrize("src", ["import baselines", "from baselines.compare import run_comparison",
+                                 "import importlib\nimportlib.import_module('baselines.cli')"])
+def test_checker_flags_agents_importing_baselines(src):
+    assert upward_imports(src, "sldmpc_agents")
+
+
+def test_checker_lets_the_top_layer_import_everything():
+    assert not upward_imports("import sldmpc_agents\nimport formation_env\nfrom baselines import cli", "baselines")
+    assert not upward_imports("from formation_env.registry import ControllerSpec", "sldmpc_agents")
 
 
 def test_checker_accepts_env_internal_imports():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from formation_env.evaluation import Trajectory
-from sldmpc_agents import cli
+from baselines import cli
 
 METRIC_KEYS = {
     "scenario", "controller", "mode", "seed", "steps", "dt", "collisions", "constraint_violations",
@@ -218,7 +218,7 @@ def test_missing_baselines_extra_is_one_line(monkeypatch, capsys, tmp_path):
     monkeypatch.setattr(builtins, "__import__", no_casadi)
     import sys
     monkeypatch.delitem(sys.modules, "baselines.dmpc", raising=False)
-    from sldmpc_agents.cli import main
+    from baselines.cli import main
 
     code = main(["run", "--scenario", "paper_sim", "--controller", "dmpc", "--steps", "2", "--no-gif",
                  "--out", str(tmp_path / "o")])

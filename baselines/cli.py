@@ -1,5 +1,6 @@
-"""The ``sldmpc`` command line: run a controller on a scenario and write its metrics, plots and video;
-train an offline SL-DMPC policy or the PPO baseline; compare every controller on the same seeds.
+"""The ``sldmpc`` command line (the application layer): run a controller on a scenario and write its
+metrics, plots and video; train an offline SL-DMPC policy or the PPO baseline; compare every controller on
+the same seeds; reproduce the paper's checks.
 
 Examples::
 
@@ -13,35 +14,34 @@ Examples::
     sldmpc compare --scenario paper_sim --controllers sldmpc,dmpc,cbf,ppo,shaped-ac,lqr --seeds 0-9 \\
         --ppo-model policies/ppo.zip --out runs/compare
 
+Every command goes through the one controller registry (:mod:`formation_env.registry`; ``--controller``
+lists what is registered) and the one episode runner (:func:`formation_env.runner.run_episode`): ``run`` is
+one call of it, ``compare`` (:func:`baselines.compare.run_comparison`) and ``reproduce``
+(:func:`sldmpc_agents.experiments.reproduce`) are loops over it. ``train`` and ``train-ppo`` call the
+``trainer`` of the registered ``sldmpc`` and ``ppo`` controllers.
+
 ``run`` writes ``metrics.json`` (:func:`formation_env.metrics.episode_metrics`), ``trajectories.png``,
-``errors.png``, ``rollout.gif`` (unless ``--no-gif``) and ``trajectory.npz``
-(:meth:`formation_env.evaluation.Trajectory.save`) into ``--out``. ``compare`` is
-:func:`baselines.compare.run_comparison` (see there for the files it writes).
+``errors.png``, ``rollout.gif`` (unless ``--no-gif``), ``trajectory.npz`` and ``status.json`` into ``--out``
+(:mod:`formation_env.report`; every file is written atomically, ``--out`` is checked writable first).
 
 A user's mistake (unknown scenario or controller, malformed scenario file, missing policy file, bad
-argument) prints one line ``sldmpc: error: <message>`` on stderr and exits with status 2, never a
-traceback. Controllers are looked up in :data:`CONTROLLERS`; a baseline joins the command line with
-:func:`register_controller`.
+argument, unwritable ``--out``) prints one line ``sldmpc: error: <message>`` on stderr and exits with
+status 2, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Sequence
 
-__all__ = ["CONTROLLERS", "ControllerEntry", "UsageError", "main", "register_controller"]
+from formation_env import registry, report
+
+__all__ = ["UsageError", "build_parser", "main"]
 
 PROG = "sldmpc"
-# The GIF keeps at most this many frames; longer episodes keep every n-th step.
-MAX_GIF_FRAMES = 300
-# GIF playback speed relative to simulated time (2: a 60 s episode plays in 30 s).
-GIF_SPEEDUP = 2.0
 
 
 class UsageError(Exception):
@@ -53,130 +53,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D401 - argparse's hook
         raise UsageError(message)
-
-
-# ------------------------------------------------------------------------------------------ controllers
-@dataclass(frozen=True)
-class ControllerEntry:
-    """How the command line builds one controller.
-
-    Attributes:
-        factory: ``factory(env, mode, policy) -> controller`` meeting
-            :class:`formation_env.evaluation.Controller`; ``mode`` is one of ``modes`` (None if the
-            controller has none), ``policy`` a checked, existing file or None. Raise :class:`UsageError`
-            for an unusable combination.
-        modes: the ``--mode`` values it accepts, first = default; empty if it has no modes.
-        uses_policy: whether ``--policy FILE`` means anything to it.
-        help: one line for ``--help``.
-    """
-
-    factory: Callable[[Any, str | None, Path | None], Any]
-    modes: tuple[str, ...] = ()
-    uses_policy: bool = False
-    help: str = ""
-
-
-def _make_lqr(env, mode: str | None, policy: Path | None):
-    from baselines.nominal import LQRController
-
-    return LQRController.from_env(env)
-
-
-def _import_sldmpc():
-    try:
-        mod = importlib.import_module("sldmpc_agents.controller")
-    except ModuleNotFoundError as err:
-        # Only a missing controller module is the user's problem; a broken import inside it is a bug.
-        if err.name not in ("sldmpc_agents.controller",):
-            raise
-        raise UsageError("controller 'sldmpc' is not available (sldmpc_agents.controller is missing)") from None
-    return mod
-
-
-def _make_sldmpc(env, mode: str | None, policy: Path | None):
-    mod = _import_sldmpc()
-    if policy is not None:
-        # offline: deploy the trained weights frozen; online: keep learning from them.
-        try:
-            return mod.SLDMPC.load(policy, env, mode=mode)
-        except (ValueError, KeyError, OSError) as err:
-            raise UsageError(f"cannot load policy {str(policy)!r}: {err}") from None
-    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(), mode=mode)
-
-
-def _make_dmpc(env, mode: str | None, policy: Path | None):
-    from baselines.dmpc import DMPCConfig, DMPCController
-
-    # mode "<solver>-p<p_max>", e.g. "sqp-p1" (the real-time variant, the default) or "ipopt-p3"
-    solver, _, p_max = (mode or "sqp-p1").partition("-p")
-    return DMPCController.from_env(env, DMPCConfig(solver=solver, max_iterations=int(p_max)))
-
-
-def _make_cbf(env, mode: str | None, policy: Path | None):
-    from baselines.cbf import CBFController
-
-    return CBFController.from_env(env)
-
-
-def _make_ppo(env, mode: str | None, policy: Path | None):
-    if policy is None:
-        raise UsageError("controller 'ppo' needs --policy MODEL.zip (a trained SB3 model, e.g. from "
-                         "`sldmpc train-ppo`)")
-    import pickle
-    import zipfile
-
-    from baselines.ppo import PPOController
-
-    try:
-        return PPOController.from_env(env, policy)
-    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
-        # a file that is not an SB3 model, or one trained on another observation layout
-        raise UsageError(f"cannot load PPO model {str(policy)!r}: {err}") from None
-
-
-def _make_shaped_ac(env, mode: str | None, policy: Path | None):
-    from baselines.shaped_ac import ShapedACController
-
-    return ShapedACController.from_env(env, shaping=mode or "ipf", kappa=100.0)
-
-
-CONTROLLERS: dict[str, ControllerEntry] = {
-    "sldmpc": ControllerEntry(_make_sldmpc, modes=("online", "offline"), uses_policy=True,
-                              help="SL-DMPC (online learning, or offline-trained and deployed)"),
-    "lqr": ControllerEntry(_make_lqr, help="nominal local LQR on the formation error (no avoidance)"),
-    "dmpc": ControllerEntry(_make_dmpc, modes=("sqp-p1", "sqp-p3", "ipopt-p1", "ipopt-p3"),
-                            help="cooperative DMPC (CasADi NLP per robot; --mode SOLVER-pP_MAX, default sqp-p1, "
-                                 "the real-time variant)"),
-    "cbf": ControllerEntry(_make_cbf, help="CBF-QP safety filter around the local LQR"),
-    "ppo": ControllerEntry(_make_ppo, uses_policy=True,
-                           help="shaped-cost PPO; needs --policy MODEL.zip from `sldmpc train-ppo`"),
-    "shaped-ac": ControllerEntry(_make_shaped_ac, modes=("ipf", "apf"),
-                                 help="SL-DMPC's learner without the barrier structure, penalty in the cost "
-                                      "(--mode ipf or apf, κ = 100)"),
-}
-"""Controllers known to ``sldmpc run --controller NAME`` (baselines are imported only when used).
-
-A new controller joins with :func:`register_controller`.
-"""
-
-# Controllers the project plans but has not built; named in the error message so a user knows they are coming.
-PLANNED_CONTROLLERS: tuple[str, ...] = ()
-
-
-def register_controller(name: str, entry: ControllerEntry) -> None:
-    """Make a controller available as ``sldmpc run --controller name`` (replaces an existing entry)."""
-    if not name or not name.replace("_", "").replace("-", "").isalnum():
-        raise ValueError(f"controller name must be alphanumeric (with - or _), got {name!r}")
-    CONTROLLERS[name] = entry
-
-
-def _controller_entry(name: str) -> ControllerEntry:
-    if name in CONTROLLERS:
-        return CONTROLLERS[name]
-    known = ", ".join(sorted(CONTROLLERS))
-    if name in PLANNED_CONTROLLERS:
-        raise UsageError(f"controller {name!r} is planned but not implemented yet; available: {known}")
-    raise UsageError(f"unknown controller {name!r}; available: {known}")
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -215,104 +91,72 @@ def _existing_file(path: str | None, what: str) -> Path | None:
     return p
 
 
-def _fmt(x: float | None, unit: str = "", digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "n/a"
-    return f"{x:.{digits}f}{(' ' + unit) if unit else ''}"
-
-
-def summary(metrics: dict) -> str:
-    """A few human-readable lines of an :func:`~formation_env.metrics.episode_metrics` result."""
-    c = metrics["compute_ms_per_step"]
-    mode = f" ({metrics['mode']})" if metrics.get("mode") else ""
-    return "\n".join([
-        f"{metrics['scenario']}: {metrics['controller']}{mode}, seed {metrics['seed']}, "
-        f"{metrics['steps']} steps ({metrics['duration_s']:.1f} s)",
-        f"  success: {'yes' if metrics['success'] else 'no'} | collisions: {metrics['collisions']} "
-        f"(obstacle {metrics['obstacle_collisions']}, robot {metrics['robot_collisions']}) | "
-        f"constraint violations: {metrics['constraint_violations']}",
-        f"  final formation error: {_fmt(metrics['final_formation_error_m'], 'm')} | "
-        f"min obstacle clearance: {_fmt(metrics['min_obstacle_clearance_m'], 'm')} | "
-        f"min robot distance: {_fmt(metrics['min_robot_distance_m'], 'm')}",
-        f"  compute per step: median {_fmt(c['median'], 'ms')}, p95 {_fmt(c['p95'], 'ms')}, "
-        f"max {_fmt(c['max'], 'ms')}",
-    ])
-
-
 # ------------------------------------------------------------------------------------------ commands
+def _spec(name: str) -> registry.ControllerSpec:
+    try:
+        return registry.get(name)
+    except registry.ControllerError as err:
+        raise UsageError(str(err)) from None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import formation_env
-    from formation_env.evaluation import rollout
-    from formation_env.metrics import episode_metrics
-    from formation_env.plotting import plot_errors, plot_trajectories
+    from formation_env.runner import run_episode
 
-    entry = _controller_entry(args.controller)
+    spec = _spec(args.controller)
     policy = _existing_file(args.policy, "policy file")
-    if policy is not None and not entry.uses_policy:
+    if policy is not None and spec.policy == "none":
         raise UsageError(f"controller {args.controller!r} takes no --policy")
-    if entry.modes:
-        mode = args.mode or ("offline" if policy is not None else entry.modes[0])
-        if mode not in entry.modes:
-            raise UsageError(f"controller {args.controller!r} has modes {', '.join(entry.modes)}, got {mode!r}")
-    else:
-        if args.mode is not None:
-            print(f"{PROG}: note: controller {args.controller!r} has no modes; --mode ignored", file=sys.stderr)
+    if policy is None and spec.policy == "required":
+        raise UsageError(f"controller {args.controller!r} needs --policy {spec.policy_hint}")
+    mode = args.mode
+    if not spec.modes and mode is not None:
+        print(f"{PROG}: note: controller {args.controller!r} has no modes; --mode ignored", file=sys.stderr)
         mode = None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {args.out!r} exists and is not a directory")
-
-    save_video = None
+    try:
+        mode = spec.resolve_mode(mode, policy is not None)
+    except registry.ControllerError as err:
+        raise UsageError(str(err)) from None
+    files = ["metrics", "plots", "trajectory"]
     if not args.no_gif:
         try:
-            from formation_env.video import save_video
+            from formation_env.video import save_video  # noqa: F401  (imageio)
         except ImportError as err:
             raise UsageError(f"cannot write the GIF ({err}); pass --no-gif") from None
-
-    overrides = {"initial": {"kind": "random", "poses": []}} if args.start == "random" else {}
-    env = formation_env.parallel_env(args.scenario, render_mode="rgb_array", **overrides)
-    try:
-        model = env.model
-        controller = entry.factory(env, mode, policy)
-        steps = model.num_steps if args.steps is None else min(args.steps, model.num_steps)
-        every = 0 if args.no_gif else max(1, math.ceil(steps / MAX_GIF_FRAMES))
-        traj = rollout(env, controller, seed=args.seed, max_steps=steps, render_every=every,
-                       progress=f"{args.controller} on {model.scenario_name}")
-        metrics = episode_metrics(traj, model, scenario=model.scenario_name,
-                                  controller=getattr(controller, "name", args.controller), mode=mode,
-                                  seed=args.seed)
-        metrics["run"] = {"scenario_arg": str(args.scenario), "start": args.start,
-                          "policy": None if policy is None else str(policy)}
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-        title = f"{model.scenario_name}: {metrics['controller']}" + (f" ({mode})" if mode else "")
-        plot_trajectories(traj, model, out / "trajectories.png", title=title)
-        plot_errors(traj, model, out / "errors.png", title=title)
-        traj.save(out / "trajectory.npz")
-        written = ["metrics.json", "trajectories.png", "errors.png", "trajectory.npz"]
-        if save_video is not None:
-            fps = max(1, min(50, round(GIF_SPEEDUP / (model.dt * every))))
-            save_video(traj.frames, out / "rollout.gif", fps)
-            written.append("rollout.gif")
-    finally:
-        env.close()
-    print(summary(metrics))
-    print(f"  wrote {out}/{{{', '.join(written)}}}")
+        files.append("gif")
+    scn = formation_env.load_scenario(args.scenario)   # fail fast, before --out is created
+    out = report.prepare_out_dir(args.out)
+    ep = run_episode(scn, args.controller, {"mode": mode, "policy": policy}, seed=args.seed,
+                     random_start=args.start == "random", steps=args.steps, out=out, files=files,
+                     progress=f"{args.controller} on {scn.name}",
+                     run_info={"scenario_arg": str(args.scenario), "start": args.start})
+    print(report.summary(ep.metrics))
+    print(f"  wrote {out}/{{{', '.join(ep.files)}}}")
     return 0
+
+
+def _trainer(name: str):
+    trainer = _spec(name).trainer
+    if trainer is None:
+        raise UsageError(f"controller {name!r} has no trainer")
+    return trainer
+
+
+def _out_file(path: str) -> Path:
+    """``--out FILE``, in a folder created and checked writable before training."""
+    out = Path(path)
+    report.prepare_out_dir(out.parent, "--out folder")
+    return out
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     import formation_env
 
-    out = Path(args.out)
-    if out.suffix != ".npz":
+    if Path(args.out).suffix != ".npz":
         raise UsageError(f"--out must name a .npz file, got {args.out!r}")
     formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
-    mod = _import_sldmpc()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    ctrl = mod.train_offline(args.scenario, episodes=args.episodes, seed=args.seed, config=mod.SLDMPCConfig(),
-                             progress=True)
-    written = ctrl.save(out)
+    out = _out_file(args.out)
+    written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force)
     print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}); "
           f"wrote {written or out}")
     return 0
@@ -321,8 +165,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_train_ppo(args: argparse.Namespace) -> int:
     import formation_env
 
-    out = Path(args.out)
-    if out.suffix != ".zip":
+    if Path(args.out).suffix != ".zip":
         raise UsageError(f"--out must name a .zip file (a Stable-Baselines3 model), got {args.out!r}")
     formation_env.load_scenario(args.scenario)  # fail fast, before importing torch
     if args.tensorboard is not None:
@@ -330,12 +173,9 @@ def _cmd_train_ppo(args: argparse.Namespace) -> int:
             import tensorboard  # noqa: F401
         except ImportError:
             raise UsageError("--tensorboard needs the 'tensorboard' package, which is not installed") from None
-    from baselines.ppo import train_ppo
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model = train_ppo(args.scenario, args.timesteps, seed=args.seed, shaping=args.shaping, kappa=args.kappa,
-                      tensorboard_log=args.tensorboard, progress=True, torch_threads=1)
-    model.save(out)
+    out = _out_file(args.out)
+    _trainer("ppo")(args.scenario, out, timesteps=args.timesteps, seed=args.seed, shaping=args.shaping,
+                    kappa=args.kappa, tensorboard=args.tensorboard)
     print(f"trained shaped-cost PPO ({args.shaping}, kappa {args.kappa:g}) on {args.scenario} for "
           f"{args.timesteps} robot-steps (seed {args.seed}); wrote {out}")
     return 0
@@ -365,10 +205,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError("controller 'sldmpc-deployed' needs --sldmpc-policy FILE (a policy from `sldmpc train`)")
     if ppo_model is not None and "ppo" not in names:
         print(f"{PROG}: note: 'ppo' is not among --controllers; --ppo-model ignored", file=sys.stderr)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {args.out!r} exists and is not a directory")
     scn = formation_env.load_scenario(args.scenario)
+    out = report.prepare_out_dir(args.out)
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy))
@@ -392,11 +230,14 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run one episode and write metrics, plots, video and trajectory",
                          description="Run one episode of a controller on a scenario.")
     run.add_argument("--scenario", required=True, help="built-in name (paper_sim, paper_real) or a .toml file")
-    controllers = "; ".join(f"{k}: {v.help}" for k, v in CONTROLLERS.items())
-    run.add_argument("--controller", default="sldmpc", help=f"controller (default sldmpc). {controllers}")
-    run.add_argument("--mode", default=None, help="sldmpc: online (learn while running; the default without "
-                     "--policy) or offline (frozen weights; the default with --policy); dmpc: sqp-p1 (default), "
-                     "sqp-p3, ipopt-p1, ipopt-p3; shaped-ac: ipf (default) or apf")
+    specs = registry.controllers()
+    controllers = "; ".join(f"{k}: {v.help}" for k, v in specs.items())
+    run.add_argument("--controller", default="sldmpc", metavar="NAME",
+                     help=f"a registered controller (default sldmpc): {controllers}")
+    modes = "; ".join(f"{k}: {', '.join(v.modes)} (default {v.modes[0]}"
+                      + (f", {v.policy_mode} with --policy" if v.policy_mode else "") + ")"
+                      for k, v in specs.items() if v.modes)
+    run.add_argument("--mode", default=None, help=f"the controller's mode. {modes}")
     run.add_argument("--policy", default=None, metavar="FILE",
                      help="trained policy (sldmpc: .npz from `sldmpc train`; ppo: .zip from `sldmpc train-ppo`)")
     run.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
@@ -413,7 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--scenario", required=True, help="built-in name or a .toml file")
     train.add_argument("--episodes", type=_positive_int, default=20, help="training episodes (default 20)")
     train.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
-    train.add_argument("--out", required=True, metavar="FILE", help="policy file to write (.npz)")
+    train.add_argument("--out", required=True, metavar="FILE",
+                       help="policy file to write (.npz; its JSON header goes beside it as .json)")
+    train.add_argument("--force", action="store_true",
+                       help="overwrite a .json beside --out that is not this policy's own header")
     train.set_defaults(func=_cmd_train)
 
     tppo = sub.add_parser("train-ppo", help="train the shaped-cost PPO baseline",
@@ -435,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "compare_bars.png and one directory per run (baselines.compare).")
     cmp_.add_argument("--scenario", required=True, help="built-in name or a .toml file")
     cmp_.add_argument("--controllers", default="sldmpc,dmpc,cbf,ppo,shaped-ac,lqr", metavar="LIST",
-                      help="comma-separated: sldmpc, sldmpc-deployed, dmpc, dmpc-p3, cbf, ppo, shaped-ac, lqr "
+                      help=f"comma-separated registered names: {', '.join(specs)} "
                            "(default sldmpc,dmpc,cbf,ppo,shaped-ac,lqr)")
     cmp_.add_argument("--seeds", default="0-9", metavar="SPEC", help="seeds, e.g. 0-9 or 0,3,5 (default 0-9)")
     cmp_.add_argument("--start", choices=("random", "fixed", "both"), default="random",
@@ -474,12 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from sldmpc_agents.experiments import main as reproduce
+    from sldmpc_agents.experiments import reproduce
 
-    argv = ["--out", args.out, "--seeds", str(args.seeds), "--ablation-seeds", str(args.ablation_seeds),
-            "--episodes", str(args.episodes), "--pretrain-episodes", str(args.pretrain_episodes),
-            "--workers", str(args.workers)] + (["--skip-ablations"] if args.skip_ablations else [])
-    return reproduce(argv)
+    out = report.prepare_out_dir(args.out)
+    reproduce(out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
+              pretrain_episodes=args.pretrain_episodes, workers=args.workers, skip_ablations=args.skip_ablations)
+    return 0
 
 
 def _one_line(err: BaseException) -> str:
@@ -503,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, ScenarioError) as err:
+    except (UsageError, ScenarioError, registry.ControllerError, report.OutputError) as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as err:

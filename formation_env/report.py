@@ -1,0 +1,207 @@
+"""The one report module: every file a run writes, and the few lines it prints.
+
+* :func:`atomic_paths` / :func:`atomic_write`: the ONE way files are written (metrics, trajectories, plots,
+  GIF/MP4, tables, policy files). The writer fills a temporary file in the destination folder (same
+  suffix, so format detection by extension still works), which is then renamed into place: a reader or an
+  interrupted run never sees a half-written file.
+* :func:`prepare_out_dir`: creates an output folder and checks that it is writable, before any work.
+* :class:`RunStatus`: ``status.json`` in a run folder: ``"running"`` at the start, then ``"complete"``,
+  ``"interrupted"`` (Ctrl-C) or ``"failed"``.
+* :func:`write_episode_files`: ``metrics.json``, ``trajectory.npz``, ``trajectories.png``, ``errors.png``,
+  ``rollout.gif`` of one episode. :func:`summary`: a few human-readable lines of its metrics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import math
+import os
+import secrets
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+__all__ = ["GIF_SPEEDUP", "MAX_GIF_FRAMES", "OutputError", "RunStatus", "atomic_paths", "atomic_write",
+           "gif_every", "prepare_out_dir", "summary", "write_episode_files", "write_json", "write_text"]
+
+MAX_GIF_FRAMES = 300
+"""The GIF keeps at most this many frames; longer episodes keep every n-th step."""
+GIF_SPEEDUP = 2.0
+"""GIF playback speed relative to simulated time (2: a 60 s episode plays in 30 s)."""
+
+
+class OutputError(ValueError):
+    """An output path is unusable (empty, not a folder, not writable)."""
+
+
+# ------------------------------------------------------------------------------------------ atomic writes
+@contextlib.contextmanager
+def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
+    """Temporary paths beside ``paths`` (same folder and suffix), renamed onto them when the block succeeds.
+
+    The temporary names share one random stem, so a writer that derives a sidecar with
+    ``Path.with_suffix`` (``x.npz`` -> ``x.json``) finds its partner. Temporaries the writer did not create
+    are skipped; on an exception every temporary is removed and no destination is touched.
+
+    Usage::
+
+        with atomic_paths(out / "policy.npz", out / "policy.json") as (npz, js):
+            save(npz)                     # writes npz and npz.with_suffix(".json")
+    """
+    dests = [Path(p) for p in paths]
+    tag = secrets.token_hex(4)
+    tmps = [d.with_name(f".{d.stem}.{tag}.tmp{d.suffix}") for d in dests]
+    try:
+        yield tmps
+    except BaseException:
+        for t in tmps:
+            t.unlink(missing_ok=True)
+        raise
+    for t, d in zip(tmps, dests):
+        if t.exists():
+            os.replace(t, d)
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+    """``write(tmp)`` then rename ``tmp`` onto ``path`` (see :func:`atomic_paths`); returns ``path``."""
+    with atomic_paths(path) as (tmp,):
+        write(tmp)
+    return Path(path)
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def write_json(path: str | os.PathLike, data: Any, indent: int | None = 2) -> Path:
+    """Write ``data`` as strict JSON (no NaN) plus a newline, atomically."""
+    return write_text(path, json.dumps(data, indent=indent, allow_nan=False) + "\n")
+
+
+# ------------------------------------------------------------------------------------------ folders
+def prepare_out_dir(path: str | os.PathLike | None, what: str = "--out") -> Path:
+    """Create the folder ``path`` (and parents) and check that files can be written into it.
+
+    Raises:
+        OutputError: empty path, an existing non-folder, or a folder that cannot be created or written.
+    """
+    if path is None or str(path).strip() == "":
+        raise OutputError(f"{what} must name a folder, got {'' if path is None else str(path)!r}")
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{what} {str(path)!r} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{secrets.token_hex(4)}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise OutputError(f"{what} {str(path)!r} is not writable ({err.strerror or err})") from None
+    return out
+
+
+class RunStatus:
+    """``status.json`` of a run folder, as a context manager.
+
+    Writes ``{"status": "running", "started": ...}`` on entry and, on exit, ``"complete"``, ``"interrupted"``
+    (KeyboardInterrupt) or ``"failed"`` (any other exception, with its one-line message). Extra fields
+    (e.g. the command) are kept in every version.
+    """
+
+    FILE = "status.json"
+
+    def __init__(self, folder: str | os.PathLike, **info: Any) -> None:
+        self.path = Path(folder) / self.FILE
+        self.info = {k: v for k, v in info.items() if v is not None}
+        self.started = _now()
+
+    def _write(self, status: str, **more: Any) -> None:
+        write_json(self.path, {"status": status, "started": self.started, **self.info, **more})
+
+    def __enter__(self) -> "RunStatus":
+        self._write("running")
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self._write("complete", finished=_now())
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self._write("interrupted", finished=_now())
+        else:
+            self._write("failed", finished=_now(), error=" ".join(str(exc).split()) or exc_type.__name__)
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+# ------------------------------------------------------------------------------------------ episode files
+def gif_every(steps: int) -> int:
+    """Keep every n-th frame so a ``steps``-step episode gives at most :data:`MAX_GIF_FRAMES` frames."""
+    return max(1, math.ceil(steps / MAX_GIF_FRAMES))
+
+
+def write_episode_files(out: str | os.PathLike, traj, model, metrics: dict, *,
+                        files: Sequence[str] = ("metrics", "trajectory"), title: str | None = None,
+                        render_every: int = 1) -> dict[str, Path]:
+    """Write the requested files of one episode into the folder ``out`` (which must exist).
+
+    Args:
+        out: the run folder.
+        traj: the :class:`formation_env.evaluation.Trajectory`.
+        model: the env's :class:`formation_env.FormationModel`.
+        metrics: the JSON-ready metrics dict.
+        files: any of ``"metrics"`` (metrics.json), ``"trajectory"`` (trajectory.npz), ``"plots"``
+            (trajectories.png, errors.png), ``"gif"`` (rollout.gif from ``traj.frames``).
+        title: plot title.
+        render_every: the frame interval of ``traj.frames`` (sets the GIF's frame rate).
+
+    Returns:
+        file name -> path, in the order written.
+    """
+    out = Path(out)
+    written: dict[str, Path] = {}
+
+    def put(name: str, write: Callable[[Path], Any]) -> None:
+        written[name] = atomic_write(out / name, write)
+
+    if "metrics" in files:
+        written["metrics.json"] = write_json(out / "metrics.json", metrics)
+    if "plots" in files:
+        from .plotting import plot_errors, plot_trajectories
+        put("trajectories.png", lambda p: plot_trajectories(traj, model, p, title=title))
+        put("errors.png", lambda p: plot_errors(traj, model, p, title=title))
+    if "trajectory" in files:
+        put("trajectory.npz", traj.save)
+    if "gif" in files and traj.frames:
+        from .video import save_video
+        fps = max(1, min(50, round(GIF_SPEEDUP / (model.dt * render_every))))
+        put("rollout.gif", lambda p: save_video(traj.frames, p, fps))
+    return written
+
+
+# ------------------------------------------------------------------------------------------ text
+def _fmt(x: float | None, unit: str = "", digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}f}{(' ' + unit) if unit else ''}"
+
+
+def summary(metrics: dict) -> str:
+    """A few human-readable lines of an :func:`~formation_env.metrics.episode_metrics` result."""
+    c = metrics["compute_ms_per_step"]
+    mode = f" ({metrics['mode']})" if metrics.get("mode") else ""
+    return "\n".join([
+        f"{metrics['scenario']}: {metrics['controller']}{mode}, seed {metrics['seed']}, "
+        f"{metrics['steps']} steps ({metrics['duration_s']:.1f} s)",
+        f"  success: {'yes' if metrics['success'] else 'no'} | collisions: {metrics['collisions']} "
+        f"(obstacle {metrics['obstacle_collisions']}, robot {metrics['robot_collisions']}) | "
+        f"constraint violations: {metrics['constraint_violations']}",
+        f"  final formation error: {_fmt(metrics['final_formation_error_m'], 'm')} | "
+        f"min obstacle clearance: {_fmt(metrics['min_obstacle_clearance_m'], 'm')} | "
+        f"min robot distance: {_fmt(metrics['min_robot_distance_m'], 'm')}",
+        f"  compute per step: median {_fmt(c['median'], 'ms')}, p95 {_fmt(c['p95'], 'ms')}, "
+        f"max {_fmt(c['max'], 'ms')}",
+    ])

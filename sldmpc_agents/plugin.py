@@ -1,0 +1,87 @@
+"""SL-DMPC's entries in the controller registry (entry points in ``pyproject.toml``, group
+``safe_formation.controllers``): ``sldmpc`` (online learning, or a trained policy online/offline) and
+``sldmpc-deployed`` (an offline-trained policy, frozen).
+
+The controller module is imported inside the factory, so loading the registry stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any, Mapping
+
+from formation_env.registry import ControllerError, ControllerSpec
+
+__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_SPEC"]
+
+
+def _controller_module():
+    try:
+        return importlib.import_module("sldmpc_agents.controller")
+    except ModuleNotFoundError as err:
+        # Only a missing controller module is the user's problem; a broken import inside it is a bug.
+        if err.name != "sldmpc_agents.controller":
+            raise
+        raise ControllerError("controller 'sldmpc' is not available (sldmpc_agents.controller is missing)") from None
+
+
+def build_sldmpc(env, options: Mapping[str, Any]):
+    """SL-DMPC from a policy file (``load``; offline: frozen, online: keeps learning) or from ``env.model``.
+
+    Options: ``mode``, ``policy``, ``seed`` (initial-weight noise; default the controller's), ``config``
+    (a dict of :class:`sldmpc_agents.SLDMPCConfig` fields, for the ablations).
+    """
+    mod = _controller_module()
+    policy, mode = options.get("policy"), options["mode"]
+    if policy is not None:
+        try:
+            return mod.SLDMPC.load(policy, env, mode=mode)
+        except (ValueError, KeyError, OSError) as err:
+            raise ControllerError(f"cannot load policy {str(policy)!r}: {err}") from None
+    seed = {"seed": options["seed"]} if "seed" in options else {}
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(**dict(options.get("config") or {})), mode=mode,
+                               **seed)
+
+
+def _own_header(policy: Path, header: Path) -> bool:
+    """Whether ``header`` is the JSON header of the policy file ``policy`` (the same settings)."""
+    import json
+
+    import numpy as np
+    try:
+        with np.load(policy, allow_pickle=False) as z:
+            return json.loads(str(z["meta"])) == json.loads(header.read_text())
+    except (OSError, KeyError, ValueError):
+        return False
+
+
+def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, force: bool = False,
+                 progress: bool = True) -> Path:
+    """``sldmpc train``: offline SL-DMPC training (spec §4.9), saved to ``out`` (.npz) and its ``.json`` header.
+
+    Raises:
+        ControllerError: ``out.json`` exists and is not the header of ``out`` (another file would be lost),
+            unless ``force``; checked before training.
+    """
+    out = Path(out)
+    header = out.with_suffix(".json")
+    if header.exists() and not force and not _own_header(out, header):
+        raise ControllerError(f"{str(header)!r} exists and is not the header of {str(out)!r}; the policy's JSON "
+                              "header would overwrite it (pass --force, or choose another --out)")
+    mod = _controller_module()
+    ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress)
+    return ctrl.save(out) or out
+
+
+_CONFIG_HELP = "dict of SLDMPCConfig fields (ablations), ignored with a policy"
+
+SLDMPC_SPEC = ControllerSpec(
+    "sldmpc", build_sldmpc, help="SL-DMPC (online learning, or offline-trained and deployed)",
+    modes=("online", "offline"), policy="optional", policy_hint="POLICY.npz from `sldmpc train`",
+    policy_mode="offline", options={"config": _CONFIG_HELP}, learner=True, trainer=train_sldmpc)
+
+SLDMPC_DEPLOYED = ControllerSpec(
+    "sldmpc-deployed", build_sldmpc, help="an offline-trained SL-DMPC policy, frozen (= sldmpc --mode offline "
+    "with a policy)", modes=("offline",), policy="required", policy_hint="POLICY.npz from `sldmpc train`",
+    learner=True)
