@@ -224,3 +224,30 @@ def test_missing_baselines_extra_is_one_line(monkeypatch, capsys, tmp_path):
                  "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "casadi" in err[0] and "baselines" in err[0]
+
+
+def test_train_refuses_to_overwrite_a_foreign_json(tmp_path, capsys, fake_sldmpc):
+    out = tmp_path / "p.npz"
+    foreign = tmp_path / "p.json"
+    foreign.write_text('{"somebody": "else"}')
+    assert cli.main(["train", "--scenario", "paper_sim", "--episodes", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "p.json" in err[0] and "--force" in err[0]
+    assert fake_sldmpc == [] and foreign.read_text() == '{"somebody": "else"}'
+    assert cli.main(["train", "--scenario", "paper_sim", "--episodes", "1", "--force", "--out", str(out)]) == 0
+    assert [c[0] for c in fake_sldmpc] == ["train_offline", "save"]
+
+
+def test_saved_policy_has_its_own_header_and_retraining_may_replace_it(tmp_path):
+    """SLDMPC.save writes the .npz and its .json header atomically; that header counts as the policy's own."""
+    pytest.importorskip("sldmpc_agents.controller")
+    import formation_env
+    from sldmpc_agents.controller import SLDMPC
+    from sldmpc_agents.plugin import _own_header
+
+    env = formation_env.parallel_env(formation_env.make_scenario(2, duration=0.5))
+    out = SLDMPC.from_env(env).save(tmp_path / "p.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.json", "p.npz"]
+    assert _own_header(out, tmp_path / "p.json")
+    (tmp_path / "p.json").write_text("{}")
+    assert not _own_header(out, tmp_path / "p.json")

@@ -1,0 +1,49 @@
+"""``sldmpc reproduce``'s acceptance checks (spec §7 AC1-AC9), on synthetic per-run metrics."""
+
+from __future__ import annotations
+
+from sldmpc_agents.experiments import acceptance_s1
+
+
+def _run(**over):
+    run = {"obstacle_collisions": 0, "robot_collisions": 0, "collisions": 0, "obstacle_constraint_violations": 0,
+           "constraint_violations": 0, "min_robot_distance_m": 0.6, "time_below_0.5m_fraction": 0.0,
+           "controller_stats": {"predicted_violations_accepted": 0, "max_abs_actor": 10.0, "max_abs_critic": 20.0,
+                                "max_abs_gain": 1.0, "weights_finite": True, "nonfinite_events": 0},
+           "formation_error_between_obstacles_m": 0.05, "max_formation_error_during_avoidance_m": 0.5,
+           "formation_error_after_obstacles_m": 0.05, "final_formation_error_m": 0.01,
+           "final_heading_error_rad": 0.01, "final_speed_error_mps": 0.0}
+    run.update(over)
+    return run
+
+
+def _checks(runs):
+    return {ac[0]: ac for ac in acceptance_s1(runs)}
+
+
+def test_all_pass_on_good_runs():
+    rows = _checks([_run() for _ in range(11)])
+    assert list(rows) == [f"AC{i}" for i in range(1, 10)]
+    assert all(r[3] for r in rows.values())
+
+
+def test_ac1_counts_obstacle_collisions_only():
+    # robot-robot contact is AC3's business (min inter-robot distance), not AC1's
+    robots = _checks([_run(robot_collisions=4, collisions=4, min_robot_distance_m=0.3)] + [_run()] * 10)
+    assert robots["AC1"][3] and robots["AC1"][2] == "0 robot-steps"
+    assert not robots["AC3"][3]
+    obst = _checks([_run(obstacle_collisions=2, collisions=2)] + [_run()] * 10)
+    assert not obst["AC1"][3] and obst["AC1"][2] == "2 robot-steps"
+
+
+def test_thresholds_of_the_formation_checks():
+    one_bad = _checks([_run(formation_error_between_obstacles_m=0.2, formation_error_after_obstacles_m=0.2)]
+                      + [_run()] * 10)
+    assert one_bad["AC5"][3] and one_bad["AC7"][3]            # at least 10 of 11
+    two_bad = _checks([_run(formation_error_between_obstacles_m=0.2)] * 2 + [_run()] * 9)
+    assert not two_bad["AC5"][3]
+    assert not _checks([_run(max_formation_error_during_avoidance_m=1.2)])["AC6"][3]
+    assert not _checks([_run(final_heading_error_rad=0.06)])["AC8"][3]
+    big = _run()
+    big["controller_stats"] = {**big["controller_stats"], "max_abs_critic": 2e3}
+    assert not _checks([big])["AC9"][3]
