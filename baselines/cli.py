@@ -120,7 +120,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     files = ["metrics", "plots", "trajectory"]
     if not args.no_gif:
         try:
-            from formation_env.video import save_video  # noqa: F401  (imageio)
+            from formation_env.video import save_video  # noqa: F401  (needs imageio)
         except ImportError as err:
             raise UsageError(f"cannot write the GIF ({err}); pass --no-gif") from None
         files.append("gif")

@@ -53,8 +53,8 @@ FEATURES_VERSION = "policy_features-v1"
 
 # ---------------------------------------------------------------------------------------------- features
 def feature_size(layout) -> int:
-    """Length F of :func:`policy_features` for an observation layout."""
-    return 9 + 5 * layout.max_neighbors + 3 * layout.max_robots + 4 * layout.max_obstacles
+    """Length F of :func:`policy_features` for an observation layout (derived from it, not restated)."""
+    return policy_features(layout, np.zeros((1, layout.size))).shape[1]
 
 
 def policy_features(layout, obs: np.ndarray) -> np.ndarray:

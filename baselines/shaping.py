@@ -39,6 +39,8 @@ from typing import Literal
 
 import numpy as np
 
+from formation_env import apf_penalty, ipf_penalty  # re-exported: their home is formation_env
+
 __all__ = ["ShapedReward", "Shaping", "apf_penalty", "constraint_distances", "ipf_penalty"]
 
 
@@ -106,24 +108,6 @@ def constraint_distances(obs: np.ndarray, layout, safety, lookahead: float = 0.3
     vs.append(rb_valid)
     return (np.concatenate(ds, axis=1), np.concatenate(rs, axis=1), np.concatenate(rhos, axis=1),
             np.concatenate(vs, axis=1))
-
-
-def ipf_penalty(d: np.ndarray, r: np.ndarray, valid: np.ndarray, kappa: float, margin: float = 0.3
-                ) -> np.ndarray:
-    """IPF ``κ Σ_t 1[d_t < r_t + margin]`` over valid constraints; arrays (M, T) -> (M,)."""
-    return kappa * np.sum(valid & (d < r + margin), axis=-1).astype(float)
-
-
-def apf_penalty(d: np.ndarray, r: np.ndarray, rho: np.ndarray, valid: np.ndarray, kappa: float,
-                min_gap: float = 0.05) -> np.ndarray:
-    """APF ``½ κ Σ_t (1/(d_t − r_t) − 1/(ρ_t − r_t))²`` over valid constraints with ``d_t < ρ_t``.
-
-    The gap ``d_t − r_t`` is floored at ``min_gap`` so the penalty stays finite inside the constraint.
-    Arrays (M, T) -> (M,).
-    """
-    gap = np.maximum(d - r, min_gap)
-    term = 0.5 * kappa * (1.0 / gap - 1.0 / (rho - r)) ** 2
-    return np.sum(np.where(valid & (d < rho), term, 0.0), axis=-1)
 
 
 class ShapedReward:

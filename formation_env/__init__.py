@@ -6,9 +6,12 @@ Public API (controllers may use these names and nothing else of this package):
 * scenarios: :func:`load_scenario`, :func:`make_scenario`, :func:`builtin_scenarios`, :class:`Scenario`
   and its parts, :class:`ScenarioError`
 * the published model: :class:`FormationModel`, :class:`ConstraintSet`, :class:`Graph`,
-  :class:`ObservationLayout`, :class:`ObservationBatch`, :func:`integrate`, :func:`wrap_angle`
+  :class:`ObservationLayout`, :class:`ObservationBatch`, :func:`integrate`, :func:`wrap_angle`, the shaped
+  constraint penalties :func:`ipf_penalty`, :func:`apf_penalty`
 * evaluation helpers shared by every controller: :mod:`formation_env.evaluation`, :mod:`formation_env.metrics`,
-  :mod:`formation_env.plotting`, :func:`save_video`
+  :mod:`formation_env.plotting`, :func:`save_video`, :mod:`formation_env.randomization`
+* the application layer every controller package may use: :mod:`formation_env.registry` (controllers by
+  name, entry points), :mod:`formation_env.runner` (one episode), :mod:`formation_env.report` (its files)
 
 Importing the package registers ``formation_env/Formation-v0`` with PettingZoo (``pettingzoo.make("parallel",
 ...)``) and, as a centralised single-agent adapter, with Gymnasium (``gymnasium.make(...)``).
@@ -20,7 +23,7 @@ import gymnasium
 import pettingzoo
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .constraints import ConstraintSet
+from .constraints import ConstraintSet, apf_penalty, ipf_penalty
 from .env import FormationEnv, WorldState
 from .graph import Graph
 from .kinematics import integrate, wrap_angle
@@ -32,8 +35,8 @@ from .video import save_video
 __all__ = [
     "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
     "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "Reference", "Safety",
-    "Scenario", "ScenarioError", "WorldState", "builtin_scenarios", "env", "integrate", "load_scenario",
-    "make_scenario", "parallel_env", "save_video", "wrap_angle",
+    "Scenario", "ScenarioError", "WorldState", "apf_penalty", "builtin_scenarios", "env", "integrate",
+    "ipf_penalty", "load_scenario", "make_scenario", "parallel_env", "save_video", "wrap_angle",
 ]
 
 ENV_ID = "formation_env/Formation-v0"

@@ -13,10 +13,45 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["ConstraintSet"]
+__all__ = ["ConstraintSet", "apf_penalty", "ipf_penalty", "nearest_robot_distances"]
 
-# Below this many robots a dense distance matrix beats building a KD-tree.
+# Below this many robots a dense distance matrix beats building a KD-tree (the one value, used package-wide).
 _DENSE_MAX = 64
+# Cap on the entries of one dense (T, M, M) block, to bound memory for long episodes.
+_BLOCK_ENTRIES = 2_000_000
+
+
+def nearest_robot_distances(p: np.ndarray) -> np.ndarray:
+    """Centre distance from each robot to its nearest other robot: the one home of this quantity.
+
+    Args:
+        p: (M, 2) positions, or (T, M, 2) over time.
+
+    Returns:
+        (M,) or (T, M) [m] (inf when M = 1). Dense (T, M, M) blocks, chunked over time, for M <= 64; one
+        KD-tree per step above that.
+    """
+    p = np.asarray(p, float)
+    if p.ndim == 2:
+        return nearest_robot_distances(p[None])[0]
+    t, m = p.shape[:2]
+    out = np.full((t, m), np.inf)
+    if m < 2:
+        return out
+    if m <= _DENSE_MAX:
+        chunk = max(1, _BLOCK_ENTRIES // (m * m))
+        eye = np.eye(m, dtype=bool)
+        for a in range(0, t, chunk):  # time chunks only bound memory; each chunk is one vector op
+            blk = p[a:a + chunk]
+            diff = blk[:, :, None, :] - blk[:, None, :, :]
+            d2 = np.sum(diff * diff, axis=-1)
+            d2[:, eye] = np.inf
+            out[a:a + chunk] = np.sqrt(d2.min(axis=-1))
+        return out
+    for k in range(t):  # large formations: O(M log M) per step instead of O(M^2)
+        dist, _ = cKDTree(p[k]).query(p[k], k=2)
+        out[k] = dist[:, 1]
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,12 +163,26 @@ class ConstraintSet:
 
     def nearest_robot_distance(self, p: np.ndarray) -> np.ndarray:
         """Distance from each robot to its nearest other robot (inf when alone), shape (M,)."""
-        m = p.shape[0]
-        if m < 2:
-            return np.full(m, np.inf)
-        if m <= _DENSE_MAX:
-            d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=-1)
-            np.fill_diagonal(d2, np.inf)
-            return np.sqrt(d2.min(axis=1))
-        dist, _ = cKDTree(p).query(p, k=2)
-        return dist[:, 1]
+        return nearest_robot_distances(p)
+
+
+def ipf_penalty(d: np.ndarray, r: np.ndarray, valid: np.ndarray, kappa: float, margin: float = 0.3
+                ) -> np.ndarray:
+    """IPF ``κ Σ_t 1[d_t < r_t + margin]`` over valid constraints; arrays (M, T) -> (M,) (spec §5.3).
+
+    The one home of the shaped penalties: the PPO reward (:mod:`baselines.shaping`, from observations) and
+    the shaped-cost actor-critic (:func:`sldmpc_agents.barrier.shaped_penalty`, from states) both call it.
+    """
+    return kappa * np.sum(valid & (d < r + margin), axis=-1).astype(float)
+
+
+def apf_penalty(d: np.ndarray, r: np.ndarray, rho: np.ndarray, valid: np.ndarray, kappa: float,
+                min_gap: float = 0.05) -> np.ndarray:
+    """APF ``½ κ Σ_t (1/(d_t − r_t) − 1/(ρ_t − r_t))²`` over valid constraints with ``d_t < ρ_t``.
+
+    The gap ``d_t − r_t`` is floored at ``min_gap`` so the penalty stays finite inside the constraint.
+    Arrays (M, T) -> (M,).
+    """
+    gap = np.maximum(d - r, min_gap)
+    term = 0.5 * kappa * (1.0 / gap - 1.0 / (rho - r)) ** 2
+    return np.sum(np.where(valid & (d < rho), term, 0.0), axis=-1)

@@ -167,14 +167,17 @@ class FormationEnv(ParallelEnv):
         # and the flat positions of the received neighbour poses, so that one np.put fills them.
         lay = self.model.observation
         tmpl = np.zeros((m, lay.size))
-        tmpl[:, 14] = g.pinning
-        nb0 = 15 + 5 * slot
+        sl = lay.slices                                   # the one layout: model.ObservationLayout
+        tmpl[:, sl["pinned"].start] = g.pinning
+        nb0 = sl["neighbors"].start + 5 * slot
         tmpl[g.edge_dst, nb0] = 1.0
         self._obs_template = tmpl
         self._nb_flat = (g.edge_dst * lay.size + nb0 + 1)[:, None] + np.arange(4)
         self._rows = np.arange(m)[:, None]
         self._row_starts = self._rows * m                 # flat index of each row of an (M, M) array
-        self._obs_slices = lay.slices
+        self._obs_slices = sl
+        r0 = sl["reference"].start                         # leader (px, py | theta, v | omega, a)
+        self._obs_cols = (sl["error"], sl["pose"], slice(r0, r0 + 2), slice(r0 + 2, r0 + 4), slice(r0 + 4, r0 + 6))
         # read-only constants returned where a quantity does not apply (no obstacles, a single robot)
         self._infs, self._zeros = np.full(m, np.inf), np.zeros(m)
         self._infs.setflags(write=False)
@@ -391,11 +394,12 @@ class FormationEnv(ParallelEnv):
             e = e_true = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, None, cs)
         n = len(meas)
         obs = self._obs_template.copy()
-        obs[:, 0:4] = e
-        obs[:, 4:8] = meas
-        obs[:, 8:10] = g._pin_col * p_r
-        obs[:, 10:12] = qr[2:4]
-        obs[:, 12:14] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
+        c_err, c_pose, c_lead, c_plan, c_inputs = self._obs_cols
+        obs[:, c_err] = e
+        obs[:, c_pose] = meas
+        obs[:, c_lead] = g._pin_col * p_r
+        obs[:, c_plan] = qr[2:4]
+        obs[:, c_inputs] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
         if g.num_edges:
             np.put(obs, self._nb_flat, nbr_q)
         sl = self._obs_slices

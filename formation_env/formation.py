@@ -47,8 +47,19 @@ def slot_positions(p_r: np.ndarray, theta_r: float, offsets: np.ndarray) -> np.n
 
 
 def slot_errors(q: np.ndarray, q_r: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """World-frame slot errors delta_i = p_i - (p_r + R_r d_i), shape (M, 2) (spec §6)."""
-    return q[:, :2] - slot_positions(q_r[:2], q_r[2], offsets)
+    """World-frame slot errors delta_i = p_i - (p_r + R_r d_i) (spec §6); the one home of this quantity.
+
+    Args:
+        q: (..., M, 4) poses. q_r: (..., 4) leader states (the same leading axes, e.g. time).
+        offsets: (M, 2) formation offsets d_i.
+
+    Returns:
+        (..., M, 2) [m].
+    """
+    q, q_r = np.asarray(q), np.asarray(q_r)
+    if q_r.ndim == 1:
+        return q[:, :2] - slot_positions(q_r[:2], q_r[2], offsets)
+    return q[..., :2] - (q_r[..., None, :2] + _rotate(q_r[..., 2, None], offsets))
 
 
 def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, offsets: np.ndarray,

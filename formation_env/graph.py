@@ -11,11 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .constraints import _DENSE_MAX  # (the package's one dense-vs-sparse size threshold)
+
 __all__ = ["Graph"]
 
-# Up to this many robots a dense matmul beats scipy.sparse's per-call overhead (the env calls these
+# Up to _DENSE_MAX robots a dense matmul beats scipy.sparse's per-call overhead (the env calls these
 # sums several times per step; the results are bitwise identical for 0/1 matrices).
-_DENSE_MAX = 64
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,8 +18,9 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from .constraints import nearest_robot_distances
+from .formation import slot_errors
 from .kinematics import wrap_angle
 
 __all__ = [
@@ -38,10 +39,6 @@ __all__ = [
     "speed_error_series",
 ]
 
-# Dense (T, M, M) distance blocks are faster than KD-trees up to this many robots.
-_DENSE_MAX = 64
-# Cap on the entries of one dense (T, M, M) block, to bound memory for long episodes.
-_BLOCK_ENTRIES = 2_000_000
 
 
 DIVERGENCE_THRESHOLD = 1e4
@@ -74,15 +71,10 @@ def slot_error_vectors(traj, model) -> np.ndarray:
     """World-frame slot errors ``delta_i(t) = p_i(t) - (p_r(t) + R(theta_r(t)) d_i)`` (spec §6).
 
     Returns:
-        (K + 1, M, 2) [m].
+        (K + 1, M, 2) [m] (:func:`formation_env.formation.slot_errors` over time).
     """
-    ref = np.asarray(traj.reference, float)
-    c, s = np.cos(ref[:, 2])[:, None], np.sin(ref[:, 2])[:, None]            # (T, 1)
-    d = np.asarray(model.offsets, float)                                     # (M, 2)
-    slot_x = ref[:, None, 0] + c * d[None, :, 0] - s * d[None, :, 1]
-    slot_y = ref[:, None, 1] + s * d[None, :, 0] + c * d[None, :, 1]
-    poses = np.asarray(traj.poses, float)
-    return np.stack((poses[..., 0] - slot_x, poses[..., 1] - slot_y), axis=-1)
+    return slot_errors(np.asarray(traj.poses, float), np.asarray(traj.reference, float),
+                       np.asarray(model.offsets, float))
 
 
 def slot_error_series(traj, model) -> np.ndarray:
@@ -114,29 +106,9 @@ def obstacle_distance_series(traj, model) -> np.ndarray:
 
 
 def nearest_robot_distance_series(traj) -> np.ndarray:
-    """Centre distance from each robot to its nearest other robot, shape (K + 1, M) [m] (inf when M = 1).
-
-    Dense (T, M, M) blocks, chunked over time, for M <= 64; one KD-tree per step above that.
-    """
-    p = np.asarray(traj.poses, float)[..., :2]
-    t, m = p.shape[:2]
-    out = np.full((t, m), np.inf)
-    if m < 2:
-        return out
-    if m <= _DENSE_MAX:
-        chunk = max(1, _BLOCK_ENTRIES // (m * m))
-        eye = np.eye(m, dtype=bool)
-        for a in range(0, t, chunk):  # time chunks only bound memory; each chunk is one vector op
-            blk = p[a:a + chunk]
-            diff = blk[:, :, None, :] - blk[:, None, :, :]
-            d2 = np.sum(diff * diff, axis=-1)
-            d2[:, eye] = np.inf
-            out[a:a + chunk] = np.sqrt(d2.min(axis=-1))
-        return out
-    for k in range(t):  # large formations: O(M log M) per step instead of O(M^2)
-        dist, _ = cKDTree(p[k]).query(p[k], k=2)
-        out[k] = dist[:, 1]
-    return out
+    """Centre distance from each robot to its nearest other robot, shape (K + 1, M) [m] (inf when M = 1)
+    (:func:`formation_env.constraints.nearest_robot_distances` over time)."""
+    return nearest_robot_distances(np.asarray(traj.poses, float)[..., :2])
 
 
 def pairwise_min_distance_series(traj) -> np.ndarray:

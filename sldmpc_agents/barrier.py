@@ -18,7 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formation_env import apf_penalty, ipf_penalty
+
 __all__ = ["BarrierValues", "beta", "evaluate_barrier"]
+
+# The shaped-cost ablation's penalty settings (spec §5.3): IPF fires within 0.3 m of a constraint; the APF
+# gap is floored at 1 mm, so a violated constraint costs a large finite amount (PPO's reward uses 5 cm).
+IPF_MARGIN = 0.3
+APF_MIN_GAP = 1e-3
 
 
 def beta(s: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +165,8 @@ def shaped_penalty(model, q: np.ndarray, partners: np.ndarray, partner_mask: np.
     """The cost-shaping penalties Φ_i of spec §5.3 on the same points, centres and radii as the barrier.
 
     ``ipf`` (impulsive potential field): κ · #constraints with distance < r_t + 0.3 m (piecewise constant).
-    ``apf`` (Khatib-type): ½ κ Σ (1/(d − r) − 1/(ρ − r))² for d < ρ (d clipped just above r).
+    ``apf`` (Khatib-type): ½ κ Σ (1/(d − r) − 1/(ρ − r))² for d < ρ (gap d − r floored at 1 mm).
+    The formulas are :func:`formation_env.constraints.ipf_penalty` / ``apf_penalty``.
 
     Returns:
         (M,) penalties (zeros for ``kind = "none"``).
@@ -179,12 +187,11 @@ def shaped_penalty(model, q: np.ndarray, partners: np.ndarray, partner_mask: np.
         d = np.hypot(*(q[:, None, :2] - partners).transpose(2, 0, 1))
         terms.append((d, cons.robot_constraint_radius, cons.robot_activation_radius, partner_mask))
     for d, r, rho, mask in terms:
+        valid = np.asarray(mask) > 0.5
         if kind == "ipf":
-            out += kappa * np.sum(mask * (d < r + 0.3), axis=1)
+            out += ipf_penalty(d, r, valid, kappa, margin=IPF_MARGIN)
         elif kind == "apf":
-            dd = np.maximum(d, np.asarray(r) + 1e-3)
-            val = 0.5 * kappa * (1.0 / (dd - r) - 1.0 / (rho - r)) ** 2
-            out += np.sum(mask * np.where(d < rho, val, 0.0), axis=1)
+            out += apf_penalty(d, r, rho, valid, kappa, min_gap=APF_MIN_GAP)
         else:
             raise ValueError(f"shaping must be 'none', 'ipf' or 'apf', got {kind!r}")
     return out

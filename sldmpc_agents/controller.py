@@ -11,7 +11,6 @@ one barrier gradient and one small matrix product per robot per step.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 

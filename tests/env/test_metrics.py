@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 import formation_env
-from formation_env import metrics
+from formation_env import constraints, metrics
 from formation_env.evaluation import Trajectory
 
 DT = 0.05
@@ -221,7 +221,7 @@ def test_compute_stats_guard_and_json(model):
 def test_nearest_robot_distances_dense_chunked_and_kdtree(m, monkeypatch):
     rng = np.random.default_rng(0)
     poses = rng.uniform(-10, 10, size=(13, m, 4))
-    monkeypatch.setattr(metrics, "_BLOCK_ENTRIES", 3 * m * m)      # force several time chunks
+    monkeypatch.setattr(constraints, "_BLOCK_ENTRIES", 3 * m * m)      # force several time chunks
     got = metrics.nearest_robot_distance_series(SimpleNamespace(poses=poses))
     want = np.empty((13, m))
     for k in range(13):
