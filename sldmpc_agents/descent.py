@@ -291,11 +291,15 @@ class DescentLearner(TeamLearner):
         w0 = self.w.copy()
         w0.restore_rows(self.initial, actor_only=True)
         r0 = self.rollout(ctx, w0)
+        self.stats["guard_fallbacks"] += 1
+        self.w = w0
         if self._safe(r0.margins, now):
-            self.stats["guard_fallbacks"] += 1
-            self.w = w0
             return
-        margins = self._backup(ctx, r0.margins, now, w0)
+        if not cfg.guard_backup:        # the spec's behaviour: apply u⁰ regardless
+            self.stats["guard_unsafe"] += 1
+            self.stats["predicted_violations_accepted"] += 1
+            return
+        margins = self._resolve(ctx, r0.margins, now, w0)
         if not self._safe(margins, now):
             self.stats["guard_unsafe"] += 1
             self.stats["predicted_violations_accepted"] += 1
@@ -315,7 +319,7 @@ class DescentLearner(TeamLearner):
         r0 = self.rollout(ctx, w0)
         frozen = self.w
         if not self._safe(r0.margins, now):
-            margins = self._backup(ctx, r0.margins, now, w0)
+            margins = self._resolve(ctx, r0.margins, now, w0)
             if not self._safe(margins, now):
                 self.stats["guard_unsafe"] += 1
         self._step_weights = w0
@@ -359,7 +363,7 @@ class DescentLearner(TeamLearner):
         return None
 
     # ------------------------------------------------------------------ the guard's last resorts
-    def _backup(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
+    def _resolve(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
         """When even u⁰ is predicted unsafe: the flagged robots weaken their formation term (so the barrier
         term dominates); if that is not enough, in every flagged pair only the robot behind yields (brakes)
         and the one ahead goes on, so a conflict resolves instead of halting the formation; braking every

@@ -223,7 +223,8 @@ def test_controller_rejects_bad_mode_and_missing_observations():
 
 def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     """Robot 1 must overtake robot 2, which sits slowly in its lane: u⁰ alone (the spec's last resort) drives it
-    inside r_c; the guard's backup (weaker formation term, then braking, for the flagged robots) does not."""
+    inside r_c; the guard's backup (weaker formation term, then the yield rule, for the flagged robots) does not.
+    The guard is tested on its own (learner "none": u⁰ and the guard), then with the default learner."""
     import formation_env as fe
     from formation_env.evaluation import rollout
     from formation_env.metrics import episode_metrics
@@ -232,9 +233,10 @@ def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     scn = fe.make_scenario(2, columns=1, duration=6.0, initial={
         "kind": "fixed", "poses": [[-9.6, 1.0, 0.0, 1.6], [-8.5, 1.05, 0.0, 0.1]]})
     out = {}
-    for backup in (False, True):
+    for backup in (False, True, "learning"):
         env = fe.parallel_env(scn)
-        ctrl = SLDMPC.from_env(env, SLDMPCConfig(guard_backup=backup))
+        cfg = SLDMPCConfig() if backup == "learning" else SLDMPCConfig(learner="none", guard_backup=backup)
+        ctrl = SLDMPC.from_env(env, cfg)
         traj = rollout(env, ctrl, seed=0)
         out[backup] = (episode_metrics(traj, env.model, scenario="swap", controller="sldmpc", mode="online",
                                        seed=0), ctrl.stats())
@@ -243,6 +245,7 @@ def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     assert out[True][0]["robot_constraint_violations"] == 0
     assert out[True][0]["min_robot_distance_m"] >= 0.5
     assert out[True][1]["guard_backups"] > 0
+    assert out["learning"][0]["robot_constraint_violations"] == 0
 
 
 def test_delay_compensation_brings_the_error_back_to_the_truth():
