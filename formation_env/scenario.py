@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import reprlib
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -50,25 +52,124 @@ class ScenarioError(ValueError):
     """A scenario field has a bad value; the message names the field and the value."""
 
 
+# Sane ranges (each field's docstring repeats its own). Every number must be finite and inside its range; the
+# resource-sized values are capped so that no scenario can ask for unbounded memory or time (the sizes below
+# keep the env's per-step arrays well under 2 GB; the dense M x M adjacency tuples of the current graph
+# representation are the one M^2 term, ~1.6 GB at MAX_ROBOTS). See docs/errors.md.
+MAX_COORD = 1e6
+"""|px|, |py| of poses, offsets, obstacle centres, waypoints; lengths such as spreads and radii [m]."""
+MAX_ANGLE = 1e3
+"""|theta| of a pose or heading spread [rad] (angles are wrapped; larger values only lose precision)."""
+MAX_RATE = 1e3
+"""|speed| [m/s], |acceleration| [m/s^2], |yaw rate| [rad/s] bounds."""
+WEIGHT_RANGE = (1e-6, 1e6)
+"""Cost weights q, r."""
+DT_RANGE = (1e-4, 10.0)
+"""Sampling interval dt [s]."""
+MAX_DURATION = 1e7
+"""Episode length [s] (the step count is capped by MAX_STEPS as well)."""
+MAX_STEPS = 1_000_000
+"""round(duration / dt): the reference plan holds (MAX_STEPS + 1) x 4 floats (32 MB)."""
+MAX_HORIZON = 1_000
+"""Prediction horizon N [steps] (controllers allocate O(M N) per step)."""
+MAX_ROBOTS = 10_000
+"""Followers M (room for the large-formation work; see the note above on the adjacency)."""
+MAX_OBSTACLES = 1_000
+"""Obstacles K (the env computes (M, K, 2) offsets each step: 160 MB at M = MAX_ROBOTS)."""
+MAX_WAYPOINTS = 10_000
+"""Reference waypoints."""
+MAX_OBSERVED = 128
+"""max_observed_robots, max_observed_obstacles (the observation has 3 Kr + 4 Ko entries per robot)."""
+MAX_DELAY = 100
+"""imperfections.delay_max [steps] (the env keeps delay_max + 1 past measurements of every robot)."""
+MAX_RK4_SUBSTEPS = 100
+"""RK4 sub-steps per env step (time per step grows linearly)."""
+MAX_TRIES = 10_000
+"""Redraws per robot of the random start (time grows linearly)."""
+MAX_NAME_CHARS = 200
+"""Length of a scenario name."""
+MAX_FILE_BYTES = 16 * 2**20
+"""Largest scenario file read (16 MiB; a formation of thousands of robots uses ``graph = "paper"``)."""
+
+_SHOW = reprlib.Repr()
+_SHOW.maxlevel, _SHOW.maxstring, _SHOW.maxother, _SHOW.maxlong = 3, 60, 60, 40
+_SHOW.maxlist = _SHOW.maxtuple = _SHOW.maxdict = 6
+
+
+def _show(value: Any) -> str:
+    """``repr`` bounded in depth and length: a message never recurses into deep nesting or prints megabytes."""
+    return _SHOW.repr(value)
+
+
 def _fail(path: str, msg: str) -> typing.NoReturn:
     raise ScenarioError(f"scenario field '{path}': {msg}")
 
 
-def _finite(path: str, value: float) -> None:
-    if not math.isfinite(value):
-        _fail(path, f"must be finite, got {value!r}")
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
-def _positive(path: str, value: float) -> None:
-    _finite(path, value)
-    if value <= 0:
-        _fail(path, f"must be > 0, got {value!r}")
+def _real(path: str, value: Any, lo: float = -math.inf, hi: float = math.inf, unit: str = "", *,
+          lo_open: bool = False) -> float:
+    """Check a real number: not a bool/str/complex, finite, in ``[lo, hi]`` (``(lo, hi]`` if ``lo_open``)."""
+    if not _is_real(value):
+        _fail(path, f"must be a number, got {type(value).__name__} {_show(value)}")
+    try:
+        x = float(value)
+    except OverflowError:  # a Python int beyond the float range, e.g. 10**400
+        _fail(path, f"must be finite, got {_show(value)}")
+    if not math.isfinite(x):
+        _fail(path, f"must be finite, got {_show(value)}")
+    if x < lo or (lo_open and x == lo) or x > hi:
+        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+        if x > hi:
+            cond = f"<= {hi:g}"
+        else:
+            cond = f"> {lo:g}" if lo_open else f">= {lo:g}"
+        _fail(path, f"must be {cond}, got {_show(value)} (range {rng})")
+    return x
 
 
-def _nonneg(path: str, value: float) -> None:
-    _finite(path, value)
-    if value < 0:
-        _fail(path, f"must be >= 0, got {value!r}")
+def _finite(path: str, value: float, bound: float = MAX_COORD, unit: str = "m") -> None:
+    _real(path, value, -bound, bound, unit)
+
+
+def _positive(path: str, value: float, hi: float = MAX_COORD, unit: str = "m") -> None:
+    _real(path, value, 0.0, hi, unit, lo_open=True)
+
+
+def _nonneg(path: str, value: float, hi: float = MAX_COORD, unit: str = "m") -> None:
+    _real(path, value, 0.0, hi, unit)
+
+
+def _integer(path: str, value: Any, lo: int, hi: int, unit: str = "") -> int:
+    """Check an integer (Python or numpy; not a bool or a float such as 1e308) in ``[lo, hi]``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        _fail(path, f"must be an integer, got {type(value).__name__} {_show(value)}")
+    if not lo <= value <= hi:
+        _fail(path, f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}, got {_show(value)}")
+    return int(value)
+
+
+def _items(path: str, value: Any, max_len: int) -> None:
+    """Check a sequence field (tuple, list or array) of at most ``max_len`` items."""
+    if not isinstance(value, (tuple, list, np.ndarray)):
+        _fail(path, f"must be an array, got {type(value).__name__} {_show(value)}")
+    if len(value) > max_len:
+        _fail(path, f"at most {max_len} entries allowed, got {len(value)}")
+
+
+def _point(path: str, value: Any, what: str, bounds: Sequence[tuple[float, str]]) -> None:
+    """Check a fixed-length vector ``what`` (e.g. "(px, py)"): component c finite with |x| <= bounds[c][0]."""
+    if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != len(bounds):
+        _fail(path, f"must be {what}, got {_show(value)}")
+    for c, (bound, unit) in zip(value, bounds):
+        _finite(path, c, bound, unit)
+
+
+_XY = ((MAX_COORD, "m"), (MAX_COORD, "m"))
+_POSE3 = (*_XY, (MAX_ANGLE, "rad"))
+_POSE4 = (*_POSE3, (MAX_RATE, "m/s"))
 
 
 def _wrap(a: float) -> float:
@@ -85,15 +186,12 @@ class Obstacle:
     """A static circular obstacle."""
 
     center: tuple[float, float]
-    """Centre (px, py) in the world frame [m]."""
+    """Centre (px, py) in the world frame [m], |px|, |py| <= 1e6."""
     radius: float
-    """Physical radius [m] (> 0)."""
+    """Physical radius [m], in (0, 1e6]."""
 
     def __post_init__(self) -> None:
-        if len(self.center) != 2:
-            _fail("center", f"must have 2 coordinates, got {len(self.center)}")
-        for c in self.center:
-            _finite("center", c)
+        _point("center", self.center, "(px, py)", _XY)
         _positive("radius", self.radius)
 
 
@@ -109,36 +207,31 @@ class Reference:
     kind: Literal["line", "arc", "waypoints"] = "line"
     """Path type."""
     start: tuple[float, float, float] = (-8.0, 1.0, 0.0)
-    """Leader pose (px, py, theta) at t = 0 [m, m, rad]."""
+    """Leader pose (px, py, theta) at t = 0 [m, m, rad]; |px|, |py| <= 1e6, |theta| <= 1e3."""
     speed: float = 1.0
-    """Leader speed v_r [m/s] (>= 0)."""
+    """Leader speed v_r [m/s], in [0, 1e3]."""
     yaw_rate: float = 0.0
-    """Constant omega_r for ``kind = "arc"`` [rad/s]."""
+    """Constant omega_r for ``kind = "arc"`` [rad/s], |omega_r| <= 1e3."""
     waypoints: tuple[tuple[float, float], ...] = ()
-    """Points (px, py) to visit in order, for ``kind = "waypoints"`` [m]."""
+    """Points (px, py) to visit in order, for ``kind = "waypoints"`` [m]; at most 10,000, |px|, |py| <= 1e6."""
     max_yaw_rate: float = 0.3
-    """Yaw-rate bound used to steer along waypoints [rad/s]."""
+    """Yaw-rate bound used to steer along waypoints [rad/s], in (0, 1e3]."""
     waypoint_tolerance: float = 1.0
-    """Distance at which a waypoint counts as reached [m]."""
+    """Distance at which a waypoint counts as reached [m], in (0, 1e6]."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("line", "arc", "waypoints"):
-            _fail("kind", f"must be 'line', 'arc' or 'waypoints', got {self.kind!r}")
-        if len(self.start) != 3:
-            _fail("start", f"must be (px, py, theta), got {len(self.start)} values")
-        for v in self.start:
-            _finite("start", v)
-        _nonneg("speed", self.speed)
-        _finite("yaw_rate", self.yaw_rate)
-        _positive("max_yaw_rate", self.max_yaw_rate)
+        if not isinstance(self.kind, str) or self.kind not in ("line", "arc", "waypoints"):
+            _fail("kind", f"must be 'line', 'arc' or 'waypoints', got {_show(self.kind)}")
+        _point("start", self.start, "(px, py, theta)", _POSE3)
+        _nonneg("speed", self.speed, MAX_RATE, "m/s")
+        _finite("yaw_rate", self.yaw_rate, MAX_RATE, "rad/s")
+        _positive("max_yaw_rate", self.max_yaw_rate, MAX_RATE, "rad/s")
         _positive("waypoint_tolerance", self.waypoint_tolerance)
-        if self.kind == "waypoints" and not self.waypoints:
+        _items("waypoints", self.waypoints, MAX_WAYPOINTS)
+        if self.kind == "waypoints" and not len(self.waypoints):
             _fail("waypoints", "kind 'waypoints' needs at least one waypoint")
-        for w in self.waypoints:
-            if len(w) != 2:
-                _fail("waypoints", f"each waypoint must be (px, py), got {w!r}")
-            for c in w:
-                _finite("waypoints", c)
+        for i, w in enumerate(self.waypoints):
+            _point(f"waypoints[{i}]", w, "(px, py)", _XY)
 
     def plan(self, dt: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Leader states and inputs over ``steps`` intervals.
@@ -189,36 +282,39 @@ class Formation:
     """Formation shape and the directed communication graph."""
 
     offsets: tuple[tuple[float, float], ...]
-    """Desired offset d_i of each follower from the leader, in the leader frame (forward, left) [m]."""
+    """Desired offset d_i of each follower from the leader, in the leader frame (forward, left) [m];
+    1 to 10,000 followers, |d| <= 1e6 per coordinate."""
     adjacency: tuple[tuple[int, ...], ...]
     """c_ij in {0, 1}: ``adjacency[i][j] = 1`` iff robot i+1 receives robot j+1's state (M x M, zero diagonal)."""
     pinning: tuple[int, ...]
     """s_i in {0, 1}: 1 iff robot i+1 receives the leader's position."""
 
     def __post_init__(self) -> None:
+        _items("offsets", self.offsets, MAX_ROBOTS)
         m = len(self.offsets)
         if m < 1:
             _fail("offsets", "need at least one follower")
         for i, d in enumerate(self.offsets):
-            if len(d) != 2:
-                _fail(f"offsets[{i}]", f"must be (forward, left), got {d!r}")
-            for c in d:
-                _finite(f"offsets[{i}]", c)
+            _point(f"offsets[{i}]", d, "(forward, left)", _XY)
+        _items("adjacency", self.adjacency, MAX_ROBOTS)
+        _items("pinning", self.pinning, MAX_ROBOTS)
+        for i, row in enumerate(self.adjacency):
+            _items(f"adjacency[{i}]", row, MAX_ROBOTS)
         if len(self.adjacency) != m:
             _fail("adjacency", f"must have {m} rows (one per offset), got {len(self.adjacency)}")
         for i, row in enumerate(self.adjacency):
             if len(row) != m:
                 _fail(f"adjacency[{i}]", f"must have {m} entries, got {len(row)}")
             for j, c in enumerate(row):
-                if c not in (0, 1):
-                    _fail(f"adjacency[{i}][{j}]", f"must be 0 or 1, got {c!r}")
+                if c not in (0, 1):  # (the loaders already rejected bools and non-integers; M^2 entries)
+                    _fail(f"adjacency[{i}][{j}]", f"must be 0 or 1, got {_show(c)}")
             if row[i] != 0:
                 _fail(f"adjacency[{i}][{i}]", "a robot cannot listen to itself (diagonal must be 0)")
         if len(self.pinning) != m:
             _fail("pinning", f"must have {m} entries (one per offset), got {len(self.pinning)}")
         for i, s in enumerate(self.pinning):
-            if s not in (0, 1):
-                _fail(f"pinning[{i}]", f"must be 0 or 1, got {s!r}")
+            if not _is_real(s) or s not in (0, 1):
+                _fail(f"pinning[{i}]", f"must be 0 or 1, got {_show(s)}")
         # Every follower must be reachable from the leader, or L + D_s is singular and e = 0 does not
         # imply formation (spec §1.4).
         adj = np.asarray(self.adjacency, dtype=bool)
@@ -259,42 +355,41 @@ class InitialCondition:
     kind: Literal["fixed", "random"] = "random"
     """Initial-condition type."""
     poses: tuple[tuple[float, float, float, float], ...] = ()
-    """Fixed start (px, py, theta, v) per follower, for ``kind = "fixed"``."""
+    """Fixed start (px, py, theta, v) per follower, for ``kind = "fixed"``; |px|, |py| <= 1e6 m,
+    |theta| <= 1e3 rad, |v| <= 1e3 m/s."""
     lag: float = -1.5
-    """Mean longitudinal displacement from the slot in the leader frame [m]."""
+    """Mean longitudinal displacement from the slot in the leader frame [m], |lag| <= 1e6."""
     lag_spread: float = 1.5
-    """Half-width of the longitudinal perturbation [m]."""
+    """Half-width of the longitudinal perturbation [m], in [0, 1e6]."""
     lateral_spread: float = 1.0
-    """Half-width of the lateral perturbation [m]."""
+    """Half-width of the lateral perturbation [m], in [0, 1e6]."""
     heading_spread: float = 0.5
-    """Half-width of the heading perturbation [rad]."""
+    """Half-width of the heading perturbation [rad], in [0, 1e3]."""
     speed_range: tuple[float, float] = (0.0, 1.0)
-    """Initial speeds are uniform in this range [m/s]."""
+    """Initial speeds are uniform in this range [m/s]; low <= high, both in [-1e3, 1e3]."""
     min_robot_distance: float = 1.0
-    """Rejection threshold between robots [m]."""
+    """Rejection threshold between robots [m], in [0, 1e6]."""
     min_obstacle_distance: float = 2.0
-    """Rejection threshold to obstacle centres [m]."""
+    """Rejection threshold to obstacle centres [m], in [0, 1e6]."""
     max_tries: int = 1000
-    """Redraws allowed per robot before giving up with an error."""
+    """Redraws allowed per robot before giving up with an error, in [1, 10,000]."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("fixed", "random"):
-            _fail("kind", f"must be 'fixed' or 'random', got {self.kind!r}")
-        if self.kind == "fixed" and not self.poses:
+        if not isinstance(self.kind, str) or self.kind not in ("fixed", "random"):
+            _fail("kind", f"must be 'fixed' or 'random', got {_show(self.kind)}")
+        _items("poses", self.poses, MAX_ROBOTS)
+        if self.kind == "fixed" and not len(self.poses):
             _fail("poses", "kind 'fixed' needs one pose per robot")
         for i, p in enumerate(self.poses):
-            if len(p) != 4:
-                _fail(f"poses[{i}]", f"must be (px, py, theta, v), got {len(p)} values")
-            for c in p:
-                _finite(f"poses[{i}]", c)
+            _point(f"poses[{i}]", p, "(px, py, theta, v)", _POSE4)
         _finite("lag", self.lag)
-        for name in ("lag_spread", "lateral_spread", "heading_spread", "min_robot_distance",
-                     "min_obstacle_distance"):
+        for name in ("lag_spread", "lateral_spread", "min_robot_distance", "min_obstacle_distance"):
             _nonneg(name, getattr(self, name))
-        if len(self.speed_range) != 2 or self.speed_range[0] > self.speed_range[1]:
-            _fail("speed_range", f"must be (low, high) with low <= high, got {self.speed_range!r}")
-        if self.max_tries < 1:
-            _fail("max_tries", f"must be >= 1, got {self.max_tries!r}")
+        _nonneg("heading_spread", self.heading_spread, MAX_ANGLE, "rad")
+        _point("speed_range", self.speed_range, "(low, high)", ((MAX_RATE, "m/s"),) * 2)
+        if self.speed_range[0] > self.speed_range[1]:
+            _fail("speed_range", f"must be (low, high) with low <= high, got {_show(self.speed_range)}")
+        _integer("max_tries", self.max_tries, 1, MAX_TRIES)
 
 
 @dataclass(frozen=True)
@@ -302,21 +397,21 @@ class Limits:
     """Input bounds, and optional speed bounds applied by the plant."""
 
     accel_max: float = 3.0
-    """|a| bound [m/s^2]."""
+    """|a| bound [m/s^2], in (0, 1e3]."""
     yaw_rate_max: float = 3.0
-    """|omega| bound [rad/s]."""
+    """|omega| bound [rad/s], in (0, 1e3]."""
     speed_min: float | None = None
-    """Plant clips v below this [m/s] (None: off, the spec default)."""
+    """Plant clips v below this [m/s] (None: off, the spec default); in [-1e3, 1e3]."""
     speed_max: float | None = None
-    """Plant clips v above this [m/s] (None: off)."""
+    """Plant clips v above this [m/s] (None: off); in [-1e3, 1e3]."""
 
     def __post_init__(self) -> None:
-        _positive("accel_max", self.accel_max)
-        _positive("yaw_rate_max", self.yaw_rate_max)
+        _positive("accel_max", self.accel_max, MAX_RATE, "m/s^2")
+        _positive("yaw_rate_max", self.yaw_rate_max, MAX_RATE, "rad/s")
         if self.speed_min is not None:
-            _finite("speed_min", self.speed_min)
+            _finite("speed_min", self.speed_min, MAX_RATE, "m/s")
         if self.speed_max is not None:
-            _finite("speed_max", self.speed_max)
+            _finite("speed_max", self.speed_max, MAX_RATE, "m/s")
         if self.speed_min is not None and self.speed_max is not None and self.speed_min > self.speed_max:
             _fail("speed_min", f"must be <= speed_max, got {self.speed_min} > {self.speed_max}")
 
@@ -326,19 +421,17 @@ class Cost:
     """Quadratic stage-cost weights: ``Q_i = blkdiag_{j in N_i}(diag(q))``, ``R_i = diag(r)`` (eq. 5)."""
 
     q: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    """Weights on (e_x, e_y, e_theta, e_v) of every state in x_Ni."""
+    """Weights on (e_x, e_y, e_theta, e_v) of every state in x_Ni, each in [1e-6, 1e6]."""
     r: tuple[float, float] = (1.0, 1.0)
-    """Weights on (a, omega)."""
+    """Weights on (a, omega), each in [1e-6, 1e6]."""
 
     def __post_init__(self) -> None:
-        if len(self.q) != 4:
-            _fail("q", f"must have 4 weights, got {len(self.q)}")
-        if len(self.r) != 2:
-            _fail("r", f"must have 2 weights, got {len(self.r)}")
-        for v in self.q:
-            _positive("q", v)
-        for v in self.r:
-            _positive("r", v)
+        for name, n in (("q", 4), ("r", 2)):
+            w = getattr(self, name)
+            if not isinstance(w, (tuple, list, np.ndarray)) or len(w) != n:
+                _fail(name, f"must have {n} weights, got {_show(w)}")
+            for v in w:
+                _real(name, v, *WEIGHT_RANGE)
 
 
 @dataclass(frozen=True)
@@ -346,7 +439,7 @@ class Safety:
     """Collision geometry and the constraint/activation radii of spec §3.1."""
 
     robot_radius: float = 0.20
-    """Physical robot radius [m]."""
+    """Physical robot radius [m]. All radii and margins of this class are > 0 (margin >= 0) and <= 1e6 m."""
     obstacle_margin: float = 0.05
     """Constraint radius around an obstacle is ``obstacle.radius + robot_radius + obstacle_margin`` [m]."""
     obstacle_activation: float = 1.0
@@ -385,22 +478,21 @@ class Imperfections:
     """Opt-in real-world effects (spec §2.2). All off by default."""
 
     delay_max: int = 0
-    """Each received neighbour/leader message is ``U{0..delay_max}`` steps old."""
+    """Each received neighbour/leader message is ``U{0..delay_max}`` steps old; in [0, 100]."""
     drop_prob: float = 0.0
-    """Probability that a neighbour message is lost in a step (the receiver keeps the last one it got)."""
+    """Probability that a neighbour message is lost in a step (the receiver keeps the last one it got); in [0, 1)."""
     noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Gaussian measurement noise (sigma_p [m], sigma_theta [rad], sigma_v [m/s]) on every measured pose."""
+    """Gaussian measurement noise (sigma_p [m], sigma_theta [rad], sigma_v [m/s]) on every measured pose;
+    each in [0, 1e3]."""
 
     def __post_init__(self) -> None:
-        if self.delay_max < 0:
-            _fail("delay_max", f"must be >= 0, got {self.delay_max}")
-        _finite("drop_prob", self.drop_prob)
-        if not 0.0 <= self.drop_prob < 1.0:
+        _integer("delay_max", self.delay_max, 0, MAX_DELAY, "steps")
+        _real("drop_prob", self.drop_prob, 0.0, 1.0)
+        if not self.drop_prob < 1.0:
             _fail("drop_prob", f"must be in [0, 1), got {self.drop_prob}")
-        if len(self.noise_std) != 3:
-            _fail("noise_std", f"must be (sigma_p, sigma_theta, sigma_v), got {len(self.noise_std)} values")
+        _point("noise_std", self.noise_std, "(sigma_p, sigma_theta, sigma_v)", ((MAX_RATE, ""),) * 3)
         for v in self.noise_std:
-            _nonneg("noise_std", v)
+            _nonneg("noise_std", v, MAX_RATE, "")
 
     @property
     def active(self) -> bool:
@@ -412,25 +504,26 @@ class Scenario:
     """A complete, validated scenario. Build with :func:`load_scenario`, :func:`make_scenario` or directly."""
 
     name: str
-    """Identifier, shown in renders and metrics."""
+    """Identifier, shown in renders and metrics (1 to 200 characters)."""
     formation: Formation
     """Offsets and communication graph."""
     reference: Reference = field(default_factory=Reference)
     """Virtual leader path."""
     obstacles: tuple[Obstacle, ...] = ()
-    """Static circular obstacles."""
+    """Static circular obstacles (at most 1,000)."""
     initial: InitialCondition = field(default_factory=InitialCondition)
     """Starting state of the followers."""
     dt: float = 0.05
-    """Sampling interval Δt [s]."""
+    """Sampling interval Δt [s], in [1e-4, 10]."""
     horizon: int = 20
-    """Prediction horizon N [steps] published to model-based controllers."""
+    """Prediction horizon N [steps] published to model-based controllers, in [1, 1000]."""
     duration: float = 60.0
-    """Episode length [s]; the episode truncates after ``round(duration / dt)`` steps."""
+    """Episode length [s], in (0, 1e7]; the episode truncates after ``round(duration / dt)`` steps, which must
+    be in [1, 1,000,000]."""
     integrator: Literal["euler", "semi_implicit", "rk4"] = "euler"
     """Plant integrator (spec §1.2); ``rk4`` uses ``rk4_substeps`` sub-steps."""
     rk4_substeps: int = 10
-    """Sub-steps of the RK4 plant."""
+    """Sub-steps of the RK4 plant, in [1, 100]."""
     limits: Limits = field(default_factory=Limits)
     """Input and speed limits."""
     cost: Cost = field(default_factory=Cost)
@@ -442,27 +535,35 @@ class Scenario:
     terminate_on_collision: bool = False
     """End the episode (all agents terminated) at the first physical collision."""
     max_observed_obstacles: int = 4
-    """Obstacle slots in each observation (nearest first, padded)."""
+    """Obstacle slots in each observation (nearest first, padded), in [0, 128]."""
     max_observed_robots: int = 4
-    """Nearby-robot slots in each observation (nearest first, padded)."""
+    """Nearby-robot slots in each observation (nearest first, padded), in [0, 128]."""
 
     def __post_init__(self) -> None:
-        if not self.name or not isinstance(self.name, str):
-            _fail("name", f"must be a non-empty string, got {self.name!r}")
-        _positive("dt", self.dt)
-        if self.horizon < 1:
-            _fail("horizon", f"must be >= 1, got {self.horizon}")
-        _positive("duration", self.duration)
-        if self.num_steps < 1:
-            _fail("duration", f"must be at least one step of dt = {self.dt}, got {self.duration}")
-        if self.integrator not in ("euler", "semi_implicit", "rk4"):
-            _fail("integrator", f"must be 'euler', 'semi_implicit' or 'rk4', got {self.integrator!r}")
-        if self.rk4_substeps < 1:
-            _fail("rk4_substeps", f"must be >= 1, got {self.rk4_substeps}")
-        if self.max_observed_obstacles < 0:
-            _fail("max_observed_obstacles", f"must be >= 0, got {self.max_observed_obstacles}")
-        if self.max_observed_robots < 0:
-            _fail("max_observed_robots", f"must be >= 0, got {self.max_observed_robots}")
+        if not isinstance(self.name, str) or not 1 <= len(self.name) <= MAX_NAME_CHARS:
+            _fail("name", f"must be a string of 1 to {MAX_NAME_CHARS} characters, got {_show(self.name)}")
+        for name, cls in (("formation", Formation), ("reference", Reference), ("initial", InitialCondition),
+                          ("limits", Limits), ("cost", Cost), ("safety", Safety),
+                          ("imperfections", Imperfections)):
+            if not isinstance(getattr(self, name), cls):
+                _fail(name, f"must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        _items("obstacles", self.obstacles, MAX_OBSTACLES)
+        for i, ob in enumerate(self.obstacles):
+            if not isinstance(ob, Obstacle):
+                _fail(f"obstacles[{i}]", f"must be an Obstacle, got {type(ob).__name__} {_show(ob)}")
+        _real("dt", self.dt, *DT_RANGE, "s")
+        _integer("horizon", self.horizon, 1, MAX_HORIZON, "steps")
+        _positive("duration", self.duration, MAX_DURATION, "s")
+        if not 1 <= self.num_steps <= MAX_STEPS:
+            _fail("duration", f"duration / dt must give 1 to {MAX_STEPS:,} steps, got {self.duration} / {self.dt} "
+                              f"= {self.num_steps:,}")
+        if not isinstance(self.integrator, str) or self.integrator not in ("euler", "semi_implicit", "rk4"):
+            _fail("integrator", f"must be 'euler', 'semi_implicit' or 'rk4', got {_show(self.integrator)}")
+        _integer("rk4_substeps", self.rk4_substeps, 1, MAX_RK4_SUBSTEPS)
+        if not isinstance(self.terminate_on_collision, (bool, np.bool_)):
+            _fail("terminate_on_collision", f"must be true or false, got {_show(self.terminate_on_collision)}")
+        _integer("max_observed_obstacles", self.max_observed_obstacles, 0, MAX_OBSERVED)
+        _integer("max_observed_robots", self.max_observed_robots, 0, MAX_OBSERVED)
         m = self.formation.num_robots
         if self.initial.kind == "fixed":
             if len(self.initial.poses) != m:
@@ -515,18 +616,20 @@ class Scenario:
             elif dataclasses.is_dataclass(val):
                 data[key] = to_dict(val)
             elif key == "obstacles" and val is not None:
-                data[key] = [to_dict(o) if dataclasses.is_dataclass(o) else _obstacle_dict(o) for o in val]
+                _items("obstacles", val, MAX_OBSTACLES)
+                data[key] = [to_dict(o) if dataclasses.is_dataclass(o) else _obstacle_dict(o, f"obstacles[{i}]")
+                             for i, o in enumerate(val)]
             else:
                 data[key] = val
         return from_dict(data)
 
 
-def _obstacle_dict(o: Any) -> dict:
+def _obstacle_dict(o: Any, path: str = "obstacles") -> dict:
     if isinstance(o, dict):
         return o
-    if len(o) == 3:
+    if isinstance(o, (tuple, list, np.ndarray)) and len(o) == 3:
         return {"center": [o[0], o[1]], "radius": o[2]}
-    raise ScenarioError(f"scenario field 'obstacles': expected (x, y, radius) or a table, got {o!r}")
+    _fail(path, f"expected (x, y, radius) or a table, got {type(o).__name__} {_show(o)}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -549,7 +652,7 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     args = typing.get_args(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            _fail(path, f"must be a table, got {type(value).__name__} {value!r}")
+            _fail(path, f"must be a table, got {type(value).__name__} {_show(value)}")
         return _build(tp, value, path)
     if origin is typing.Union or (sys.version_info >= (3, 10) and origin is getattr(__import__("types"), "UnionType", None)):
         if value is None and type(None) in args:
@@ -557,34 +660,38 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         inner = [a for a in args if a is not type(None)]
         return _convert(inner[0], value, path)
     if origin is Literal:
-        if value not in args:
-            _fail(path, f"must be one of {', '.join(repr(a) for a in args)}, got {value!r}")
+        if not isinstance(value, str) or value not in args:
+            _fail(path, f"must be one of {', '.join(repr(a) for a in args)}, got {_show(value)}")
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            _fail(path, f"must be an array, got {type(value).__name__} {value!r}")
+            _fail(path, f"must be an array, got {type(value).__name__} {_show(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
+            # the generic cap; each field's own (robots, obstacles, waypoints) is checked by its class
+            _items(path, value, max(MAX_ROBOTS, MAX_OBSTACLES, MAX_WAYPOINTS))
             return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             _fail(path, f"must have {len(args)} values, got {len(value)}")
         return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            _fail(path, f"must be a number, got {type(value).__name__} {value!r}")
-        return float(value)
+            _fail(path, f"must be a number, got {type(value).__name__} {_show(value)}")
+        try:
+            return float(value)
+        except OverflowError:  # an integer beyond the float range, e.g. 10**400
+            _fail(path, f"must be finite, got {_show(value)}")
     if tp is int:
+        # a float is refused even when integral: 1e308 or 2.0 in an integer field is a mistake in the file
         if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            _fail(path, f"must be an integer, got {type(value).__name__} {value!r}")
+            _fail(path, f"must be an integer, got {type(value).__name__} {_show(value)}")
         return int(value)
     if tp is bool:
         if not isinstance(value, bool):
-            _fail(path, f"must be true or false, got {type(value).__name__} {value!r}")
+            _fail(path, f"must be true or false, got {type(value).__name__} {_show(value)}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            _fail(path, f"must be a string, got {type(value).__name__} {value!r}")
+            _fail(path, f"must be a string, got {type(value).__name__} {_show(value)}")
         return value
     raise TypeError(f"unsupported field type {tp!r} at {path}")  # internal: a new field type was added
 
@@ -595,7 +702,8 @@ def _build(cls: type, data: dict, path: str) -> Any:
     prefix = f"{path}." if path else ""
     for key in data:
         if key not in names:
-            _fail(f"{prefix}{key}", f"unknown key (expected one of: {', '.join(sorted(names))})")
+            shown = key if isinstance(key, str) and len(key) <= 60 else _show(key)
+            _fail(f"{prefix}{shown}", f"unknown key (expected one of: {', '.join(sorted(names))})")
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
@@ -612,12 +720,19 @@ def _build(cls: type, data: dict, path: str) -> Any:
 
 
 def from_dict(data: dict) -> Scenario:
-    """Build and validate a :class:`Scenario` from a plain dict (as read from TOML)."""
+    """Build and validate a :class:`Scenario` from a plain dict (as read from TOML).
+
+    Raises:
+        ScenarioError: a missing, unknown, wrongly typed or out-of-range field (named in the message).
+    """
+    if not isinstance(data, dict):
+        raise ScenarioError(f"a scenario must be a table (dict), got {type(data).__name__} {_show(data)}")
     data = dict(data)
     if "formation" in data and isinstance(data["formation"], dict):
         data["formation"] = _expand_formation(data["formation"])
     if "obstacles" in data and isinstance(data["obstacles"], list):
-        data["obstacles"] = [_obstacle_dict(o) if not isinstance(o, dict) else o for o in data["obstacles"]]
+        _items("obstacles", data["obstacles"], MAX_OBSTACLES)
+        data["obstacles"] = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(data["obstacles"])]
     return _build(Scenario, data, "")
 
 
@@ -629,8 +744,9 @@ def _expand_formation(f: dict) -> dict:
         if "adjacency" in f or "pinning" in f:
             _fail("formation.graph", "give either 'graph' or 'adjacency'/'pinning', not both")
         offsets = f.get("offsets")
-        if not isinstance(offsets, list):
+        if not isinstance(offsets, (list, tuple)):
             _fail("formation.offsets", "missing (required to build a named graph)")
+        _items("formation.offsets", offsets, MAX_ROBOTS)   # before the M x M graph is built
         adj, pin = column_graph(len(offsets), graph, path="formation.graph")
         f["adjacency"], f["pinning"] = adj, pin
     return f
@@ -644,8 +760,8 @@ def column_graph(m: int, kind: str = "paper", columns: int = 2, path: str = "gra
     in its column. ``chain``: front row pinned, each robot listens only to the one ahead in its column.
     ``star``: every robot pinned, no edges.
     """
-    if kind not in ("paper", "chain", "star"):
-        _fail(path, f"must be 'paper', 'chain' or 'star', got {kind!r}")
+    if not isinstance(kind, str) or kind not in ("paper", "chain", "star"):
+        _fail(path, f"must be 'paper', 'chain' or 'star', got {_show(kind)}")
     adj = [[0] * m for _ in range(m)]
     pin = [0] * m
     for i in range(m):
@@ -706,18 +822,17 @@ def make_scenario(
         initial: an :class:`InitialCondition` or dict (default: seeded random start).
         **overrides: any other :class:`Scenario` field (``dt``, ``duration``, ``imperfections``...).
     """
-    if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < 1:
-        raise ScenarioError(f"scenario field 'num_robots': must be an integer >= 1, got {num_robots!r}")
-    if isinstance(columns, bool) or not isinstance(columns, int) or columns < 1:
-        raise ScenarioError(f"scenario field 'columns': must be an integer >= 1, got {columns!r}")
+    num_robots = _integer("num_robots", num_robots, 1, MAX_ROBOTS)
+    columns = _integer("columns", columns, 1, MAX_ROBOTS)
     _positive("lateral_spacing", lateral_spacing)
     _positive("longitudinal_spacing", longitudinal_spacing)
+    _items("obstacles", obstacles, MAX_OBSTACLES)
     offsets = column_offsets(num_robots, lateral_spacing, longitudinal_spacing, columns)
     adj, pin = column_graph(num_robots, graph, columns)
     data: dict[str, Any] = {
         "name": name or f"formation_{num_robots}",
         "formation": {"offsets": [list(o) for o in offsets], "adjacency": adj, "pinning": pin},
-        "obstacles": [_obstacle_dict(o) for o in obstacles],
+        "obstacles": [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)],
     }
     if reference is not None:
         data["reference"] = to_dict(reference) if dataclasses.is_dataclass(reference) else dict(reference)
@@ -737,11 +852,16 @@ def load_scenario(path_or_name: str | Path | Scenario) -> Scenario:
     """Load a scenario by built-in name (``"paper_sim"``, ``"paper_real"``, ...) or from a TOML file.
 
     Raises:
-        ScenarioError: unknown name, unreadable or malformed file, or any invalid field (the message
-            names the field and the value).
+        ScenarioError: unknown name, unreadable, oversized (> 16 MiB), non-UTF-8, too deeply nested or malformed
+            file, or any invalid field (the message names the field and the value).
     """
     if isinstance(path_or_name, Scenario):
         return path_or_name
+    if not isinstance(path_or_name, (str, os.PathLike)):
+        raise ScenarioError(f"a scenario is a built-in name, a .toml path or a Scenario, got "
+                            f"{type(path_or_name).__name__} {_show(path_or_name)}")
+    if "\0" in str(path_or_name):
+        raise ScenarioError(f"unknown scenario {_show(str(path_or_name))}: the name contains a NUL character")
     text_path = Path(path_or_name)
     if text_path.suffix != ".toml" and not text_path.exists():
         builtin = SCENARIO_DIR / f"{path_or_name}.toml"
@@ -752,10 +872,25 @@ def load_scenario(path_or_name: str | Path | Scenario) -> Scenario:
         text_path = builtin
     if not text_path.exists():
         raise ScenarioError(f"scenario file {str(text_path)!r} does not exist")
+    if not text_path.is_file():
+        raise ScenarioError(f"scenario file {str(text_path)!r} is not a regular file")
     try:
-        data = tomllib.loads(text_path.read_text())
+        with open(text_path, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as err:
+        raise ScenarioError(f"scenario file {str(text_path)!r} cannot be read: {err.strerror or err}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(f"scenario file {str(text_path)!r} is larger than {MAX_FILE_BYTES // 2**20} MiB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"scenario file {str(text_path)!r} is not UTF-8 text (byte {err.start})") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"scenario file {str(text_path)!r} is not valid TOML: {err}") from None
+    except RecursionError:
+        raise ScenarioError(f"scenario file {str(text_path)!r} is nested too deeply") from None
     if "name" not in data:
         data["name"] = text_path.stem
     return from_dict(data)
