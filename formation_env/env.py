@@ -15,9 +15,60 @@ from . import formation as _fm
 from .constraints import _DENSE_MAX
 from .kinematics import integrate, wrap_angle
 from .model import FormationModel
-from .scenario import Scenario, ScenarioError, load_scenario
+from .scenario import Scenario, ScenarioError, _show, load_scenario
 
-__all__ = ["FormationEnv", "WorldState"]
+__all__ = ["FormationEnv", "WorldState", "check_reset_args", "real_array"]
+
+_REAL_KINDS = "fiu"       # numpy dtype kinds taken as numbers: float, signed and unsigned integer
+
+
+def real_array(value: Any, what: str) -> np.ndarray:
+    """``value`` as a float64 array, refusing anything that is not plainly real numbers.
+
+    Booleans, complex numbers (whose imaginary part a float conversion would drop), strings, datetimes,
+    objects and Python integers beyond the float range raise instead of being converted.
+
+    Args:
+        value: an array or a (nested) list/tuple of Python or numpy real numbers.
+        what: the name used in the error, e.g. ``"action of agent 'robot_1'"``.
+
+    Raises:
+        ValueError: naming ``what``, the offending type and value.
+    """
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            if isinstance(v, (list, tuple)):
+                real_array(v, what)
+            elif isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{what} must be real numbers, got an element of type {type(v).__name__}: "
+                                 f"{_show(value)}")
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"{what} is not an array of real numbers ({err}): {_show(value)}") from None
+    if arr.dtype.kind not in _REAL_KINDS:
+        why = "out of the float range" if arr.dtype.kind == "O" and isinstance(value, (list, tuple)) else "not real"
+        raise ValueError(f"{what} must be real numbers, got dtype {arr.dtype} ({why}): {_show(value)}")
+    return arr.astype(np.float64, copy=False)
+
+
+def check_reset_args(seed: Any, options: Any) -> int | None:
+    """Validate ``reset(seed, options)`` as Gymnasium does; returns the seed as a Python int (or None).
+
+    Raises:
+        TypeError: ``seed`` is not None or an integer (Python or numpy; bools, floats, strings and arrays are
+            refused), or ``options`` is not None or a dict.
+        ValueError: ``seed`` is negative.
+    """
+    if seed is not None:
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+            raise TypeError(f"seed must be None or a non-negative integer, got {type(seed).__name__} {_show(seed)}")
+        if seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
+        seed = int(seed)
+    if options is not None and not isinstance(options, dict):
+        raise TypeError(f"options must be None or a dict, got {type(options).__name__} {_show(options)}")
+    return seed
 
 
 @dataclass(frozen=True)
@@ -63,8 +114,9 @@ class FormationEnv(ParallelEnv):
     | 1 | yaw rate ω | rad/s | ±3 |
 
     Out-of-range actions are clipped to the bounds (the clipped value is what the plant and the reward
-    see). NaN/inf, a wrong shape, a missing or an unknown agent raise ``ValueError`` naming the agent,
-    and leave the state unchanged.
+    see). NaN/inf, values beyond the float range, non-real types (bool, complex, str, datetime, object), a
+    wrong shape, a missing or an unknown agent raise ``ValueError`` naming the agent, and leave the state and
+    the random generator unchanged.
 
     ## Observation Space
 
@@ -108,6 +160,11 @@ class FormationEnv(ParallelEnv):
     The scenario's ``initial``: fixed poses, or a seeded random draw around the slots with rejection of
     starts closer than ``min_robot_distance`` to another robot or ``min_obstacle_distance`` to an obstacle.
     The leader starts at ``reference.start`` with speed ``reference.speed``.
+
+    ``reset(seed=None, options=None)``: ``seed`` is None (continue the current generator) or a non-negative
+    integer (Python or numpy); another type raises ``TypeError``, a negative one ``ValueError``, both naming
+    ``seed``. No options are used: ``options`` must be None or a dict (its keys are ignored; PettingZoo's
+    ``parallel_api_test`` passes one), anything else raises ``TypeError``.
 
     ## Episode End
 
@@ -210,6 +267,7 @@ class FormationEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, seed: int | None = None, options: dict | None = None):
+        seed = check_reset_args(seed, options)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._k = 0
@@ -263,15 +321,21 @@ class FormationEnv(ParallelEnv):
         return out
 
     def _actions_to_array(self, actions: dict) -> np.ndarray:
-        # Fast path for a complete, well-formed dict: one conversion; anything else takes the checked path
-        # below, which names the offending agent.
+        # Fast path for a complete dict of real-valued numpy arrays: a dtype-kind check per agent and one
+        # conversion; anything else (lists, other types, bad values) takes the checked path below, which names
+        # the offending agent.
         if isinstance(actions, dict) and len(actions) == len(self._index):
             try:
-                u = np.array([actions[a] for a in self.possible_agents], dtype=float)
-            except (KeyError, TypeError, ValueError):
-                u = None
-            if u is not None and u.shape == self._u_shape and np.isfinite(u).all():
-                return u
+                rows = [actions[a] for a in self.possible_agents]
+            except KeyError:
+                rows = None
+            if rows is not None and all(type(r) is np.ndarray and r.dtype.kind in _REAL_KINDS for r in rows):
+                try:
+                    u = np.array(rows, dtype=float)
+                except ValueError:                      # ragged shapes
+                    u = None
+                if u is not None and u.shape == self._u_shape and np.isfinite(u).all():
+                    return u
         return self._actions_to_array_checked(actions)
 
     def _actions_to_array_checked(self, actions: dict) -> np.ndarray:
@@ -279,23 +343,20 @@ class FormationEnv(ParallelEnv):
             raise ValueError(f"actions must be a dict agent -> (2,) array, got {type(actions).__name__}")
         unknown = [a for a in actions if a not in self._index]
         if unknown:
-            raise ValueError(f"unknown agent {unknown[0]!r} in actions; agents are {self.possible_agents[0]} .. "
+            raise ValueError(f"unknown agent {_show(unknown[0])} in actions; agents are {self.possible_agents[0]} .. "
                              f"{self.possible_agents[-1]}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"no action for agent {missing[0]!r} (every live agent must act each step)")
         u = np.empty((self.model.num_robots, 2))
         for a, i in self._index.items():  # building the (M, 2) array from the PettingZoo dict
-            try:
-                ai = np.asarray(actions[a], dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"action of agent {a!r} is not numeric: {actions[a]!r}") from None
+            ai = real_array(actions[a], f"action of agent {a!r}")
             if ai.shape != (2,):
                 raise ValueError(f"action of agent {a!r} must have shape (2,) = (a, omega), got {ai.shape}")
             u[i] = ai
         if not np.all(np.isfinite(u)):
             bad = self.possible_agents[int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])]
-            raise ValueError(f"action of agent {bad!r} is not finite: {actions[bad]!r}")
+            raise ValueError(f"action of agent {bad!r} is not finite: {_show(actions[bad])}")
         return u
 
     def step(self, actions: dict):

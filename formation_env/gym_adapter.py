@@ -13,7 +13,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .env import FormationEnv
+from .env import FormationEnv, check_reset_args, real_array
 from .scenario import Scenario
 
 __all__ = ["CentralizedFormationEnv"]
@@ -41,7 +41,9 @@ class CentralizedFormationEnv(gymnasium.Env):
     | 2i + 1 | yaw rate ω of robot i+1 | rad/s | ±3 |
 
     Out-of-range values are clipped by the ParallelEnv. A NaN/inf entry raises the ParallelEnv's
-    ``ValueError`` naming the robot; an action with other than 2 M entries raises ``ValueError``.
+    ``ValueError`` naming the robot; an action with other than 2 M entries, or one that is not real numbers
+    (bool, complex, str, datetime, object, beyond the float range), raises ``ValueError`` naming ``action``;
+    the state is unchanged.
 
     ## Observation Space
 
@@ -66,7 +68,9 @@ class CentralizedFormationEnv(gymnasium.Env):
 
     The scenario's initial condition, as :class:`FormationEnv`. ``reset(seed=s)`` resets the ParallelEnv with
     the same seed, so the adapter and ``FormationEnv.reset(seed=s)`` start identically; ``reset()`` without a
-    seed continues the random stream (the first unseeded reset draws a seed from ``self.np_random``).
+    seed continues the random stream (the first unseeded reset draws a seed from ``self.np_random``). ``seed``
+    and ``options`` are checked as :class:`FormationEnv` checks them (``TypeError`` / ``ValueError`` naming
+    ``seed``; ``options`` None or a dict, unused).
 
     ## Episode End
 
@@ -117,6 +121,7 @@ class CentralizedFormationEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode: joint observation (M D,) and info (see the class docstring)."""
+        seed = check_reset_args(seed, options)      # numpy integers become ints, which Gymnasium requires
         super().reset(seed=seed)
         if seed is None and not self._seeded:
             # never seeded: derive the ParallelEnv's seed from Gymnasium's (entropy-seeded) generator
@@ -127,7 +132,7 @@ class CentralizedFormationEnv(gymnasium.Env):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the joint action (2 M,): joint observation, summed reward, terminated, truncated, info."""
-        u = np.asarray(action, dtype=float)
+        u = real_array(action, "action")
         if u.size != 2 * len(self.agents):
             raise ValueError(f"action must have shape ({2 * len(self.agents)},) = (a, omega) per robot, "
                              f"got {u.shape}")
