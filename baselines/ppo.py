@@ -25,18 +25,23 @@ Usage::
 
 from __future__ import annotations
 
+import io
+import json
 import math
 import os
+import zipfile
 from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
 from pettingzoo import ParallelEnv
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecMonitor
 
 from formation_env import FormationEnv, Obstacle, Scenario, load_scenario, wrap_angle
@@ -45,7 +50,7 @@ from .sb3_vec_env import ParallelVecEnv
 from .shaping import ShapedReward, Shaping
 
 __all__ = ["FEATURES_VERSION", "PPOController", "RandomObstacleEnv", "TqdmCallback", "build_ppo", "feature_size",
-           "lane_obstacles", "policy_features", "train_centralized", "train_ppo", "training_vec_env"]
+           "lane_obstacles", "load_policy", "policy_features", "train_centralized", "train_ppo", "training_vec_env"]
 
 FEATURES_VERSION = "policy_features-v1"
 """Stored on trained models (``model.formation_features``); bump when :func:`policy_features` changes."""
@@ -311,6 +316,122 @@ def train_ppo(scenario: str | os.PathLike | Scenario, timesteps: int, *, seed: i
     return model
 
 
+# ---------------------------------------------------------------------------------------------- loading
+MAX_MODEL_BYTES = 64 * 2**20
+"""Largest model zip (and largest ``policy.pth`` inside it) read by :func:`load_policy` (the 64x64 nets are ~100 KB)."""
+MAX_DATA_BYTES = 4 * 2**20
+"""Largest ``data`` (JSON) entry read."""
+_MAX_LAYERS, _MAX_WIDTH = 8, 4096
+
+
+def _read_entry(archive: zipfile.ZipFile, name: str, limit: int) -> bytes:
+    if name not in archive.namelist():
+        raise ValueError(f"it has no '{name}' entry (not a Stable-Baselines3 model zip)")
+    if archive.getinfo(name).file_size > limit:
+        raise ValueError(f"its '{name}' entry is larger than {limit // 2**20} MiB")
+    with archive.open(name) as fh:
+        raw = fh.read(limit + 1)             # the header's size can lie: never read more than the cap
+    if len(raw) > limit:
+        raise ValueError(f"its '{name}' entry is larger than {limit // 2**20} MiB")
+    return raw
+
+
+def _net_arch(data: dict) -> dict[str, list[int]]:
+    """The plain-JSON ``net_arch`` of the saved ``policy_kwargs`` (default: the 64x64 nets of :func:`build_ppo`)."""
+    kwargs = data.get("policy_kwargs", {})
+    if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
+        raise ValueError("its policy_kwargs are not plain JSON (custom policy classes or activations are not "
+                         "loaded: that would need unpickling)")
+    unknown = set(kwargs) - {"net_arch"}
+    if unknown:
+        raise ValueError(f"its policy_kwargs have settings this loader does not rebuild: {sorted(unknown)}")
+    arch = kwargs.get("net_arch", _default_ppo_kwargs(1)["policy_kwargs"]["net_arch"])
+    if isinstance(arch, list):
+        arch = {"pi": arch, "vf": arch}
+    if not (isinstance(arch, dict) and set(arch) == {"pi", "vf"}
+            and all(isinstance(v, list) and len(v) <= _MAX_LAYERS for v in arch.values())
+            and all(isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= _MAX_WIDTH
+                    for v in arch.values() for w in v)):
+        raise ValueError(f"its net_arch must be {{'pi': [...], 'vf': [...]}} of at most {_MAX_LAYERS} layer "
+                         f"widths in [1, {_MAX_WIDTH}], got {str(arch)[:80]}")
+    return {"pi": list(arch["pi"]), "vf": list(arch["vf"])}
+
+
+def load_policy(path: str | os.PathLike, model) -> ActorCriticPolicy:
+    """Load the policy of a model zip written by ``PPO.save`` (:func:`train_ppo`), without unpickling anything.
+
+    ``PPO.load`` unpickles the ``:serialized:`` entries of the zip's ``data`` file, so a crafted file runs code.
+    This reads only plain JSON from ``data`` (``formation_features``, ``use_sde``, ``policy_kwargs.net_arch``),
+    never decodes a ``:serialized:`` entry, rebuilds SB3's ``ActorCriticPolicy`` (the ``"MlpPolicy"`` of
+    :func:`build_ppo`) for this env's feature and action sizes, and loads ``policy.pth`` with
+    ``torch.load(weights_only=True)``; every tensor must have the key, shape and dtype (float32) of the rebuilt
+    policy and be finite.
+
+    Args:
+        path: the ``.zip`` (``model.save("ppo")`` writes ``ppo.zip``; either name is accepted).
+        model: ``env.model`` of the env the policy will act in.
+
+    Returns:
+        The policy, in evaluation mode, on the CPU.
+
+    Raises:
+        ValueError: the file is missing, too large, not a zip, truncated or corrupt, not an SB3 PPO model, made
+            by a custom policy, trained on other features, or its weights do not fit this env (the message
+            says what is wrong; the caller names the file).
+    """
+    p = Path(path)
+    if not p.exists() and Path(f"{path}.zip").exists():
+        p = Path(f"{path}.zip")
+    if not p.is_file():
+        raise ValueError(f"PPO model file {str(path)!r} does not exist")
+    f = feature_size(model.observation)
+    try:
+        if p.stat().st_size > MAX_MODEL_BYTES:
+            raise ValueError(f"it is larger than {MAX_MODEL_BYTES // 2**20} MiB")
+        with zipfile.ZipFile(p) as archive:
+            try:
+                data = json.loads(_read_entry(archive, "data", MAX_DATA_BYTES).decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise ValueError(f"its 'data' entry is not JSON text ({err})") from None
+            if not isinstance(data, dict):
+                raise ValueError(f"its 'data' entry is a JSON {type(data).__name__}, not an object")
+            version = data.get("formation_features", FEATURES_VERSION)
+            if version != FEATURES_VERSION:
+                raise ValueError(f"it was trained on features {str(version)[:60]!r}, this code computes "
+                                 f"{FEATURES_VERSION!r}; retrain it")
+            if data.get("use_sde", False) is not False:
+                raise ValueError("it uses state-dependent exploration (use_sde), which this loader does not rebuild")
+            arch = _net_arch(data)
+            weights = torch.load(io.BytesIO(_read_entry(archive, "policy.pth", MAX_MODEL_BYTES)),
+                                 map_location="cpu", weights_only=True)
+        obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (f,), dtype=np.float32)
+        act_space = gymnasium.spaces.Box(-model.u_max.astype(np.float32), model.u_max.astype(np.float32),
+                                         dtype=np.float32)
+        policy = ActorCriticPolicy(obs_space, act_space, lambda _: 0.0, net_arch=arch)
+        want = policy.state_dict()
+        if not isinstance(weights, dict) or set(weights) != set(want):
+            got = sorted(weights)[:6] if isinstance(weights, dict) else type(weights).__name__
+            raise ValueError(f"its policy.pth does not hold the weights of an MlpPolicy with net_arch {arch} "
+                             f"(got {got})")
+        for key, ref in want.items():
+            w = weights[key]
+            if not isinstance(w, torch.Tensor) or w.dtype != ref.dtype or w.shape != ref.shape:
+                what = f"{w.dtype} {tuple(w.shape)}" if isinstance(w, torch.Tensor) else type(w).__name__
+                raise ValueError(f"weight {key!r} is {what}, expected {ref.dtype} {tuple(ref.shape)} (scenario "
+                                 f"{model.scenario_name!r}: {f} policy features; max in-degree, "
+                                 "max_observed_robots, max_observed_obstacles must match the training scenario)")
+            if not torch.isfinite(w).all():
+                raise ValueError(f"weight {key!r} is not finite")
+        policy.load_state_dict(weights)
+    except ValueError:
+        raise
+    except Exception as err:  # noqa: BLE001 - an outside file: whatever its parsers raise means "not a valid model"
+        raise ValueError(f"not a readable Stable-Baselines3 model zip ({type(err).__name__}: "
+                         f"{str(err)[:120]})") from None
+    policy.set_training_mode(False)
+    return policy
+
+
 # ---------------------------------------------------------------------------------------------- controller
 class PPOController:
     """A trained shared PPO policy as a :class:`formation_env.evaluation.Controller`.
@@ -320,25 +441,25 @@ class PPOController:
     saturated to the env's input bounds.
 
     Args:
-        model_or_path: a ``stable_baselines3.PPO`` or the path of one saved with ``model.save``.
+        model_or_path: a ``stable_baselines3.PPO`` or the path of one saved with ``model.save`` (loaded by
+            :func:`load_policy`, which unpickles nothing).
         env: the env it will act in (only ``env.model`` is read: agents, observation layout, input bounds).
 
     Raises:
         ValueError: the policy's input size does not match this env's features (a different scenario
-            layout: max in-degree, observed robots or obstacles).
+            layout: max in-degree, observed robots or obstacles), or the file is not a valid model.
     """
 
     name = "ppo"
 
     def __init__(self, model_or_path, env) -> None:
-        if isinstance(model_or_path, (str, os.PathLike)):
-            if not Path(model_or_path).exists() and not Path(f"{model_or_path}.zip").exists():
-                raise ValueError(f"PPO model file {str(model_or_path)!r} does not exist")
-            model_or_path = PPO.load(model_or_path, device="cpu")
-        self.policy_model = model_or_path
         self.model = env.model
         self.agents = list(env.model.agents)
         self.layout = env.model.observation
+        if isinstance(model_or_path, (str, os.PathLike)):
+            self.policy = load_policy(model_or_path, env.model)
+            return
+        self.policy = model_or_path.policy
         version = getattr(model_or_path, "formation_features", FEATURES_VERSION)
         if version != FEATURES_VERSION:
             raise ValueError(f"the model was trained on features {version!r}, this code computes "
@@ -360,7 +481,7 @@ class PPOController:
         agents = [a for a in self.agents if a in observations]
         obs = np.stack([observations[a] for a in agents])
         feats = policy_features(self.layout, obs).astype(np.float32)
-        u, _ = self.policy_model.predict(feats, deterministic=True)
+        u, _ = self.policy.predict(feats, deterministic=True)
         u = self.model.saturate(np.asarray(u, dtype=float))
         return dict(zip(agents, u))
 

@@ -369,6 +369,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {args.out!r} exists and is not a directory")
     scn = formation_env.load_scenario(args.scenario)
+    if ppo_model is not None and "ppo" in names:
+        _make_ppo(formation_env.parallel_env(scn), None, ppo_model)   # a bad model file: one line, before any run
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy))
