@@ -163,8 +163,8 @@ def _point(path: str, value: Any, what: str, bounds: Sequence[tuple[float, str]]
     """Check a fixed-length vector ``what`` (e.g. "(px, py)"): component c finite with |x| <= bounds[c][0]."""
     if not isinstance(value, (tuple, list, np.ndarray)) or len(value) != len(bounds):
         _fail(path, f"must be {what}, got {_show(value)}")
-    for c, (bound, unit) in zip(value, bounds):
-        _finite(path, c, bound, unit)
+    for i, (c, (bound, unit)) in enumerate(zip(value, bounds)):
+        _finite(f"{path}[{i}]", c, bound, unit)
 
 
 _XY = ((MAX_COORD, "m"), (MAX_COORD, "m"))
