@@ -702,7 +702,7 @@ def _build(cls: type, data: dict, path: str) -> Any:
     prefix = f"{path}." if path else ""
     for key in data:
         if key not in names:
-            shown = key if isinstance(key, str) and len(key) <= 60 else _show(key)
+            shown = key if isinstance(key, str) and key.isprintable() and len(key) <= 60 else _show(key)
             _fail(f"{prefix}{shown}", f"unknown key (expected one of: {', '.join(sorted(names))})")
     kwargs = {}
     for f in dataclasses.fields(cls):

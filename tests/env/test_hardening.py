@@ -187,3 +187,10 @@ def test_soak_script_runs(capsys):
     assert soak.main(["--steps", "1300", "--every", "400"]) == 0
     out = capsys.readouterr().out
     assert "non-finite steps (observation, reward or cost): 0" in out and "PASS" in out
+
+
+def test_an_unknown_key_with_a_newline_stays_on_one_line():
+    """Found by the fuzz suite: the key was printed raw."""
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("paper_sim").replace(imperfections={"\n": None})
+    assert "\n" not in str(err.value) and "'imperfections.'\\n''" in str(err.value)

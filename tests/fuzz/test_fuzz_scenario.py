@@ -93,16 +93,21 @@ def _check_error(err: ScenarioError) -> None:
     assert msg.startswith(("scenario field '", "a scenario must be", "scenario file ")), msg
 
 
-@given(data=mutated())
-def test_scenario_dicts(data):
+def _build_or_documented_error(build) -> None:
+    """``build()`` gives a working scenario or raises the documented ScenarioError; nothing else escapes."""
     try:
-        scn = from_dict(data)
+        scn = build()
     except ScenarioError as err:
         event("rejected")
         _check_error(err)
         return
     event("accepted")
     _check_accepted(scn)
+
+
+@given(data=mutated())
+def test_scenario_dicts(data):
+    _build_or_documented_error(lambda: from_dict(data))
 
 
 @given(field=st.sampled_from(["dt", "duration", "horizon", "rk4_substeps", "max_observed_robots",
@@ -154,11 +159,4 @@ def toml_texts(draw):
 def test_scenario_toml_text(raw):
     path = TMP / "fuzz.toml"
     path.write_bytes(raw)
-    try:
-        scn = load_scenario(path)
-    except ScenarioError as err:
-        event("rejected")
-        _check_error(err)
-        return
-    event("accepted")
-    _check_accepted(scn)
+    _build_or_documented_error(lambda: load_scenario(path))
