@@ -207,6 +207,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         print(f"{PROG}: note: 'ppo' is not among --controllers; --ppo-model ignored", file=sys.stderr)
     scn = formation_env.load_scenario(args.scenario)
     out = report.prepare_out_dir(args.out)
+    if ppo_model is not None and "ppo" in names:
+        # a bad model file is one line before any run, not a failure in a worker
+        registry.build("ppo", formation_env.parallel_env(scn), {"policy": ppo_model})
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy))
