@@ -17,7 +17,7 @@ pytest.importorskip("stable_baselines3")
 
 from baselines.ppo import PPOController, build_ppo, load_policy  # noqa: E402
 from formation_env import FormationEnv, make_scenario  # noqa: E402
-from sldmpc_agents.cli import main  # noqa: E402
+from baselines.cli import main  # noqa: E402
 
 
 class _Touch:
