@@ -76,7 +76,8 @@ class BarrierValues:
 
 def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partners: np.ndarray,
                      partner_mask: np.ndarray, lookahead: float, delta: float,
-                     feature_ranges: tuple[float, float] | None = None) -> BarrierValues:
+                     feature_ranges: tuple[float, float] | None = None, robot_buffer: float = 0.0,
+                     constraints=None) -> BarrierValues:
     """B_i and ∇_x B_i for every robot (vectorised over robots and constraints).
 
     All constraints of a robot — obstacles at its position, obstacles at its look-ahead point, the robots of
@@ -94,8 +95,12 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         delta: relaxation threshold δ.
         feature_ranges: (obstacle, robot) ranges of the actor's relative features (:mod:`sldmpc_agents.features`),
             computed from the same distances; None: no features.
+        robot_buffer: subtracted from the inter-robot margins in ``min_s`` (a guard that keeps robots further
+            apart than their constraint: the other robot's plan can still change, an obstacle's cannot).
+        constraints: the obstacles to consider (a subset of ``model.constraints`` that cannot matter otherwise
+            is left out for speed); default all.
     """
-    cons = model.constraints
+    cons = model.constraints if constraints is None else constraints
     m = q.shape[0]
     th = q[:, 2]
     c, sn = np.cos(th), np.sin(th)
@@ -137,7 +142,9 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     if k and lookahead > 0:
         min_s = s[:, :k].min(axis=1)
         if npart:
-            min_s = np.minimum(min_s, s[:, 2 * k:].min(axis=1))
+            min_s = np.minimum(min_s, s[:, 2 * k:].min(axis=1) - robot_buffer)
+    elif npart and robot_buffer:
+        min_s = np.minimum(s[:, :s.shape[1] - npart].min(axis=1, initial=np.inf), s[:, -npart:].min(axis=1) - robot_buffer)
     else:
         min_s = s.min(axis=1)
     if not db.any():

@@ -100,6 +100,10 @@ class SLDMPCConfig:
     """The actor's time-to-go features ρ·z inside the horizon (spec §4.2). False: the descent learner predicts
     with the stationary policy it applies (ρ = 1 at every stage), so J̄_N is the closed-loop cost of the next
     N steps under the current weights."""
+    guard_robot_buffer: float = 0.15
+    """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
+    rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
+    change before the prediction comes true; obstacles do not move and keep s > 0."""
     reset_to_initial: bool = True
     """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
     (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""
@@ -118,6 +122,8 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.delta must be in (0, 1), got {self.delta!r}")
         if self.learner not in ("descent", "paper", "none"):
             raise ValueError(f"SLDMPCConfig.learner must be 'descent', 'paper' or 'none', got {self.learner!r}")
+        if not 0 <= self.guard_robot_buffer < 1:
+            raise ValueError(f"SLDMPCConfig.guard_robot_buffer must be in [0, 1), got {self.guard_robot_buffer!r}")
         for name in ("feature_range_obstacle", "feature_range_robot", "trust_radius", "trust_radius_max"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")

@@ -363,30 +363,47 @@ class DescentLearner(TeamLearner):
         return None
 
     # ------------------------------------------------------------------ the guard's last resorts
+    def _in_front(self, pose: np.ndarray) -> np.ndarray:
+        """(M, C) whether each collision partner is in front of the robot (within ±70° of its heading),
+        from its own heading and the partner's sensed position."""
+        partners = self.net.gather("collision", pose[:, :2])
+        d = partners - pose[:, None, :2]
+        h = np.stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])), axis=-1)
+        dist = np.sqrt((d * d).sum(-1))
+        return (self.net.partner_mask > 0) & ((d * h[:, None]).sum(-1) > 0.35 * np.maximum(dist, 1e-9))
+
     def _resolve(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
-        """When even u⁰ is predicted unsafe: the flagged robots weaken their formation term (so the barrier
-        term dominates); if that is not enough, in every flagged pair only the robot behind yields (brakes)
-        and the one ahead goes on, so a conflict resolves instead of halting the formation; braking every
-        flagged robot is the last resort. The choice holds for this step only: the next step starts again
-        from the learned policy."""
+        """When even u⁰ is predicted unsafe, resolve the conflict instead of halting everyone: first, in every
+        flagged pair of robots only the one behind (lower formation priority) yields — brakes — while the one
+        ahead goes on with its policy; then the robots still flagged (by obstacles) weaken their formation term
+        so that the barrier term dominates. No robot that is ahead in a conflict is ever made to stop, so a
+        chaser can always be outrun and a conflict always has a robot that keeps moving. The choice holds for
+        this step only: the next step starts again from the learned policy."""
         self.w = w0
-        bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
-        flagged = bad.copy()
+        flagged = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
         alpha = np.ones(self.m)
         brake = np.zeros(self.m, dtype=bool)
         partners, valid = self.net.partner_index, self.net.partner_mask > 0
-        for level in (0.5, 0.0, "yield", "brake"):
+        safe_idx = np.maximum(partners, 0)
+        for level in ("yield", 0.5, 0.0):
             if level == "yield":
-                # a flagged robot yields to a flagged partner of higher priority (further ahead)
-                pr = np.where(valid, self.rank[np.maximum(partners, 0)], self.m)
-                pf = np.where(valid, flagged[np.maximum(partners, 0)], False)
-                yields = flagged & np.any(pf & (pr < self.rank[:, None]), axis=1)
+                # A flagged robot yields to a flagged partner that is in front of it (it is the chaser); when
+                # each is in front of the other (head-on), the one lower in the formation order yields.
+                ahead = self._in_front(ctx.pose)
+                ahead_back = np.zeros_like(ahead)          # whether I am in front of my partner (its view)
+                for c in range(partners.shape[1]):
+                    j = safe_idx[:, c]
+                    back = (self.net.partner_index[j] == np.arange(self.m)[:, None]) & ahead[j]
+                    ahead_back[:, c] = back.any(axis=1)
+                pf = valid & flagged[safe_idx]
+                yields = flagged & np.any(pf & ahead & (~ahead_back | (self.rank[safe_idx] < self.rank[:, None])),
+                                          axis=1)
+                if not yields.any():
+                    continue
                 brake = brake | yields
                 self.stats["guard_yields"] += int(yields.sum())
-            elif level == "brake":
-                brake = brake | flagged
             else:
-                alpha = np.where(flagged, level, alpha)
+                alpha = np.where(flagged & ~brake, level, alpha)
             margins = self.rollout(ctx, w0, backup=(alpha, brake)).margins
             bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
             if not bad.any():

@@ -15,7 +15,7 @@ Per robot i (spec §4.2-4.5), with z = x_Ni / s_x and ρ = (k + N − τ)/N:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -121,6 +121,9 @@ class TeamLearner:
         self.w = self.initial.copy() if weights is None else weights.copy()
         if self.w.obstacle is None:
             self.w.obstacle = np.zeros_like(self.initial.obstacle)
+        self._subsets: dict = {}
+        self._step_cons = model.constraints
+        self._robot_buffer = config.guard_robot_buffer if config.learner != "paper" else 0.0
         self._features = config.obstacle_features and config.barrier_policy
         self._feature_ranges = (config.feature_range_obstacle, config.feature_range_robot) if self._features \
             else None
@@ -181,7 +184,7 @@ class TeamLearner:
         partners = self.net.gather("collision", q[:, :2])
         if self.cfg.barrier_policy:
             return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                                    self.cfg.delta, self._feature_ranges)
+                                    self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons)
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.
@@ -282,11 +285,42 @@ class TeamLearner:
             np.minimum(worst, bar.min_s, out=worst)
         return worst
 
+    def _near_constraints(self, pose: np.ndarray):
+        """The obstacles any robot could reach within the horizon (activation radius, look-ahead, feature range
+        and the distance it can travel), as a subset of the published constraints; every other obstacle has
+        zero barrier, gradient and features at every predicted stage of this step, so leaving it out changes
+        nothing but the time."""
+        cons = self.model.constraints
+        if cons.num_obstacles == 0:
+            return cons
+        t = self.horizon * self.model.dt
+        travel = (np.abs(pose[:, 3]).max() + 0.5 * self.model.u_max[0] * t) * t
+        reach = cons.obstacle_activation_radii + self.cfg.lookahead + travel + \
+            max(self.cfg.feature_range_obstacle - (cons.obstacle_activation_radii.min() -
+                                                   cons.obstacle_constraint_radii.max()), 0.0) + 1e-6
+        diff = pose[:, None, :2] - cons.obstacle_centers[None]
+        near = ((diff * diff).sum(-1) < reach * reach).any(axis=0)
+        key = near.tobytes()
+        hit = self._subsets.get(key)
+        if hit is None:
+            if near.all():
+                hit = cons
+            else:
+                hit = replace(cons, obstacle_centers=cons.obstacle_centers[near],
+                              obstacle_radii=cons.obstacle_radii[near],
+                              obstacle_constraint_radii=cons.obstacle_constraint_radii[near],
+                              obstacle_activation_radii=cons.obstacle_activation_radii[near])
+            if len(self._subsets) > 256:
+                self._subsets.clear()
+            self._subsets[key] = hit
+        return hit
+
     def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
         """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied
         control of a step, so exchanged and computed once per step (cached on the context)."""
         hit = ctx.__dict__.get("_stage0")
         if hit is None:
+            self._step_cons = self._near_constraints(ctx.pose)
             hit = (self._neigh(ctx.error), self._barrier(ctx.pose, ctx.error, ctx.plan[0]))
             ctx.__dict__["_stage0"] = hit
         return hit
