@@ -104,6 +104,12 @@ class SLDMPCConfig:
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
     change before the prediction comes true; obstacles do not move and keep s > 0."""
+    plan_iterations: int = 10
+    """Guard: descent iterations of the open-loop conflict plan tried when even u⁰ is predicted unsafe."""
+    plan_barrier_weight: float = 50.0
+    """Guard: barrier weight μ of the conflict plan's cost (large: the plan is about getting apart first)."""
+    yield_yaw_rate: float = 1.0
+    """Yaw rate [rad/s] of a robot that yields to a robot in front of it (it brakes and steps aside to pass)."""
     reset_to_initial: bool = True
     """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
     (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""

@@ -72,6 +72,7 @@ class DescentLearner(TeamLearner):
         order = np.lexsort((np.arange(self.m), -model.offsets[:, 0]))
         self.rank = np.empty(self.m, dtype=int)
         self.rank[order] = np.arange(self.m)
+        self._last_plan: tuple[int, np.ndarray] | None = None
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every learning step (after = before when nothing was accepted)."""
         self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
@@ -79,12 +80,15 @@ class DescentLearner(TeamLearner):
 
     # ------------------------------------------------------------------ prediction
     def rollout(self, ctx: StepContext, w: Weights | None = None, record: bool = False,
-                backup: tuple[np.ndarray, np.ndarray] | None = None, perturb: np.ndarray | None = None) -> Rollout:
+                backup: tuple[np.ndarray, np.ndarray] | None = None, perturb: np.ndarray | None = None,
+                sequence: np.ndarray | None = None, mu: float | None = None) -> Rollout:
         """Predict the horizon with weights ``w`` (default: the current ones) and cost it; ``perturb``
-        (N, M, 2) is added to the policy's unsaturated output at each stage (for gradient checks)."""
+        (N, M, 2) is added to the policy's unsaturated output at each stage (for gradient checks);
+        ``sequence`` (N, M, 2) replaces the policy by these inputs (an open-loop plan)."""
         w = self.w if w is None else w
         self.stats["forward_rollouts"] += 1
-        mu, r, nhor = self.cfg.mu, self.r, self.horizon
+        mu = self.cfg.mu if mu is None else mu
+        r, nhor = self.r, self.horizon
         q, x = ctx.pose, ctx.error
         xn, bar = self._stage0(ctx)
         cost = np.zeros(self.m)
@@ -94,7 +98,11 @@ class DescentLearner(TeamLearner):
             out.q, out.x, out.bars, out.u, out.pre, out.sig = [q], [x], [bar], [], [], []
         for l in range(nhor):
             rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
-            u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True)
+            if sequence is not None:
+                u = pre = sequence[l]
+                sig = None
+            else:
+                u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True)
             if perturb is not None:
                 pre = pre + perturb[l]
                 u = self.model.saturate(pre)
@@ -137,7 +145,7 @@ class DescentLearner(TeamLearner):
 
     # ------------------------------------------------------------------ adjoint
     def _state_gradient(self, q: np.ndarray, x: np.ndarray, bar, terminal: bool,
-                        gx_extra: np.ndarray | None = None) -> np.ndarray:
+                        gx_extra: np.ndarray | None = None, mu: float | None = None) -> np.ndarray:
         """∂c/∂q_i (M, 4) of one stage's team cost c = Σ_j (state term of x_j + μ B_j), with the neighbours'
         parts received over reverse graph and collision links; ``gx_extra`` (M, 4) adds further sensitivities
         of the cost to each x_j (the policy's feedback) to be mapped the same way."""
@@ -155,7 +163,7 @@ class DescentLearner(TeamLearner):
         g[:, 2] = gx[:, 0] * x[:, 1] - gx[:, 1] * x[:, 0] - gx[:, 2]
         g[:, 3] = -gx[:, 3]
         if bar.grad_pos is not None:
-            mu = self.cfg.mu
+            mu = self.cfg.mu if mu is None else mu
             g[:, :2] += mu * bar.grad_pos
             g[:, 2] += mu * bar.grad_theta
             if bar.pair_grad is not None:
@@ -163,7 +171,7 @@ class DescentLearner(TeamLearner):
         return g
 
     def gradient(self, ctx: StepContext, ro: Rollout, w: Weights | None = None,
-                 closed_loop: bool = False) -> np.ndarray:
+                 closed_loop: bool = False, mu: float | None = None) -> np.ndarray:
         """∂J̄_N/∂u_i(l) (N, M, 2) of a recorded rollout.
 
         ``closed_loop=False``: the inputs held as an open-loop sequence. ``closed_loop=True``: the gradient with
@@ -175,7 +183,7 @@ class DescentLearner(TeamLearner):
         """
         w = self.w if w is None else w
         dt, nhor, sx = self.model.dt, self.horizon, self.cfg.scale_x
-        lam = self._state_gradient(ro.q[nhor], ro.x[nhor], ro.bars[nhor], terminal=True)
+        lam = self._state_gradient(ro.q[nhor], ro.x[nhor], ro.bars[nhor], terminal=True, mu=mu)
         grad = np.empty((nhor, self.m, 2))
         two_r = 2.0 * self.r
         umax = self.model.u_max
@@ -202,7 +210,7 @@ class DescentLearner(TeamLearner):
             lam_v = lam[:, 3] + dt * (c * lam[:, 0] + s * lam[:, 1])
             lam = lam.copy()
             lam[:, 2], lam[:, 3] = lam_th, lam_v
-            lam += self._state_gradient(q, ro.x[l], ro.bars[l], terminal=False, gx_extra=extra)
+            lam += self._state_gradient(q, ro.x[l], ro.bars[l], terminal=False, gx_extra=extra, mu=mu)
         return grad
 
     # ------------------------------------------------------------------ the update
@@ -259,6 +267,7 @@ class DescentLearner(TeamLearner):
         if cfg.learner == "paper":
             return super().learn_step(ctx)
         self._backup_action = None
+        self._plan_u = None
         now = self._stage0(ctx)[1].min_s
         learning = cfg.learner == "descent" and cfg.learn
         ro = self.rollout(ctx, record=learning)
@@ -299,6 +308,8 @@ class DescentLearner(TeamLearner):
             self.stats["guard_unsafe"] += 1
             self.stats["predicted_violations_accepted"] += 1
             return
+        if self._plan(ctx, r0, now):
+            return
         margins = self._resolve(ctx, r0.margins, now, w0)
         if not self._safe(margins, now):
             self.stats["guard_unsafe"] += 1
@@ -310,6 +321,7 @@ class DescentLearner(TeamLearner):
         unsafe too. The frozen weights never change."""
         self._backup_action = None
         self._step_weights = None
+        self._plan_u = None
         now = self._stage0(ctx)[1].min_s
         if self._safe(self.rollout(ctx).margins, now):
             return
@@ -363,6 +375,56 @@ class DescentLearner(TeamLearner):
         return None
 
     # ------------------------------------------------------------------ the guard's last resorts
+    def _plan(self, ctx: StepContext, r0: Rollout, now: np.ndarray) -> bool:
+        """Resolve a predicted conflict the way a DMPC step would: descend on J̄_N over the open-loop input
+        sequence (the exact adjoint gradient, projected on the input limits), starting from u⁰'s inputs or
+        the previous conflict plan shifted by a step, with a line search that accepts a step only if it lowers
+        J̄_N without shrinking the worst margin of a robot below what is safe. The barrier terms of J̄_N push
+        the robots apart and the formation terms keep them going, so a conflict is resolved by moving, not by
+        stopping. True if a safe plan was found; its first inputs are applied this step."""
+        cfg = self.cfg
+        umax = self.model.u_max
+        mu = cfg.plan_barrier_weight
+        starts = [np.array(self.rollout(ctx, record=True, w=self.w).u) if r0.u is None else np.array(r0.u)]
+        if self._last_plan is not None and self._last_plan[0] == ctx.k - 1:
+            prev = self._last_plan[1]
+            starts.append(np.concatenate((prev[1:], prev[-1:]), axis=0))
+        best = None
+        for seq in starts:
+            ro = self.rollout(ctx, record=True, sequence=seq, mu=mu)
+            if best is None or self._plan_key(ro, now) < self._plan_key(best, now):
+                best, best_seq = ro, seq
+        ro, seq = best, best_seq
+        step = 0.5 / self.r / (1.0 + mu)
+        for _ in range(cfg.plan_iterations):
+            if self._safe(ro.margins, now):
+                break
+            g = self.gradient(ctx, ro, mu=mu)
+            # the Newton step of the input cost, within a trust region on the input change
+            alpha, moved = min(1.0, 1.0 / max(float(np.abs(step * g).max()), 1e-12)), False
+            for _ in range(cfg.line_search_steps + 2):
+                cand = np.clip(seq - alpha * step * g, -umax, umax)
+                rc = self.rollout(ctx, record=True, sequence=cand, mu=mu)
+                if self._plan_key(rc, now) < self._plan_key(ro, now):
+                    seq, ro, moved = cand, rc, True
+                    break
+                alpha *= 0.5
+            if not moved:
+                break
+        self.stats["guard_plans"] = self.stats.get("guard_plans", 0) + 1
+        if not self._safe(ro.margins, now):
+            return False
+        self._plan_u = seq[0]
+        self._last_plan = (ctx.k, seq)
+        return True
+
+    @staticmethod
+    def _plan_key(ro: Rollout, now: np.ndarray) -> tuple[float, float]:
+        """Order of plans (smaller is better): first by how far the robots are from their margin requirements,
+        then by J̄_N."""
+        need = np.where(now <= 0.0, now, 1e-6)
+        return (float(np.maximum(need - ro.margins, 0.0).sum()), ro.total)
+
     def _in_front(self, pose: np.ndarray) -> np.ndarray:
         """(M, C) whether each collision partner is in front of the robot (within ±70° of its heading),
         from its own heading and the partner's sensed position."""
@@ -371,6 +433,13 @@ class DescentLearner(TeamLearner):
         h = np.stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])), axis=-1)
         dist = np.sqrt((d * d).sum(-1))
         return (self.net.partner_mask > 0) & ((d * h[:, None]).sum(-1) > 0.35 * np.maximum(dist, 1e-9))
+
+    def _lateral(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Body-frame lateral offset (M, C) and squared distance (M, C) of each collision partner."""
+        partners = self.net.gather("collision", pose[:, :2])
+        d = partners - pose[:, None, :2]
+        c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+        return c * d[..., 1] - s * d[..., 0], (d * d).sum(-1)
 
     def _resolve(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
         """When even u⁰ is predicted unsafe, resolve the conflict instead of halting everyone: first, in every
@@ -383,6 +452,7 @@ class DescentLearner(TeamLearner):
         flagged = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
         alpha = np.ones(self.m)
         brake = np.zeros(self.m, dtype=bool)
+        yaw = np.zeros(self.m)
         partners, valid = self.net.partner_index, self.net.partner_mask > 0
         safe_idx = np.maximum(partners, 0)
         for level in ("yield", 0.5, 0.0):
@@ -396,20 +466,26 @@ class DescentLearner(TeamLearner):
                     back = (self.net.partner_index[j] == np.arange(self.m)[:, None]) & ahead[j]
                     ahead_back[:, c] = back.any(axis=1)
                 pf = valid & flagged[safe_idx]
-                yields = flagged & np.any(pf & ahead & (~ahead_back | (self.rank[safe_idx] < self.rank[:, None])),
-                                          axis=1)
+                gives = pf & ahead & (~ahead_back | (self.rank[safe_idx] < self.rank[:, None]))   # (M, C)
+                yields = flagged & gives.any(axis=1)
                 if not yields.any():
                     continue
                 brake = brake | yields
+                # ... and steers to pass: away from the side of the nearest robot it yields to
+                lat = self._lateral(ctx.pose)
+                d2 = np.where(gives, lat[1], np.inf)
+                side = np.take_along_axis(lat[0], d2.argmin(axis=1)[:, None], axis=1)[:, 0]
+                side = np.where(np.abs(side) > 0.05, -np.sign(side), self.model.turn_preference)
+                yaw = np.where(yields, self.cfg.yield_yaw_rate * side, yaw)
                 self.stats["guard_yields"] += int(yields.sum())
             else:
                 alpha = np.where(flagged & ~brake, level, alpha)
-            margins = self.rollout(ctx, w0, backup=(alpha, brake)).margins
+            margins = self.rollout(ctx, w0, backup=(alpha, brake, yaw)).margins
             bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
             if not bad.any():
                 break
             flagged = flagged | bad
-        self._backup_action = (alpha, brake)
+        self._backup_action = (alpha, brake, yaw)
         self.stats["guard_backups"] += 1
         self.stats["guard_brakes"] += int(brake.any())
         return margins

@@ -130,6 +130,7 @@ class TeamLearner:
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
         self._step_weights: Weights | None = None      # weights for this step only (the deployment shield)
+        self._plan_u: np.ndarray | None = None         # inputs of a conflict plan for this step only
         self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0, "guard_backups": 0, "guard_brakes": 0,
                       "forward_rollouts": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
@@ -212,7 +213,8 @@ class TeamLearner:
             # stop as fast as the limits allow, heading held: a safe manoeuvre among static obstacles and
             # robots that also brake or move away
             u[brake, 0] = np.clip(-q[brake, 3] / self.model.dt, -self.model.u_max[0], self.model.u_max[0])
-            u[brake, 1] = 0.0
+            # (a third entry: a yaw rate while braking, the side step of a robot that yields to one in front)
+            u[brake, 1] = backup[2][brake] if len(backup) > 2 else 0.0
         if raw:
             return u, sig, pre
         return u, sig
@@ -477,6 +479,8 @@ class TeamLearner:
     def act(self, ctx: StepContext) -> np.ndarray:
         """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""
         xn, bar = self._stage0(ctx)
+        if self._plan_u is not None:          # the guard's conflict plan for this step
+            return self._plan_u.copy()
         w = self.w if self._step_weights is None else self._step_weights
         u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features)
         return u
