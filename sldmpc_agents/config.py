@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 __all__ = ["SLDMPCConfig"]
@@ -149,3 +150,43 @@ class SLDMPCConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data) -> "SLDMPCConfig":
+        """The config of a dict of fields (as :meth:`to_dict` writes; missing fields take their defaults).
+
+        Every value must have its field's JSON type: a bool for the switches, an integer (not a bool) for the
+        counts, a finite number (not a bool) for the reals, a string for the choices.
+
+        Raises:
+            ValueError: ``data`` is not a dict, has a key that is not a field, a value of the wrong type, or a
+                value ``__post_init__`` rejects (the message names the field).
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"SLDMPCConfig fields must be a dict, got {type(data).__name__}")
+        known = {f.name: f.default for f in fields(cls)}
+        unknown = sorted(str(k) for k in data if k not in known)
+        if unknown:
+            raise ValueError(f"unknown SLDMPCConfig fields {', '.join(map(repr, unknown[:5]))}"
+                             + (f" (and {len(unknown) - 5} more)" if len(unknown) > 5 else ""))
+        values = {}
+        for name, value in data.items():
+            default = known[name]
+            if isinstance(default, bool):
+                ok, kind = isinstance(value, bool), "true or false"
+            elif isinstance(default, int):
+                ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+            elif isinstance(default, float):
+                ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a finite number"
+                try:
+                    ok = ok and math.isfinite(value)
+                except OverflowError:                   # an integer beyond the float range
+                    ok = False
+                value = float(value) if ok else value
+            else:
+                ok, kind = isinstance(value, str), "a string"
+            if not ok:
+                text = repr(value) if isinstance(value, (bool, int, float)) else type(value).__name__
+                raise ValueError(f"SLDMPCConfig.{name} must be {kind}, got {text[:40]}")
+            values[name] = value
+        return cls(**values)

@@ -25,10 +25,10 @@ from .config import SLDMPCConfig
 from .descent import DescentLearner
 from .learner import StepContext, Weights
 from .network import Network
+from .policy_file import POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
 
-POLICY_FORMAT = "sldmpc-policy-v1"
 MODES = ("online", "offline", "shielded")
 Mode = Literal["online", "offline", "shielded"]
 
@@ -153,26 +153,32 @@ class SLDMPC:
 
     @classmethod
     def load(cls, path: str | Path, env, mode: Mode = "offline") -> "SLDMPC":
-        """A controller for ``env`` with weights from ``path`` (the graph must match the training one)."""
+        """A controller for ``env`` with weights from ``path``, a file written by :meth:`save`.
+
+        The file is read strictly (:mod:`sldmpc_agents.policy_file`): nothing is unpickled; ``meta`` must be a
+        JSON object of this format with every key and a valid ``config``; the graph (adjacency, pinning) and
+        agents must be ``env``'s; every weight must be float64, finite and of the shape of the same weight of a
+        controller built for ``env`` (``obstacle`` may be absent: older files).
+
+        Raises:
+            FileNotFoundError: ``path`` does not exist.
+            ValueError: anything else wrong with the file, in one line naming the file and what is wrong
+                (``cannot load SL-DMPC policy 'p.npz': its 'actor' array is not finite (NaN or inf)``).
+        """
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"policy file {str(path)!r} does not exist")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                w = Weights(z["actor"], z["gain"], z["omega0"], z["omega1"], z["barrier_weight"],
-                            z["obstacle"] if "obstacle" in z.files else None)
-        except (KeyError, ValueError, OSError) as err:
-            raise ValueError(f"{str(path)!r} is not an SL-DMPC policy file ({err})") from None
-        if meta.get("format") != POLICY_FORMAT:
-            raise ValueError(f"{str(path)!r} has format {meta.get('format')!r}, expected {POLICY_FORMAT!r}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(map(repr, MODES))}, got {mode!r}")
         model = env.model
-        if meta["adjacency"] != model.graph.adjacency.astype(int).tolist() or \
-                meta["pinning"] != model.graph.pinning.astype(int).tolist():
-            raise ValueError(f"policy {str(path)!r} was trained on a different graph ({len(meta['agents'])} robots) "
-                             f"than this scenario's ({model.num_robots} robots)")
-        cfg = SLDMPCConfig(**meta["config"])
-        return cls(model, cfg, mode, weights=w)
+        try:
+            with PolicyArchive(path) as archive:
+                cfg = config_from_meta(archive.meta(model)["config"])
+                default = cls(model, cfg, mode)         # the weight shapes this env's controller has
+                weights = archive.weights(default.learner.w)
+        except PolicyFileError as err:
+            raise ValueError(f"cannot load SL-DMPC policy {str(path)!r}: {err}") from None
+        return cls(model, cfg, mode, weights=weights)
 
 
 # ---------------------------------------------------------------------- offline training

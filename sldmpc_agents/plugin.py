@@ -37,8 +37,10 @@ def build_sldmpc(env, options: Mapping[str, Any]):
     if policy is not None:
         try:
             return mod.SLDMPC.load(policy, env, mode=mode)
-        except (ValueError, KeyError, OSError) as err:
-            raise ControllerError(f"cannot load policy {str(policy)!r}: {err}") from None
+        except ValueError as err:               # one line that names the file and what is wrong with it
+            raise ControllerError(str(err)) from None
+        except OSError as err:
+            raise ControllerError(f"cannot load SL-DMPC policy {str(policy)!r}: {err}") from None
     seed = {"seed": options["seed"]} if "seed" in options else {}
     return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(**dict(options.get("config") or {})), mode=mode,
                                **seed)
@@ -48,11 +50,11 @@ def _own_header(policy: Path, header: Path) -> bool:
     """Whether ``header`` is the JSON header of the policy file ``policy`` (the same settings)."""
     import json
 
-    import numpy as np
+    from .policy_file import PolicyArchive
     try:
-        with np.load(policy, allow_pickle=False) as z:
-            return json.loads(str(z["meta"])) == json.loads(header.read_text())
-    except (OSError, KeyError, ValueError):
+        with PolicyArchive(policy) as archive:
+            return archive.raw_meta() == json.loads(header.read_text())
+    except (OSError, ValueError, RecursionError):
         return False
 
 
