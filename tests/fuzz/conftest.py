@@ -2,7 +2,7 @@
 
 ``ci`` (the default) is derandomised (a fixed seed derived from each test), keeps no example database, bounds
 the examples per test and gives each example a deadline, so the whole suite is reproducible and runs in about
-10 s on 2 cores (measured 9 s). ``HYPOTHESIS_PROFILE=deep`` runs many more random examples for a longer local search.
+12 s on 2 cores (measured 11.6 s). ``HYPOTHESIS_PROFILE=deep`` runs many more random examples for a longer local search.
 """
 
 from __future__ import annotations

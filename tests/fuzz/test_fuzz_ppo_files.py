@@ -24,6 +24,8 @@ torch = pytest.importorskip("torch")
 from baselines.ppo import build_ppo, load_policy  # noqa: E402
 from formation_env import FormationEnv, make_scenario  # noqa: E402
 
+from .strategies import damaged_bytes, json_values  # noqa: E402
+
 TMP = Path(tempfile.mkdtemp(prefix="fuzz_ppo_"))
 MARKER = TMP / "pwned"
 SCN = make_scenario(2, duration=1.0)
@@ -43,10 +45,7 @@ class _Touch:
 
 
 PAYLOAD = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(pickle.dumps(_Touch())).decode()}
-json_value = st.recursive(st.none() | st.booleans() | st.integers(-10**20, 10**20) | st.floats() | st.text(max_size=6)
-                          | st.just(PAYLOAD),
-                          lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,
-                                                                                      max_size=3), max_leaves=6)
+json_value = json_values(st.just(PAYLOAD))
 
 
 def _zip(entries: dict[str, bytes]) -> bytes:
@@ -67,19 +66,7 @@ def _pth(obj) -> bytes:
 def model_files(draw) -> bytes:
     kind = draw(st.integers(0, 4))
     if kind == 0:                                           # byte damage: flips, truncation, insertion
-        raw = bytearray(RAW)
-        for _ in range(draw(st.integers(1, 6))):
-            i = draw(st.integers(0, len(raw) - 1))
-            op = draw(st.integers(0, 2))
-            if op == 0:
-                raw[i] ^= draw(st.integers(1, 255))
-            elif op == 1:
-                del raw[i:]
-                if not raw:
-                    break
-            else:
-                raw[i:i] = draw(st.binary(max_size=16))
-        return bytes(raw)
+        return draw(damaged_bytes(RAW))
     entries = dict(ENTRIES)
     if kind == 1:                                           # data: a key changed (maybe to the payload)
         data = dict(DATA)
