@@ -130,7 +130,10 @@ class SLDMPC:
         s["messages_per_agent_per_step"] = sum(self.network.messages.values()) / steps / self.model.num_robots
         s["floats_per_agent_per_step"] = sum(self.network.floats.values()) / steps / self.model.num_robots
         # per rollout stage: the load of one predicted stage, independent of how often the guard re-checks
-        stages = max(1, (s["sweeps"] + s["forward_rollouts"]) * self.model.horizon)
+        # a paper-learner sweep is a rollout of its own; a descent step's rollouts are counted as rollouts and
+        # its adjoint pass moves as many messages as one
+        passes = s["forward_rollouts"] + (s["sweeps"] if self.config.learner == "paper" else s.get("gradients", 0))
+        stages = max(1, passes * self.model.horizon)
         s["messages_per_agent_per_stage"] = sum(self.network.messages.values()) / stages / self.model.num_robots
         return s
 

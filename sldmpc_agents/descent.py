@@ -76,7 +76,8 @@ class DescentLearner(TeamLearner):
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every learning step (after = before when nothing was accepted)."""
         self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
-                           "descent_decrease": 0.0, "guard_yields": 0})
+                           "descent_decrease": 0.0, "guard_yields": 0, "guard_plans": 0, "gradients": 0,
+                           "initial_resets": 0, "shield_interventions": 0})
 
     # ------------------------------------------------------------------ prediction
     def rollout(self, ctx: StepContext, w: Weights | None = None, record: bool = False,
@@ -182,6 +183,7 @@ class DescentLearner(TeamLearner):
         Hessian); the line search keeps every accepted step a descent step regardless.
         """
         w = self.w if w is None else w
+        self.stats["gradients"] = self.stats.get("gradients", 0) + 1
         dt, nhor, sx = self.model.dt, self.horizon, self.cfg.scale_x
         lam = self._state_gradient(ro.q[nhor], ro.x[nhor], ro.bars[nhor], terminal=True, mu=mu)
         grad = np.empty((nhor, self.m, 2))

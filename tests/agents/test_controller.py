@@ -223,7 +223,7 @@ def test_controller_rejects_bad_mode_and_missing_observations():
 
 def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     """Robot 1 must overtake robot 2, which sits slowly in its lane: u⁰ alone (the spec's last resort) drives it
-    inside r_c; the guard's backup (weaker formation term, then the yield rule, for the flagged robots) does not.
+    inside r_c; the guard's backup (a conflict plan, else a weaker formation term and the yield rule) does not.
     The guard is tested on its own (learner "none": u⁰ and the guard), then with the default learner."""
     import formation_env as fe
     from formation_env.evaluation import rollout
@@ -244,7 +244,7 @@ def test_guard_backup_keeps_a_chaser_out_of_the_robot_ahead():
     assert out[False][1]["guard_unsafe"] > 0
     assert out[True][0]["robot_constraint_violations"] == 0
     assert out[True][0]["min_robot_distance_m"] >= 0.5
-    assert out[True][1]["guard_backups"] > 0
+    assert out[True][1]["guard_plans"] + out[True][1]["guard_backups"] > 0
     assert out["learning"][0]["robot_constraint_violations"] == 0
 
 

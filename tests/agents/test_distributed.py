@@ -18,7 +18,7 @@ import pytest
 import formation_env
 from formation_env import FormationModel, Graph, load_scenario, make_scenario
 from formation_env.evaluation import rollout
-from sldmpc_agents.controller import SLDMPC
+from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
 from sldmpc_agents.network import InformationPatternError, Network
 
 WEIGHT_ARRAYS = ("actor", "gain", "omega0", "omega1", "barrier_weight")
@@ -131,7 +131,9 @@ def test_vectorised_deliveries_equal_per_robot_loops():
 # ---------------------------------------------------------------------------------------------- message load
 
 def _load(m: int, mode: str) -> tuple[float, float, float]:
-    """(messages per agent per step, mean in-degree, mean sensing-set size) of a short obstacle-free run."""
+    """(messages per agent per step — online: per predicted stage, since the descent learner's line search
+    predicts the horizon a varying number of times per step —, mean in-degree, mean sensing-set size) of a short
+    obstacle-free run."""
     env = formation_env.parallel_env(make_scenario(m, horizon=5, duration=0.25))
     ctrl = SLDMPC.from_env(env, mode=mode, seed=0)
     traj = rollout(env, ctrl, seed=0)
@@ -144,7 +146,8 @@ def _load(m: int, mode: str) -> tuple[float, float, float]:
     for q in traj.poses[:-1]:
         ii, _ = model.constraints.collision_pairs(q[:, :2])
         sensing.append(np.minimum(np.bincount(ii, minlength=m), kmax).mean())
-    return stats["messages_per_agent_per_step"], model.graph.num_edges / m, float(np.mean(sensing))
+    key = "messages_per_agent_per_stage" if mode == "online" else "messages_per_agent_per_step"
+    return stats[key], model.graph.num_edges / m, float(np.mean(sensing))
 
 
 @pytest.mark.parametrize("mode", ["online", "offline"])
@@ -189,8 +192,8 @@ def _perturbed(obs: dict, agent: str | None) -> dict:
     return out
 
 
-def _act(env, obs, mode: str, agent: str | None):
-    ctrl = SLDMPC.from_env(env, mode=mode, seed=0)
+def _act(env, obs, mode: str, agent: str | None, config: SLDMPCConfig | None = None):
+    ctrl = SLDMPC.from_env(env, config, mode=mode, seed=0)
     acts = ctrl.act(_perturbed(obs, agent))
     return np.array([acts[a] for a in ctrl.agents]), ctrl
 
@@ -253,7 +256,9 @@ def test_online_step_ignores_robots_beyond_the_reach_of_one_sweep(horizon, graph
     reach of one control step by 2N − 1 hops of the undirected union of graph and sensing links (N + 1 = 3 for
     N = 2). A robot farther away than that — ahead or behind in the chain, and outside sensing range — leaves
     robot i's action and every row of its weights bit-identical. (The guard is the one global exception: its
-    violation flag is flooded to all robots, so the test asserts that no sweep was rejected.)
+    violation flag is flooded to all robots, so the test asserts that no sweep was rejected.) This is the paper
+    learner's sweep; the descent learner's direction has the same reach (next test), but its line search accepts
+    a step by one flooded bit (did J̄_N fall), the same kind of global exception as the guard's.
 
     Measured reach (the farthest robot whose perturbation changed anything of robot i): N hops on the chain
     (in-degree 1: no listener has another in-neighbour), and up to N + 1 on the paper graph, where for N = 2 it
@@ -263,13 +268,14 @@ def test_online_step_ignores_robots_beyond_the_reach_of_one_sweep(horizon, graph
     obs, _ = env.reset(seed=1)
     agents = list(env.possible_agents)
     m = len(agents)
-    base, ctrl = _act(env, obs, "online", None)
+    paper = SLDMPCConfig(learner="paper")
+    base, ctrl = _act(env, obs, "online", None, paper)
     assert ctrl.stats()["guard_rejections"] == 0
     hops = _hops(env.model.graph.adjacency, ctrl.network.partner_index)
     reach = 2 * horizon - 1
     far_pairs = ahead = behind = changed_near = 0
     for f in range(m):
-        u, c2 = _act(env, obs, "online", agents[f])
+        u, c2 = _act(env, obs, "online", agents[f], paper)
         assert c2.stats()["guard_rejections"] == 0
         np.testing.assert_array_equal(c2.network.partner_index, ctrl.network.partner_index)
         for i in range(m):
@@ -285,3 +291,35 @@ def test_online_step_ignores_robots_beyond_the_reach_of_one_sweep(horizon, graph
                 changed_near += 1
     assert far_pairs > m * 2 and ahead > m // 2 and behind > m // 2
     assert changed_near >= m                            # direct neighbours do influence each other's learning
+
+
+@pytest.mark.parametrize("horizon", [2, 3])
+def test_descent_direction_ignores_robots_beyond_the_reach_of_one_prediction(horizon):
+    """The descent learner's gradient of J̄_N for robot i (forward prediction, then the adjoint pass whose
+    costates arrive along reverse graph and collision links) depends only on robots within 2N hops: a farther
+    robot's perturbed observation leaves robot i's gradient bit-identical."""
+    env = formation_env.parallel_env(_chain16(horizon))
+    obs, _ = env.reset(seed=1)
+    agents = list(env.possible_agents)
+
+    def grad(agent):
+        ctrl = SLDMPC.from_env(env, mode="online", seed=0)
+        ob = ctrl.model.observation.unpack(np.stack([_perturbed(obs, agent)[a] for a in agents]))
+        from sldmpc_agents.learner import StepContext
+        ctx = StepContext(0, ob.pose, ob.error, ob.reference[:, :2], ctrl.model.reference_window(0)[0])
+        ctrl.network.connect_collision_sets(ob.pose[:, :2])
+        ro = ctrl.learner.rollout(ctx, record=True)
+        return ctrl.learner.gradient(ctx, ro, closed_loop=True), ctrl
+
+    base, ctrl = grad(None)
+    hops = _hops(env.model.graph.adjacency, ctrl.network.partner_index)
+    far = near_changed = 0
+    for f, agent in enumerate(agents):
+        g, _ = grad(agent)
+        for i in range(len(agents)):
+            if hops[i, f] > 2 * horizon:
+                np.testing.assert_array_equal(g[:, i], base[:, i], err_msg=f"{agents[i]} gradient vs {agent}")
+                far += 1
+            elif hops[i, f] == 1:
+                near_changed += not np.array_equal(g[:, i], base[:, i])
+    assert far > len(agents) and near_changed >= len(agents)
