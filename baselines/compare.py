@@ -165,7 +165,8 @@ class CompareOptions:
 
     def policy_for(self, name: str) -> str | None:
         """The policy file of controller ``name`` in this comparison, if any."""
-        return {"ppo": self.ppo_model, "sldmpc-deployed": self.sldmpc_policy}.get(name) or self.policies.get(name)
+        return {"ppo": self.ppo_model, "sldmpc-deployed": self.sldmpc_policy,
+                "sldmpc-shielded": self.sldmpc_policy}.get(name) or self.policies.get(name)
 
     def __post_init__(self) -> None:
         if self.shaping not in ("ipf", "apf"):
@@ -198,7 +199,7 @@ def controller_options(name: str, *, seed: int = 0, options: CompareOptions = Co
     return opts
 
 
-_POLICY_OPTION = {"ppo": "ppo_model", "sldmpc-deployed": "sldmpc_policy"}
+_POLICY_OPTION = {"ppo": "ppo_model", "sldmpc-deployed": "sldmpc_policy", "sldmpc-shielded": "sldmpc_policy"}
 
 
 def build_controller(name: str, env, *, seed: int = 0, options: CompareOptions = CompareOptions()
@@ -561,8 +562,11 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
         ValueError: bad names, seeds, steps, workers or missing model files (before anything is run).
     """
     names = parse_controllers(controllers)
-    if options.sldmpc_policy is not None and "sldmpc-deployed" not in names:
-        names.insert(names.index("sldmpc") + 1 if "sldmpc" in names else 0, "sldmpc-deployed")
+    if options.sldmpc_policy is not None:
+        # the frozen policy alone and behind its shield, reported separately
+        for extra in ("sldmpc-deployed", "sldmpc-shielded"):
+            if extra not in names:
+                names.insert(names.index("sldmpc") + 1 if "sldmpc" in names else 0, extra)
     seed_list = parse_seeds(seeds) if isinstance(seeds, str) else [int(s) for s in seeds]
     if any(s < 0 for s in seed_list):
         raise ValueError(f"seeds must be non-negative, got {seed_list}")
@@ -571,8 +575,9 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if "sldmpc-deployed" in names and options.sldmpc_policy is None:
-        raise ValueError("controller 'sldmpc-deployed' needs an SL-DMPC policy file (--sldmpc-policy)")
+    for needs in ("sldmpc-deployed", "sldmpc-shielded"):
+        if needs in names and options.sldmpc_policy is None:
+            raise ValueError(f"controller {needs!r} needs an SL-DMPC policy file (--sldmpc-policy)")
     for f in (options.sldmpc_policy, options.ppo_model):
         if f is not None and not Path(f).is_file():
             raise ValueError(f"model file {str(f)!r} does not exist")

@@ -114,6 +114,8 @@ class SLDMPCConfig:
     reset_to_initial: bool = True
     """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
     (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""
+    offline_learning_rate: float = 3e-4
+    """Offline training (:func:`sldmpc_agents.controller.train_offline`): Adam step size on the actor weights."""
     gain_step_scale: float = 0.2
     """Descent learner: relative step size of L̂ against the other actor weights (∇B is large and rare)."""
 

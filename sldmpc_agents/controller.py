@@ -18,6 +18,7 @@ import numpy as np
 
 import formation_env
 from formation_env.evaluation import rollout
+from formation_env.metrics import closed_loop_cost
 from formation_env.randomization import random_lane_obstacles  # re-exported: its home is formation_env
 from formation_env.report import atomic_paths
 
@@ -67,6 +68,11 @@ class SLDMPC:
                  weights: Weights | None = None, seed: int | None = 0) -> "SLDMPC":
         return cls(env.model, config, mode, weights, seed)
 
+    def set_model(self, model) -> None:
+        """Use another scenario's model with the same graph (a new training episode: other obstacles)."""
+        self.model = model
+        self.learner.set_model(model)
+
     @property
     def weights(self) -> Weights:
         return self.learner.w
@@ -86,7 +92,7 @@ class SLDMPC:
             raise ValueError(f"no observation for agent {err.args[0]!r}") from None
         ob = self.model.observation.unpack(obs)
         learning = self.mode == "online" and self.config.learn
-        shielded = self.mode == "shielded"
+        shielded = self.mode in ("shielded", "train")
         # deployment needs only the current leader state; the horizon's plan only when predicting
         plan = self.model.reference_window(self._k)[0] if learning or shielded else self.model.reference(self._k)[None]
         error, leader_pos = ob.error, ob.reference[:, :2]
@@ -94,7 +100,9 @@ class SLDMPC:
             error, leader_pos = self._compensate(ob)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan)
         self.network.connect_collision_sets(ob.pose[:, :2])
-        if shielded:
+        if self.mode == "train":
+            self.learner.train_step(ctx)
+        elif shielded:
             self.learner.shield_step(ctx)
         elif learning:
             self.learner.learn_step(ctx)
@@ -186,12 +194,16 @@ class SLDMPC:
 
 # ---------------------------------------------------------------------- offline training
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
-                  randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None
-                  ) -> SLDMPC:
-    """Learn over ``episodes`` online episodes on randomised starts (and obstacles), weights persisting.
+                  randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None,
+                  obstacle_radius: tuple[float, float] = (0.2, 0.4)) -> SLDMPC:
+    """Learn over ``episodes`` episodes on randomised starts (and obstacles), weights persisting.
 
-    Training runs on the nominal plant (no imperfections) unless ``training_overrides`` says otherwise; the
-    returned controller is in ``offline`` mode (frozen weights) and ready to deploy or save.
+    With the descent learner (the default) every step moves the weights along the exact closed-loop gradient
+    of the predicted horizon cost (Adam, :meth:`DescentLearner.train_step`), behind the guard's shield; with
+    ``learner="paper"`` the episodes are the paper's online learning. Obstacles (1-2 per episode) sit on random
+    lanes with a radius drawn from ``obstacle_radius``. Training runs on the nominal plant (no imperfections)
+    unless ``training_overrides`` says otherwise; the returned controller is in ``offline`` mode (frozen
+    weights) and ready to deploy or save; ``training_history`` holds each episode's J_cl.
     """
     base = formation_env.load_scenario(scenario)
     if episodes < 1:
@@ -203,6 +215,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     overrides.update(training_overrides or {})
     probe = formation_env.parallel_env(base, **overrides)
     ctrl = SLDMPC.from_env(probe, config, mode="online", seed=seed)
+    if ctrl.config.learner == "descent":
+        ctrl.mode = "train"
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -211,19 +225,18 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     for ep in range(episodes):
         ep_over = dict(overrides)
         if randomize_obstacles:
-            ep_over["obstacles"] = random_lane_obstacles(probe.model, rng)
+            ep_over["obstacles"] = random_lane_obstacles(probe.model, rng, radius=float(rng.uniform(*obstacle_radius)))
         env = formation_env.parallel_env(base, **ep_over)
-        ctrl.model = env.model
-        ctrl.learner.model = env.model
+        ctrl.set_model(env.model)
         traj = rollout(env, ctrl, seed=int(rng.integers(2**31)))
-        history.append(float(-traj.rewards.sum() * env.model.dt))
+        history.append(float(closed_loop_cost(traj)))
         if bar is not None:
             bar.set_postfix(cost=f"{history[-1]:.0f}")
             bar.update(1)
     if bar is not None:
         bar.close()
     # Deploy on the scenario itself, not on the last training episode's model (its random obstacles, duration).
-    ctrl.model = ctrl.learner.model = formation_env.parallel_env(base).model
+    ctrl.set_model(formation_env.parallel_env(base).model)
     ctrl.mode = "offline"
     ctrl.training_history = history
     return ctrl

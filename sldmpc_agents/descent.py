@@ -73,6 +73,8 @@ class DescentLearner(TeamLearner):
         self.rank = np.empty(self.m, dtype=int)
         self.rank[order] = np.arange(self.m)
         self._last_plan: tuple[int, np.ndarray] | None = None
+        self._adam: list | None = None
+        self.valid_actor = np.concatenate((self.valid, self.valid), axis=1)     # real rows of W_a (M, 2n)
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every learning step (after = before when nothing was accepted)."""
         self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
@@ -317,6 +319,53 @@ class DescentLearner(TeamLearner):
             self.stats["guard_unsafe"] += 1
             self.stats["predicted_violations_accepted"] += 1
 
+    # ------------------------------------------------------------------ offline training
+    def weight_gradient(self, ro: Rollout, grad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chain rule from ∂J̄_N/∂ũ (N, M, 2) to the actor weights: (∂/∂W_a, ∂/∂L̂, ∂/∂W_o)."""
+        sig = np.array(ro.sig)
+        gx = np.array([b.grad_x for b in ro.bars[:-1]])
+        g_a = np.einsum("lmf,lmu->mfu", sig, grad)
+        g_l = np.einsum("lmu,lmf->muf", grad, gx) if self.cfg.learn_L else np.zeros_like(self.w.gain)
+        g_o = np.einsum("lmf,lmu->mfu", np.array([b.features for b in ro.bars[:-1]]), grad) if self._features \
+            else np.zeros_like(self.w.obstacle)
+        return g_a, g_l, g_o
+
+    def train_step(self, ctx: StepContext) -> None:
+        """One step of offline learning: every robot moves its weights along the exact closed-loop gradient of
+        the horizon cost predicted from the current state, with Adam (a step size that does not depend on the
+        scale of J̄_N, which spans four orders of magnitude between a scrambled start and cruise). The weights
+        are shared across the states of all episodes, so the frozen result is the policy that is good on
+        average over what training visited, not one adapted to the last state. The guard still checks what is
+        applied during training (the shield: u⁰, a conflict plan or the yield rule for this step only)."""
+        cfg = self.cfg
+        self._backup_action = None
+        self._plan_u = None
+        self._step_weights = None
+        ro = self.rollout(ctx, record=True)
+        if np.isfinite(ro.total):
+            grad = self.gradient(ctx, ro, closed_loop=cfg.closed_loop_gradient)
+            blocks = self.weight_gradient(ro, grad)
+            if self._adam is None:
+                self._adam = [(np.zeros_like(b), np.zeros_like(b)) for b in blocks] + [0]
+            t = self._adam[-1] + 1
+            self._adam[-1] = t
+            b1, b2 = 0.9, 0.999
+            steps = []
+            for (m1, m2), g in zip(self._adam[:-1], blocks):
+                m1 *= b1
+                m1 += (1 - b1) * g
+                m2 *= b2
+                m2 += (1 - b2) * g * g
+                steps.append(cfg.offline_learning_rate * (m1 / (1 - b1 ** t)) / (np.sqrt(m2 / (1 - b2 ** t)) + 1e-8))
+            cand = self.w.copy()
+            cand.actor -= steps[0] * (self.valid_actor[:, :, None])
+            cand.gain -= cfg.gain_step_scale * steps[1]
+            cand.obstacle -= steps[2]
+            if cand.finite():
+                self.w = cand
+            self.stats["sweeps"] += 1
+        self.shield_step(ctx)
+
     def shield_step(self, ctx: StepContext) -> None:
         """The one-rollout shield of the ``shielded`` deployment mode: predict the horizon with the frozen
         policy; if a constraint would be violated, use u⁰ for this step, or the guard's last resorts if u⁰ is
@@ -333,9 +382,11 @@ class DescentLearner(TeamLearner):
         r0 = self.rollout(ctx, w0)
         frozen = self.w
         if not self._safe(r0.margins, now):
-            margins = self._resolve(ctx, r0.margins, now, w0)
-            if not self._safe(margins, now):
-                self.stats["guard_unsafe"] += 1
+            self.w = w0
+            if not self._plan(ctx, r0, now):
+                margins = self._resolve(ctx, r0.margins, now, w0)
+                if not self._safe(margins, now):
+                    self.stats["guard_unsafe"] += 1
         self._step_weights = w0
         self.w = frozen
 

@@ -135,6 +135,12 @@ class TeamLearner:
                       "forward_rollouts": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
 
+    def set_model(self, model) -> None:
+        """Another scenario's model with the same graph (other obstacles, duration): drop what was cached."""
+        self.model = model
+        self._subsets = {}
+        self._step_cons = model.constraints
+
     # ------------------------------------------------------------------ initialisation (spec §4.6)
     def initial_gain(self) -> np.ndarray:
         sigma = self.model.turn_preference

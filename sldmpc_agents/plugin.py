@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 from formation_env.registry import ControllerError, ControllerSpec
 
-__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_SPEC"]
+__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_PAPER", "SLDMPC_SHIELDED", "SLDMPC_SPEC", "SLDMPC_U0"]
 
 
 def _controller_module():
@@ -80,8 +80,36 @@ _CONFIG_HELP = "dict of SLDMPCConfig fields (ablations), ignored with a policy"
 
 SLDMPC_SPEC = ControllerSpec(
     "sldmpc", build_sldmpc, help="SL-DMPC (online learning, or offline-trained and deployed)",
-    modes=("online", "offline"), policy="optional", policy_hint="POLICY.npz from `sldmpc train`",
+    modes=("online", "offline", "shielded"), policy="optional", policy_hint="POLICY.npz from `sldmpc train`",
     policy_mode="offline", options={"config": _CONFIG_HELP}, learner=True, trainer=train_sldmpc)
+
+def build_u0(env, options: Mapping[str, Any]):
+    """The initial policy u⁰ (LQR/P start + barrier term) behind the same guard, never learning."""
+    mod = _controller_module()
+    seed = {"seed": options["seed"]} if "seed" in options else {}
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learner="none"), mode="online", **seed)
+
+
+def build_paper(env, options: Mapping[str, Any]):
+    """SL-DMPC with the paper-literal learner (value critic, actor regressed on eq. 20's desired control)."""
+    mod = _controller_module()
+    seed = {"seed": options["seed"]} if "seed" in options else {}
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learner="paper"), mode="online", **seed)
+
+
+SLDMPC_U0 = ControllerSpec(
+    "sldmpc-u0", build_u0, help="SL-DMPC's initial policy u⁰ with the same guard and no learning (what learning "
+    "adds)", modes=("online",), learner=True, label=lambda ctrl, options: "u⁰ + guard")
+
+SLDMPC_PAPER = ControllerSpec(
+    "sldmpc-paper", build_paper, help="SL-DMPC with the paper-literal actor-critic update (eqs. 14-21), for "
+    "comparison with the default descent learner", modes=("online",), learner=True,
+    label=lambda ctrl, options: "paper learner")
+
+SLDMPC_SHIELDED = ControllerSpec(
+    "sldmpc-shielded", build_sldmpc, help="an offline-trained SL-DMPC policy, frozen, behind a one-rollout shield "
+    "(falls back to u⁰, a conflict plan or a brake)", modes=("shielded",), policy="required",
+    policy_hint="POLICY.npz from `sldmpc train`", learner=True)
 
 SLDMPC_DEPLOYED = ControllerSpec(
     "sldmpc-deployed", build_sldmpc, help="an offline-trained SL-DMPC policy, frozen (= sldmpc --mode offline "
