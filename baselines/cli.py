@@ -305,15 +305,16 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.set_defaults(func=_cmd_compare)
 
     rep = sub.add_parser("reproduce", help="run the paper's acceptance checks and the ablations",
-                         description="Reproduce the paper: spec §7 acceptance criteria AC1-AC9, AC12, AC14 and the "
-                                     "§5.3 ablations; writes results.md and results.json "
+                         description="Reproduce the paper: the learning targets (SL-DMPC vs its initial policy u⁰ "
+                                     "and DMPC), spec §7 acceptance criteria AC1-AC9, AC12, AC14, offline deployment "
+                                     "and the ablations; writes results.md, results.json and learning_curves.png "
                                      "(sldmpc_agents.experiments).")
     rep.add_argument("--out", default="runs/reproduce", metavar="DIR", help="output directory")
-    rep.add_argument("--seeds", type=_positive_int, default=10, help="random-start seeds 0..n-1 (default 10)")
+    rep.add_argument("--seeds", type=_positive_int, default=20, help="random-start seeds 0..n-1 (default 20)")
     rep.add_argument("--ablation-seeds", type=_positive_int, default=2, help="seeds per ablation (default 2)")
     rep.add_argument("--episodes", type=_positive_int, default=20, help="offline training episodes (default 20)")
-    rep.add_argument("--pretrain-episodes", type=_positive_int, default=5,
-                     help="offline pre-training episodes of the pre-training ablation (default 5)")
+    rep.add_argument("--deploy-seeds", type=_positive_int, default=10,
+                     help="deployment runs of each offline-trained policy (default 10)")
     rep.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
     rep.add_argument("--skip-ablations", action="store_true", help="acceptance checks only")
     rep.set_defaults(func=_cmd_reproduce)
@@ -325,7 +326,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     out = report.prepare_out_dir(args.out)
     reproduce(out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
-              pretrain_episodes=args.pretrain_episodes, workers=args.workers, skip_ablations=args.skip_ablations)
+              deploy_seeds=args.deploy_seeds, workers=args.workers, skip_ablations=args.skip_ablations)
     return 0
 
 

@@ -136,8 +136,7 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
                 feats[:, 5:] = part
     s = (w - r2) / span
     if npart:
-        s[:, -npart:] = np.where(partner_mask > 0, s[:, -npart:], np.inf)   # padded partners: inactive
-    b, db = beta(s, delta)
+        s[:, -npart:] += _padding(partner_mask)                             # padded partners: inactive (+inf)
     # real constraints for the guard: obstacle positions and robots, not the look-ahead shaping terms
     if k and lookahead > 0:
         min_s = s[:, :k].min(axis=1)
@@ -147,8 +146,10 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         min_s = np.minimum(s[:, :s.shape[1] - npart].min(axis=1, initial=np.inf), s[:, -npart:].min(axis=1) - robot_buffer)
     else:
         min_s = s.min(axis=1)
-    if not db.any():
-        return BarrierValues(b.sum(axis=1), np.zeros((m, 4)), min_s, features=feats)
+    active = s < 1.0
+    if not active.any():          # the common case away from obstacles and neighbours: no barrier at all
+        return BarrierValues(np.zeros(m), np.zeros((m, 4)), min_s, features=feats)
+    b, db = beta(s, delta)
     coef = 2.0 * db / span                                       # dβ/dw per constraint (span broadcasts)
     gpos = np.einsum("mt,mtc->mc", coef, diff)                   # ∇_p B (both points move with p)
     gth = np.zeros(m)
@@ -166,6 +167,23 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
     pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
     return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats)
+
+
+_PADDING: dict = {}
+
+
+def _padding(mask: np.ndarray) -> np.ndarray:
+    """0 where a collision slot holds a partner, +inf where it is padding (cached per mask object and content)."""
+    key = id(mask)
+    hit = _PADDING.get(key)
+    # the network replaces its mask array whenever the collision sets change (never writes into it), so the
+    # object identifies the content; the cache holds a reference, so an id cannot be reused while cached
+    if hit is None or hit[0] is not mask:
+        if len(_PADDING) > 64:
+            _PADDING.clear()
+        hit = (mask, None, np.where(mask > 0, 0.0, np.inf))
+        _PADDING[key] = hit
+    return hit[2]
 
 
 _CONSTANTS: dict = {}

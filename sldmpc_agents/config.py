@@ -88,7 +88,7 @@ class SLDMPCConfig:
     """Descent learner: initial bound on the change of any input over the horizon per update [input units]."""
     trust_radius_max: float = 2.0
     """Descent learner: the trust radius grows after full steps up to this bound."""
-    descent_iterations: int = 1
+    descent_iterations: int = 5
     """Descent learner: accepted descent steps per control step at most (the next starts from the last)."""
     line_search_steps: int = 3
     """Descent learner: step halvings tried before an update is rejected."""

@@ -26,27 +26,33 @@ import formation_env
 from formation_env.evaluation import rollout
 from formation_env.metrics import jsonable
 from formation_env.randomization import random_lane_obstacles
-from formation_env.report import RunStatus, write_json, write_text
+from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
 from .controller import SLDMPC, train_offline
 
-__all__ = ["acceptance_s1", "main", "reproduce", "run_episode"]
+__all__ = ["acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
+           "run_episode"]
 
 
 def run_episode(scenario: str, seed: int | None, config: dict, mode: str = "online", policy: str | None = None,
-                overrides: dict | None = None) -> dict:
-    """One SL-DMPC episode through the one runner -> its metrics (a plain dict).
+                overrides: dict | None = None, controller: str = "sldmpc") -> dict:
+    """One episode of a registered controller (default SL-DMPC) through the one runner -> its metrics.
 
     ``seed=None`` is the scenario's fixed start (reset and weight-noise seed 0, reported seed None); an
-    integer is a seeded random start. ``config`` holds :class:`SLDMPCConfig` fields (ignored with ``policy``).
+    integer is a seeded random start. ``config`` holds :class:`SLDMPCConfig` fields (SL-DMPC only, ignored
+    with ``policy``).
     """
-    ep = _run_registered(scenario, "sldmpc", {"mode": mode, "policy": policy, "config": config,
-                                              "seed": 0 if seed is None else seed},
-                         seed=0 if seed is None else seed, random_start=seed is not None, overrides=overrides,
-                         label=seed)
+    opts: dict = {"seed": 0 if seed is None else seed}
+    if controller == "sldmpc":
+        opts.update({"mode": mode, "policy": policy, "config": config})
+    elif policy is not None:
+        opts["policy"] = policy
+    ep = _run_registered(scenario, controller, opts, seed=0 if seed is None else seed, random_start=seed is not None,
+                         overrides=overrides, label=seed)
     met = dict(ep.metrics)
-    met["weight_history_max"] = max((h["actor"] for h in ep.controller.weight_history), default=None)
+    hist = getattr(ep.controller, "weight_history", None) or []
+    met["weight_history_max"] = max((h["actor"] for h in hist), default=None)
     return jsonable(met)
 
 
@@ -106,8 +112,8 @@ def shaped_grid(out: Path, seeds: list, workers: int = 2) -> str:
     jobs, names = [], []
     for kappa in (10.0, 100.0, 1000.0):
         for s in seeds:
-            jobs.append(("paper_sim", s, {"barrier_policy": False, "shaping": "ipf", "shaping_kappa": kappa,
-                                          "guard": False}, "online", None, None))
+            jobs.append(("paper_sim", s, {"learner": "paper", "barrier_policy": False, "shaping": "ipf",
+                                          "shaping_kappa": kappa, "guard": False}, "online", None, None))
             names.append(f"shaped-ac ipf κ={kappa:g}, no guard")
     for s in seeds:
         jobs.append(("paper_sim", s, {}, "online", None, None))
@@ -136,12 +142,12 @@ def main(argv=None) -> int:
     """``python -m sldmpc_agents.experiments``: the same as ``sldmpc reproduce``, plus ``--shaped-grid-only``."""
     ap = argparse.ArgumentParser(prog="sldmpc reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/reproduce")
-    ap.add_argument("--seeds", type=int, default=10, help="random-start seeds 0..n-1 (besides the fixed start)")
+    ap.add_argument("--seeds", type=int, default=20, help="random-start seeds 0..n-1 (besides the fixed start)")
+    ap.add_argument("--deploy-seeds", type=int, default=10, help="deployment runs of each offline policy")
     ap.add_argument("--ablation-seeds", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=20, help="offline training episodes for paper_real")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-ablations", action="store_true")
-    ap.add_argument("--pretrain-episodes", type=int, default=5, help="offline pre-training episodes (ablation)")
     ap.add_argument("--shaped-grid-only", action="store_true",
                     help="only AC13's κ grid of the shaped-cost actor-critic (fixed start + --ablation-seeds seeds)")
     args = ap.parse_args(argv)
@@ -149,11 +155,11 @@ def main(argv=None) -> int:
         print(shaped_grid(Path(args.out), [None] + list(range(args.ablation_seeds)), args.workers))
         return 0
     reproduce(args.out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
-              pretrain_episodes=args.pretrain_episodes, workers=args.workers, skip_ablations=args.skip_ablations)
+              deploy_seeds=args.deploy_seeds, workers=args.workers, skip_ablations=args.skip_ablations)
     return 0
 
 
-def reproduce(out, *, seeds: int = 10, ablation_seeds: int = 2, episodes: int = 20, pretrain_episodes: int = 5,
+def reproduce(out, *, seeds: int = 20, ablation_seeds: int = 2, episodes: int = 20, deploy_seeds: int = 10,
               workers: int = 2, skip_ablations: bool = False) -> dict:
     """Run S1, S2 (+ references), AC14 and the ablations; write ``results.md``, ``results.json`` into ``out``.
 
@@ -161,7 +167,7 @@ def reproduce(out, *, seeds: int = 10, ablation_seeds: int = 2, episodes: int = 
         The results dict (also ``results.json``).
     """
     args = SimpleNamespace(out=str(out), seeds=seeds, ablation_seeds=ablation_seeds, episodes=episodes,
-                           pretrain_episodes=pretrain_episodes, workers=workers, skip_ablations=skip_ablations)
+                           deploy_seeds=deploy_seeds, workers=workers, skip_ablations=skip_ablations)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -171,64 +177,86 @@ def reproduce(out, *, seeds: int = 10, ablation_seeds: int = 2, episodes: int = 
     return results
 
 
+def _unseen_obstacles(model, rng, n: int) -> list[list[tuple]]:
+    """``n`` obstacle layouts for deployment tests: on random lanes at random positions (another generator than
+    training's), radius 0.2-0.4 m, half of them exactly on a robot's slot path."""
+    out = []
+    for s in range(n):
+        obst = random_lane_obstacles(model, rng, count=(1, 2), ahead=(0.25, 0.6), radius=float(rng.uniform(0.2, 0.4)))
+        if s % 2 == 0:
+            k = int(rng.integers(model.num_robots))
+            obst = [(o[0], float(model.reference(0)[1] + model.offsets[k, 1]), o[2]) for o in obst]
+        out.append(obst)
+    return out
+
+
+def _pool_map(pool, jobs, desc):
+    from tqdm.auto import tqdm
+    return list(tqdm(pool.map(_run, jobs), total=len(jobs), desc=desc))
+
+
 def _reproduce(out: Path, args) -> dict:
     seeds = [None] + list(range(args.seeds))
-    jobs = [("paper_sim", s, {}, "online", None, None) for s in seeds]
     results: dict = {}
     with ProcessPoolExecutor(args.workers) as pool:
-        from tqdm.auto import tqdm
-        s1 = list(tqdm(pool.map(_run, jobs), total=len(jobs), desc="S1 paper_sim online"))
-        results["S1"] = s1
-        # S2: offline training on the nominal plant with random starts and obstacles, deployed with imperfections
-        policy = out / "paper_real_policy.npz"
-        ctrl = train_offline("paper_real", episodes=args.episodes, seed=123, progress=True)
-        ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history})
-        probe = formation_env.parallel_env("paper_real")
-        rng = np.random.default_rng(2024)
-        s2_jobs = []
-        for s in range(10):
-            obst = random_lane_obstacles(probe.model, rng, count=(1, 1), ahead=(0.25, 0.45))
-            obst = [(o[0], 0.0 if s % 2 == 0 else o[1], o[2]) for o in obst]   # half on robot 1's lane exactly
-            s2_jobs.append(("paper_real", s, {}, "offline", str(policy), {"obstacles": obst}))
-        s2 = list(tqdm(pool.map(_run, s2_jobs), total=len(s2_jobs), desc="S2 paper_real deployed"))
-        results["S2"] = s2
-        # the same starts and obstacles for two references: u⁰ deployed (no training), and the trained policy
-        # without the message delay (what the delay costs)
-        ref_jobs = [(sc, s, {}, "offline", None, ov) for sc, s, _, _, _, ov in s2_jobs]
-        ref_jobs += [(sc, s, {}, "offline", pol, {**ov, "imperfections": {"delay_max": 0}})
-                     for sc, s, _, _, pol, ov in s2_jobs]
-        refs = list(tqdm(pool.map(_run, ref_jobs), total=len(ref_jobs), desc="S2 references"))
-        results["S2_references"] = {"u0 deployed (no training)": refs[:10],
-                                    "trained policy, no message delay": refs[10:]}
-        ab_jobs, ab_names = [], []
+        # S1: online SL-DMPC, its no-learning reference u⁰ (same guard) and DMPC on the same starts
+        s1_jobs = [("paper_sim", s, {}, "online", None, None, c) for c in ("sldmpc", "sldmpc-u0", "dmpc")
+                   for s in seeds]
+        s1 = _pool_map(pool, s1_jobs, "S1 paper_sim: sldmpc, sldmpc-u0, dmpc")
+        n = len(seeds)
+        results["S1"], results["S1_u0"], results["S1_dmpc"] = s1[:n], s1[n:2 * n], s1[2 * n:]
+        # Offline on paper_sim: train on random starts and lane obstacles, deploy the frozen policy (no learning,
+        # no guard) on random starts with obstacle layouts training never saw; u⁰ deployed the same way.
+        for scn, key, train_seed, imperfect in (("paper_sim", "offline_sim", 321, False),
+                                                ("paper_real", "S2", 123, True)):
+            policy = out / f"{scn}_policy.npz"
+            ctrl = train_offline(scn, episodes=args.episodes, seed=train_seed, progress=True)
+            ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history})
+            results[f"{key}_training_history"] = ctrl.training_history
+            layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),
+                                        args.deploy_seeds)
+            jobs = []
+            for name, mode, pol, ctl in (("trained, frozen", "offline", str(policy), "sldmpc"),
+                                          ("trained, shielded", "shielded", str(policy), "sldmpc"),
+                                          ("u0, frozen", "offline", None, "sldmpc")):
+                for s, obst in enumerate(layouts):
+                    jobs.append((scn, s, {}, mode, pol, {"obstacles": obst}, ctl))
+            if imperfect:   # what the message delay costs: the trained policy without it
+                jobs += [(scn, s, {}, "offline", str(policy), {"obstacles": o, "imperfections": {"delay_max": 0}},
+                          "sldmpc") for s, o in enumerate(layouts)]
+            res = _pool_map(pool, jobs, f"{scn} deployed")
+            k = len(layouts)
+            results[key] = {"trained, frozen": res[:k], "trained, shielded": res[k:2 * k], "u0, frozen": res[2 * k:3 * k]}
+            if imperfect:
+                results[key]["trained, frozen, no message delay"] = res[3 * k:]
         if not args.skip_ablations:
-            variants = {"defaults (T_max=1)": {}, "u0 only (no learning)": {"learn": False},
-                        "no guard backup (spec-literal guard)": {"guard_backup": False},
+            variants = {"descent (defaults)": {}, "paper-literal learner (eqs. 14-21)": {"learner": "paper"},
+                        "u0 only (no learning, same guard)": {"learner": "none"},
+                        "descent, 1 iteration per step": {"descent_iterations": 1},
+                        "descent, open-loop gradient": {"closed_loop_gradient": False},
+                        "descent, no relative features": {"obstacle_features": False},
+                        "descent, γ_L = 0 (L̂ fixed)": {"learn_L": False},
+                        "descent, no reset to u0": {"reset_to_initial": False},
                         "ℓ = 0 (position barrier)": {"lookahead": 0.0}, "no guard": {"guard": False},
-                        "random init": {"init": "random"}, "γ_L = 0": {"learn_L": False},
-                        "T_max = 3": {"sweeps": 3}, "T_max = 5": {"sweeps": 5},
-                        "features: s_x = 1": {"scale_x": 1.0}, "features: s_x = 5": {"scale_x": 5.0},
-                        "exact ∂x(τ+1)/∂u in (20)": {"costate_gradient": "prediction"}}
+                        "paper learner, T_max = 3": {"learner": "paper", "sweeps": 3},
+                        "paper learner, random init": {"learner": "paper", "init": "random"}}
+            ab_jobs, ab_names = [], []
             for name, cfg in variants.items():
                 for s in [None] + list(range(args.ablation_seeds)):
-                    ab_jobs.append(("paper_sim", s, cfg, "online", None, None))
+                    ab_jobs.append(("paper_sim", s, cfg, "online", None, None, "sldmpc"))
                     ab_names.append(name)
-            # Does offline pre-training lower the online closed-loop cost? Train on random starts and obstacles
-            # (seeds never used for evaluation), then keep learning online from those weights.
-            pre = out / "paper_sim_pretrained.npz"
-            ctrl_pre = train_offline("paper_sim", episodes=args.pretrain_episodes, seed=777, progress=True)
-            ctrl_pre.save(pre, extra={"episodes": args.pretrain_episodes, "training_history": ctrl_pre.training_history})
-            for mode_ in ("online", "offline"):
-                for s in [None] + list(range(args.ablation_seeds)):
-                    ab_jobs.append(("paper_sim", s, {}, mode_, str(pre), None))
-                    ab_names.append(f"pre-trained {args.pretrain_episodes} ep, then {mode_}")
-            ab = list(tqdm(pool.map(_run, ab_jobs), total=len(ab_jobs), desc="ablations"))
+            ab = _pool_map(pool, ab_jobs, "ablations")
             results["ablations"] = [{"variant": n, **r} for n, r in zip(ab_names, ab)]
+    # Theorem 1, measured: J̄_N before and after each step's accepted update on the fixed start
+    env = formation_env.parallel_env("paper_sim")
+    c = SLDMPC.from_env(env)
+    rollout(env, c, seed=0)
+    results["descent_log"] = [list(map(float, row)) for row in c.learner.log]
     # AC14: messages per agent per step vs M
     msgs = {}
     for m_ in (8, 32, 128):
-        # a start near the formation, no obstacles: the load of steady operation (the guard re-checks of a
-        # chaotic start would add rollouts, counted separately per stage below)
+        # a start near the formation, no obstacles: the load of steady operation (a chaotic start would add
+        # line-search and guard rollouts, counted per predicted stage below)
         scn = formation_env.make_scenario(m_, duration=2.0, initial={
             "kind": "random", "lag": 0.0, "lag_spread": 0.1, "lateral_spread": 0.1, "heading_spread": 0.05,
             "speed_range": [0.9, 1.0], "min_robot_distance": 0.5})
@@ -239,73 +267,148 @@ def _reproduce(out: Path, args) -> dict:
         msgs[m_] = (st["messages_per_agent_per_step"], st["messages_per_agent_per_stage"])
     results["AC14_messages_per_agent"] = msgs
     write_json(out / "results.json", jsonable(results), indent=1)
+    plot_learning(results, out / "learning_curves.png")
     _write_markdown(out / "results.md", results, args)
     return results
 
 
+def plot_learning(results: dict, path: Path) -> Path:
+    """The learning-curve figure: J_cl per offline training episode, and J̄_N before/after every online step's
+    accepted update (Theorem 1's monotone decrease per horizon, as measured)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    for key, label in (("offline_sim_training_history", "paper_sim"), ("S2_training_history", "paper_real")):
+        h = results.get(key)
+        if h:
+            ax[0].plot(np.arange(1, len(h) + 1), h, "o-", label=label)
+    ax[0].set(xlabel="training episode", ylabel="J_cl of the episode", yscale="log",
+              title="offline training (random starts and obstacles)")
+    ax[0].legend()
+    log = np.array(results.get("descent_log") or np.zeros((0, 3)))
+    if len(log):
+        t = log[:, 0] * 0.05
+        ax[1].plot(t, log[:, 1], lw=0.8, label="J̄_N before the update")
+        ax[1].plot(t, log[:, 2], lw=0.8, label="after (accepted steps only lower it)")
+        ax[1].set(xlabel="t [s]", ylabel="horizon cost J̄_N", yscale="log",
+                  title="online, paper_sim fixed start: per-step decrease")
+        ax[1].legend()
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
+def _mean(rs: list[dict], key: str = "closed_loop_cost") -> float:
+    return float(np.mean([r[key] for r in rs]))
+
+
+def learning_targets(s1: list[dict], u0: list[dict], dmpc: list[dict]) -> list[tuple[str, str, str, bool]]:
+    """The online targets of the issue "SL-DMPC that actually learns" over the same starts: (id, check,
+    measured, passed)."""
+    coll = sum(r["collisions"] for r in s1)
+    worst = max(r["final_formation_error_m"] for r in s1)
+    j, j0, jd = _mean(s1), _mean(u0), _mean(dmpc)
+    return [("L1", "0 collisions (all runs)", f"{coll} robot-steps", coll == 0),
+            ("L2", "final ε_p ≤ 0.10 m in every run", f"worst {worst:.3f} m", worst <= 0.10),
+            ("L3", "mean J_cl ≤ 0.85 × u⁰'s (same starts, same guard)", f"{j:.1f} vs {j0:.1f}: ratio {j / j0:.3f}",
+             j <= 0.85 * j0),
+            ("L4", "mean J_cl ≤ 1.15 × DMPC's", f"{j:.1f} vs {jd:.1f}: ratio {j / jd:.3f}", j <= 1.15 * jd)]
+
+
+def deployment_targets(dep: dict[str, list[dict]]) -> list[tuple[str, str, str, bool]]:
+    """Offline targets: the frozen policy alone (no learning, no guard) on unseen starts and obstacles."""
+    tr, u0 = dep["trained, frozen"], dep["u0, frozen"]
+    coll = sum(r["collisions"] for r in tr)
+    worst = max(r["final_formation_error_m"] for r in tr)
+    j, j0 = _mean(tr), _mean(u0)
+    return [("D1", "0 collisions", f"{coll} robot-steps (u⁰ frozen: {sum(r['collisions'] for r in u0)})", coll == 0),
+            ("D2", "final ε_p ≤ 0.10 m in every run", f"worst {worst:.3f} m", worst <= 0.10),
+            ("D3", "mean J_cl ≤ u⁰ deployed the same way", f"{j:.1f} vs {j0:.1f}", j <= j0)]
+
+
+def _table(rows) -> list[str]:
+    return ["| id | check | measured | pass |", "|---|---|---|---|"] + [
+        f"| {a} | {b} | {c} | {'yes' if d else '**no**'} |" for a, b, c, d in rows]
+
+
+def _summary_rows(groups: dict[str, list[dict]]) -> list[str]:
+    lines = ["| runs | controller | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] "
+             "(worst) | J_cl (mean) | guard rej/fallback/plans | ms/step (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, rs in groups.items():
+        cs = [r.get("controller_stats", {}) for r in rs]
+        lines.append(
+            f"| {len(rs)} | {name} | {sum(r['collisions'] for r in rs)} | {sum(r['constraint_violations'] for r in rs)} "
+            f"| {_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} "
+            f"| {_fmt(min(r['min_robot_distance_m'] for r in rs))} | {_fmt(max(r['final_formation_error_m'] for r in rs))} "
+            f"| {_fmt(_mean(rs), 1)} | {sum(c.get('guard_rejections', 0) for c in cs)}/"
+            f"{sum(c.get('guard_fallbacks', 0) for c in cs)}/{sum(c.get('guard_plans', 0) for c in cs)} "
+            f"| {_fmt(float(np.median([r['compute_ms_per_step']['median'] for r in rs])), 2)} |")
+    return lines
+
+
 def _write_markdown(path: Path, results: dict, args) -> None:
-    lines = ["# SL-DMPC reproduction (spec §7)", "",
-             f"Command: `python -m sldmpc_agents.experiments --out {args.out} --seeds {args.seeds} "
-             f"--ablation-seeds {args.ablation_seeds} --episodes {args.episodes} --pretrain-episodes "
-             f"{args.pretrain_episodes}`", "",
+    lines = ["# SL-DMPC reproduction (spec §7 and the learning targets)", "",
+             f"Command: `sldmpc reproduce --out {args.out} --seeds {args.seeds} --ablation-seeds "
+             f"{args.ablation_seeds} --episodes {args.episodes} --deploy-seeds {args.deploy_seeds}`", "",
              "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
-             "| id | check | measured | pass |", "|---|---|---|---|"]
-    for ac in acceptance_s1(results["S1"]):
-        lines.append(f"| {ac[0]} | {ac[1]} | {ac[2]} | {'yes' if ac[3] else '**no**'} |")
+             "Learning (the same starts for SL-DMPC, its initial policy u⁰ behind the same guard, and DMPC):", ""]
+    lines += _table(learning_targets(results["S1"], results["S1_u0"], results["S1_dmpc"]))
+    lines += ["", "Spec §7 acceptance checks:", ""] + _table(acceptance_s1(results["S1"]))
+    lines += [""] + _summary_rows({"sldmpc (descent)": results["S1"], "sldmpc-u0": results["S1_u0"],
+                                   "dmpc (SQP, p_max = 1)": results["S1_dmpc"]})
+    dep = results["offline_sim"]
+    lines += ["", "## Offline on `paper_sim`: trained (%d episodes, random starts, lane obstacles of radius 0.2-0.4 m), "
+              "deployed frozen on %d random starts with obstacle layouts training never saw" % (args.episodes,
+                                                                                              args.deploy_seeds), ""]
+    lines += _table(deployment_targets(dep)) + [""] + _summary_rows(dep)
     s2 = results["S2"]
-    coll = sum(r["collisions"] for r in s2)
-    during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in s2)
-    after = [r.get("formation_error_after_obstacles_m") for r in s2]
+    tr = s2["trained, frozen"]
+    coll = sum(r["collisions"] for r in tr)
+    during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in tr)
+    after = [r.get("formation_error_after_obstacles_m") for r in tr]
     after_v = max((a for a in after if a is not None), default=None)
-    fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in s2)
+    fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in tr)
     ok = coll == 0 and during <= 0.5 and (after_v is None or after_v <= 0.15) and fin
-    lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed with delay 0-2 steps, noise, RK4 plant, "
-              "10 seeds, unseen obstacle positions" % args.episodes, "",
-              "| id | check | measured | pass |", "|---|---|---|---|",
-              f"| AC12 | 0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite | "
-              f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin} | "
-              f"{'yes' if ok else '**no**'} |"]
+    lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed frozen with delay 0-2 steps, noise, RK4 "
+              "plant, %d seeds, unseen obstacle positions" % (args.episodes, args.deploy_seeds), ""]
+    lines += _table(deployment_targets(s2) + [
+        ("AC12", "0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite",
+         f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin}", ok)])
+    lines += [""] + _summary_rows(s2)
     msgs = results["AC14_messages_per_agent"]
-    # Boundary rows have fewer neighbours, so the per-agent load is compared where interior robots dominate.
-    rel = abs(msgs[128][0] - msgs[32][0]) / msgs[32][0]
-    lines += [f"| AC14 | messages per agent per step independent of M | per step: M=8 {msgs[8][0]:.0f}, M=32 "
-              f"{msgs[32][0]:.0f}, M=128 {msgs[128][0]:.0f} (32 vs 128: {rel:.0%}); per rollout stage: "
-              f"{msgs[8][1]:.1f}, {msgs[32][1]:.1f}, {msgs[128][1]:.1f}; non-neighbour reads raise "
-              f"(tests/agents/test_distributed.py) | {'yes' if rel < 0.15 else '**no**'} |"]
-    lines += ["", "S2 references on the same starts and obstacles:", "",
-              "| deployed policy | collisions | min obs dist [m] | worst ε_p during avoidance [m] | final ε_p (mean) [m] |",
-              "|---|---|---|---|---|"]
-    for name, rs in [("trained (AC12 above)", s2)] + list(results.get("S2_references", {}).items()):
-        lines.append(f"| {name} | {sum(r['collisions'] for r in rs)} | "
-                     f"{_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} | "
-                     f"{_fmt(max((r.get('max_formation_error_during_avoidance_m') or 0.0) for r in rs))} | "
-                     f"{_fmt(float(np.mean([r['final_formation_error_m'] for r in rs])))} |")
-    lines += ["", "Per run (S1 then S2):", "",
-              "| scenario | seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | "
-              "J_cl | guard rej/fallback | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in results["S1"] + s2:
+    rel = abs(msgs[128][1] - msgs[32][1]) / msgs[32][1]
+    lines += ["", "## AC14: messages", "",
+              f"Per agent per step: M=8 {msgs[8][0]:.0f}, M=32 {msgs[32][0]:.0f}, M=128 {msgs[128][0]:.0f}; per predicted "
+              f"stage: {msgs[8][1]:.1f}, {msgs[32][1]:.1f}, {msgs[128][1]:.1f} (32 vs 128: {rel:.0%}, "
+              f"{'pass' if rel < 0.15 else '**fail**'}); non-neighbour reads raise (tests/agents/test_distributed.py)."]
+    log = np.array(results.get("descent_log") or np.zeros((0, 3)))
+    if len(log):
+        acc = log[log[:, 2] < log[:, 1]]
+        lines += ["", "## Theorem 1, measured (online, fixed start)", "",
+                  f"{len(log)} learning steps; {len(acc)} accepted updates, each lowering the predicted horizon cost "
+                  f"J̄_N (median relative decrease {float(np.median((acc[:, 1] - acc[:, 2]) / acc[:, 1])) if len(acc) else 0:.1%}); "
+                  f"no accepted update raised it (by construction: the line search rejects it). "
+                  "Figure: `learning_curves.png`."]
+    lines += ["", "Per run (S1):", "",
+              "| seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | J_cl | "
+              "J_cl u⁰ | J_cl DMPC | guard rej/plans | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r, r0, rd in zip(results["S1"], results["S1_u0"], results["S1_dmpc"]):
         cs = r.get("controller_stats", {})
-        lines.append(f"| {r['scenario']} | {_fmt(r['seed'])} | {r['collisions']} | {r['constraint_violations']} | "
+        lines.append(f"| {_fmt(r['seed'])} | {r['collisions']} | {r['constraint_violations']} | "
                      f"{_fmt(r.get('min_obstacle_distance_m'))} | {_fmt(r['min_robot_distance_m'])} | "
                      f"{_fmt(r['final_formation_error_m'])} | {_fmt(r['closed_loop_cost'], 1)} | "
-                     f"{cs.get('guard_rejections', 0)}/{cs.get('guard_fallbacks', 0)} | "
+                     f"{_fmt(r0['closed_loop_cost'], 1)} | {_fmt(rd['closed_loop_cost'], 1)} | "
+                     f"{cs.get('guard_rejections', 0)}/{cs.get('guard_plans', 0)} | "
                      f"{_fmt(r['compute_ms_per_step']['median'], 2)} |")
     if "ablations" in results:
-        lines += ["", "## Ablations on `paper_sim` (fixed start + seeds 0-%d)" % (args.ablation_seeds - 1), "",
-                  "| variant | runs | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] (worst) "
-                  "| J_cl (mean) | guard rej/fallback | max actor ‖W‖ | ms/step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         by: dict[str, list] = {}
         for r in results["ablations"]:
             by.setdefault(r["variant"], []).append(r)
-        for name, rs in by.items():
-            cs = [r.get("controller_stats", {}) for r in rs]
-            lines.append(
-                f"| {name} | {len(rs)} | {sum(r['collisions'] for r in rs)} | {sum(r['constraint_violations'] for r in rs)} "
-                f"| {_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} | {_fmt(min(r['min_robot_distance_m'] for r in rs))} "
-                f"| {_fmt(max(r['final_formation_error_m'] for r in rs))} | {_fmt(float(np.mean([r['closed_loop_cost'] for r in rs])), 1)} "
-                f"| {sum(c.get('guard_rejections', 0) for c in cs)}/{sum(c.get('guard_fallbacks', 0) for c in cs)} "
-                f"| {_fmt(max(c.get('max_abs_actor', 0) for c in cs), 1)} "
-                f"| {_fmt(float(np.median([r['compute_ms_per_step']['median'] for r in rs])), 2)} |")
+        lines += ["", "## Ablations on `paper_sim` (fixed start + seeds 0-%d)" % (args.ablation_seeds - 1), ""]
+        lines += _summary_rows(by)
     write_text(path, "\n".join(lines) + "\n")
 
 

@@ -47,3 +47,26 @@ def test_thresholds_of_the_formation_checks():
     big = _run()
     big["controller_stats"] = {**big["controller_stats"], "max_abs_critic": 2e3}
     assert not _checks([big])["AC9"][3]
+
+
+def _cost(j, **over):
+    return _run(closed_loop_cost=j, **over)
+
+
+def test_learning_targets_compare_with_u0_and_dmpc_on_the_same_starts():
+    from sldmpc_agents.experiments import learning_targets
+    good = {r[0]: r for r in learning_targets([_cost(80.0)] * 3, [_cost(100.0)] * 3, [_cost(75.0)] * 3)}
+    assert all(r[3] for r in good.values()) and "ratio 0.800" in good["L3"][2]
+    assert not learning_targets([_cost(90.0)] * 3, [_cost(100.0)] * 3, [_cost(75.0)] * 3)[2][3]     # 0.90 > 0.85
+    assert not learning_targets([_cost(90.0)] * 3, [_cost(200.0)] * 3, [_cost(75.0)] * 3)[3][3]     # 1.2 > 1.15
+    crash = learning_targets([_cost(80.0, collisions=3)] + [_cost(80.0)] * 2, [_cost(100.0)] * 3, [_cost(75.0)] * 3)
+    assert not crash[0][3] and crash[0][2] == "3 robot-steps"
+    assert not learning_targets([_cost(80.0, final_formation_error_m=0.2)], [_cost(100.0)], [_cost(90.0)])[1][3]
+
+
+def test_deployment_targets_need_no_collision_and_no_worse_than_u0():
+    from sldmpc_agents.experiments import deployment_targets
+    ok = deployment_targets({"trained, frozen": [_cost(90.0)] * 2, "u0, frozen": [_cost(100.0, collisions=5)] * 2})
+    assert [r[3] for r in ok] == [True, True, True] and "u⁰ frozen: 10" in ok[0][2]
+    worse = deployment_targets({"trained, frozen": [_cost(110.0)], "u0, frozen": [_cost(100.0)]})
+    assert not worse[2][3]
