@@ -166,8 +166,11 @@ def test_messages_per_agent_per_step_do_not_grow_with_m(mode):
     per_link = {m: v[0] / (v[1] + v[2]) for m, v in load.items()}
     assert per_agent[32] == pytest.approx(per_agent[8], rel=0.25)
     assert per_agent[128] == pytest.approx(per_agent[32], rel=0.15)
+    # online: the per-stage count mixes rollout stages and adjoint stages (whose messages use the links in
+    # another proportion) in a ratio that depends on how often the line search ran: 10% there, 6% deployed
+    tol = 0.10 if mode == "online" else 0.06
     for m in (32, 128):
-        assert per_link[m] == pytest.approx(per_link[8], rel=0.06)
+        assert per_link[m] == pytest.approx(per_link[8], rel=tol)
     # the load is a non-negative mix of graph and sensing messages: it grows no faster than the faster of the two
     # per-agent link counts
     for a, b in ((8, 32), (32, 128)):
