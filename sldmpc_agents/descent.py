@@ -76,7 +76,8 @@ class DescentLearner(TeamLearner):
         self._adam: list | None = None
         self.valid_actor = np.concatenate((self.valid, self.valid), axis=1)     # real rows of W_a (M, 2n)
         self.log: list[tuple[int, float, float]] = []
-        """(k, J̄_N before, J̄_N after) of every learning step (after = before when nothing was accepted)."""
+        """(k, J̄_N before, J̄_N after) of every control step that learned (after = before when no update was
+        accepted; the J̄_N of the weights in force, after a reset to u⁰ when u⁰ was cheaper)."""
         self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
                            "descent_decrease": 0.0, "guard_yields": 0, "guard_plans": 0, "gradients": 0,
                            "initial_resets": 0, "shield_interventions": 0})
@@ -287,11 +288,13 @@ class DescentLearner(TeamLearner):
         if learning:
             self.stats["sweeps"] += 1
             accepted = None
+            before = ro.total
             for _ in range(cfg.descent_iterations):
                 nxt = self._descend(ctx, ro, base_safe, now)
                 if nxt is None:
                     break
                 accepted, ro, base_safe = nxt, nxt, True
+            self.log.append((ctx.k, before, ro.total if accepted is not None else before))
             if accepted is not None:
                 return
         if base_safe:
@@ -402,7 +405,6 @@ class DescentLearner(TeamLearner):
         before = ro.total
         if base_safe and -dj <= cfg.descent_tolerance * (1.0 + before):
             self.stats["descent_converged"] += 1
-            self.log.append((ctx.k, before, before))
             return None
         alpha = 1.0
         for _ in range(cfg.line_search_steps):
@@ -419,12 +421,10 @@ class DescentLearner(TeamLearner):
                 self.trust = np.where(moved, np.minimum(self.trust * grow, cfg.trust_radius_max), self.trust)
                 self.stats["descent_accepted"] += 1
                 self.stats["descent_decrease"] += before - rc.total
-                self.log.append((ctx.k, before, rc.total))
                 return rc
             alpha *= 0.5
         self.trust = np.maximum(self.trust * 0.5, 1e-3)
         self.stats["descent_rejected"] += 1
-        self.log.append((ctx.k, before, before))
         return None
 
     # ------------------------------------------------------------------ the guard's last resorts

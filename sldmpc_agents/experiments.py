@@ -388,10 +388,11 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     if len(log):
         acc = log[log[:, 2] < log[:, 1]]
         lines += ["", "## Theorem 1, measured (online, fixed start)", "",
-                  f"{len(log)} learning steps; {len(acc)} accepted updates, each lowering the predicted horizon cost "
-                  f"J̄_N (median relative decrease {float(np.median((acc[:, 1] - acc[:, 2]) / acc[:, 1])) if len(acc) else 0:.1%}); "
-                  f"no accepted update raised it (by construction: the line search rejects it). "
-                  "Figure: `learning_curves.png`."]
+                  f"{len(log)} control steps; in {len(acc)} of them the accepted updates lowered the predicted horizon "
+                  f"cost J̄_N (relative decrease: median {float(np.median((acc[:, 1] - acc[:, 2]) / acc[:, 1])) if len(acc) else 0:.2%}, "
+                  f"max {float(np.max((acc[:, 1] - acc[:, 2]) / acc[:, 1])) if len(acc) else 0:.1%}; total "
+                  f"{float((acc[:, 1] - acc[:, 2]).sum()):.0f}); in no step did an update raise it (the line search "
+                  "rejects such a step). Figure: `learning_curves.png`."]
     lines += ["", "Per run (S1):", "",
               "| seed | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] | J_cl | "
               "J_cl u⁰ | J_cl DMPC | guard rej/plans | ms/step (median) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
