@@ -273,27 +273,33 @@ def _reproduce(out: Path, args) -> dict:
 
 
 def plot_learning(results: dict, path: Path) -> Path:
-    """The learning-curve figure: J_cl per offline training episode, and J̄_N before/after every online step's
-    accepted update (Theorem 1's monotone decrease per horizon, as measured)."""
+    """The learning-curve figure: J_cl per offline training episode; J̄_N of the policy in force at every online
+    step; and the decrease of J̄_N that the step's accepted updates achieved (Theorem 1's monotone decrease per
+    horizon, as measured: never negative)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    for key, label in (("offline_sim_training_history", "paper_sim"), ("S2_training_history", "paper_real")):
+    fig, ax = plt.subplots(1, 3, figsize=(15, 3.8))
+    for key, label in (("offline_sim_training_history", "paper_sim (8 robots, 60 s)"),
+                       ("S2_training_history", "paper_real (2 robots, 20 s)")):
         h = results.get(key)
         if h:
             ax[0].plot(np.arange(1, len(h) + 1), h, "o-", label=label)
-    ax[0].set(xlabel="training episode", ylabel="J_cl of the episode", yscale="log",
-              title="offline training (random starts and obstacles)")
-    ax[0].legend()
+    ax[0].set(xlabel="training episode (random start and obstacles)", ylabel="J_cl of the episode", yscale="log",
+              title="offline training")
+    ax[0].legend(fontsize=8)
     log = np.array(results.get("descent_log") or np.zeros((0, 3)))
     if len(log):
         t = log[:, 0] * 0.05
-        ax[1].plot(t, log[:, 1], lw=0.8, label="J̄_N before the update")
-        ax[1].plot(t, log[:, 2], lw=0.8, label="after (accepted steps only lower it)")
-        ax[1].set(xlabel="t [s]", ylabel="horizon cost J̄_N", yscale="log",
-                  title="online, paper_sim fixed start: per-step decrease")
-        ax[1].legend()
+        ax[1].plot(t, log[:, 1], lw=0.8, color="C0", label="before the step's updates")
+        ax[1].plot(t, log[:, 2], lw=0.8, color="C1", ls="--", label="after")
+        ax[1].set(xlabel="t [s]", ylabel="predicted horizon cost J̄_N", yscale="log",
+                  title="online, paper_sim fixed start")
+        ax[1].legend(fontsize=8)
+        dec = log[:, 1] - log[:, 2]
+        ax[2].semilogy(t[dec > 0], dec[dec > 0], ".", ms=2, color="C2")
+        ax[2].set(xlabel="t [s]", ylabel="J̄_N before − after (> 0 at every accepted step)",
+                  title=f"accepted decrease: {int((dec > 0).sum())} of {len(dec)} steps, none negative", fontsize=9)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)

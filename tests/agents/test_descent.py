@@ -1,0 +1,203 @@
+"""The descent learner (sldmpc_agents/descent.py): exact gradients, guaranteed decrease, the guard that resolves
+conflicts, the shield, offline training, and the relative features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env.evaluation import rollout
+from formation_env.metrics import episode_metrics
+from sldmpc_agents.barrier import evaluate_barrier
+from sldmpc_agents.controller import SLDMPC, SLDMPCConfig, train_offline
+from sldmpc_agents.features import relative_features
+from sldmpc_agents.learner import StepContext
+from sldmpc_agents.network import Network
+
+
+def _context(ctrl, env, pose, k=0):
+    model = env.model
+    err = model.formation_error(pose, model.reference(k))
+    ctx = StepContext(k, pose, err, np.tile(model.reference(k)[:2], (model.num_robots, 1)),
+                      model.reference_window(k)[0])
+    ctrl.network.connect_collision_sets(pose[:, :2])
+    return ctx
+
+
+def _fd(f, shape, h=1e-6):
+    out = np.zeros(shape)
+    for idx in np.ndindex(shape):
+        p = np.zeros(shape)
+        p[idx] = h
+        out[idx] = (f(p) - f(-p)) / (2 * h)
+    return out
+
+
+def test_open_loop_gradient_matches_finite_differences_with_active_barriers():
+    """Robot 1 next to an obstacle, robots 2 and 3 inside each other's activation radius: every term of J̄_N
+    (formation errors of listeners, inputs, obstacle and pair barriers, terminal cost) is in play."""
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=4, obstacles=[(1.0, 1.2, 0.25)]))
+    env.reset(seed=0)
+    ctrl = SLDMPC.from_env(env)
+    pose = env.world.poses.copy()
+    pose[0, :2] = [0.2, 1.4]
+    pose[1, :2] = pose[2, :2] + [0.3, 0.45]
+    ctx = _context(ctrl, env, pose)
+    ln = ctrl.learner
+    ro = ln.rollout(ctx, record=True)
+    assert ro.margins.min() < 1.0                       # constraints are active along the prediction
+    u = np.array(ro.u)
+    assert ln.sequence_cost(ctx, u) == pytest.approx(ro.total, rel=1e-12)
+    g = ln.gradient(ctx, ro)
+    fd = _fd(lambda p: ln.sequence_cost(ctx, u + p), u.shape)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+
+
+def test_closed_loop_gradient_matches_finite_differences():
+    """With the policy in the loop (random actor weights), ∂J̄_N/∂ũ includes the feedback through x_Ni."""
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=6, obstacles=[(30.0, 1.2, 0.25)]))
+    env.reset(seed=0)
+    ctrl = SLDMPC.from_env(env)
+    ln = ctrl.learner
+    rng = np.random.default_rng(0)
+    ln.w.actor += rng.normal(0, 0.3, ln.w.actor.shape) * (ln.w.actor != 0)
+    ctx = _context(ctrl, env, env.world.poses.copy())
+    ro = ln.rollout(ctx, record=True)
+    g = ln.gradient(ctx, ro, closed_loop=True)
+    fd = _fd(lambda p: ln.rollout(ctx, perturb=p).total, g.shape)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+    # and it differs from the open-loop one (the feedback matters)
+    assert np.abs(g - ln.gradient(ctx, ro)).max() > 1e-3 * np.abs(g).max()
+
+
+def test_accepted_updates_only_lower_the_horizon_cost_and_keep_margins():
+    env = formation_env.parallel_env("paper_sim", duration=6.0)
+    ctrl = SLDMPC.from_env(env)
+    rollout(env, ctrl, seed=0)
+    log = np.array(ctrl.learner.log)
+    st = ctrl.stats()
+    assert st["descent_accepted"] > 50 and st["descent_decrease"] > 0
+    assert np.all(log[:, 2] <= log[:, 1])               # Theorem 1's monotone decrease, step by step
+    assert (log[:, 2] < log[:, 1]).sum() > 50
+    assert st["predicted_violations_accepted"] == 0 and st["weights_finite"]
+
+
+def test_learning_lowers_the_closed_loop_cost_below_u0_on_the_paper_start():
+    """What learning adds, on the first 20 s of the fixed start (the start transient and the first obstacle)."""
+    costs = {}
+    for learner in ("descent", "none"):
+        env = formation_env.parallel_env("paper_sim", duration=20.0)
+        traj = rollout(env, SLDMPC.from_env(env, SLDMPCConfig(learner=learner)), seed=0)
+        met = episode_metrics(traj, env.model, scenario="paper_sim", controller=learner, mode="online", seed=0)
+        assert met["collisions"] == 0 and met["constraint_violations"] == 0
+        costs[learner] = met["closed_loop_cost"]
+    assert costs["descent"] < 0.95 * costs["none"]
+
+
+def test_guard_resolves_the_seed_11_conflict_without_halting():
+    """The random start of seed 11 puts a fast robot right behind a slow one in its lane: the old guard braked
+    everyone for the whole episode (final ε_p 57.6 m). u⁰ with the guard must now finish in formation, with no
+    contact, by resolving the conflict (plans) rather than by stopping."""
+    env = formation_env.parallel_env("paper_sim", initial={"kind": "random"})
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learner="none"))
+    traj = rollout(env, ctrl, seed=11)
+    met = episode_metrics(traj, env.model, scenario="paper_sim", controller="u0", mode="online", seed=11)
+    st = ctrl.stats()
+    assert met["collisions"] == 0 and met["final_formation_error_m"] <= 0.10
+    assert st["guard_plans"] > 0 and st["guard_unsafe"] == 0
+
+
+def test_shield_keeps_the_frozen_weights_and_is_collision_free_where_the_frozen_policy_is_not():
+    """Two robots in one lane, the chaser fast: the frozen u⁰ drives inside r_c; behind the shield it does not,
+    and the weights never change (the shield decides per step)."""
+    scn = formation_env.make_scenario(2, columns=1, duration=6.0, initial={
+        "kind": "fixed", "poses": [[-9.6, 1.0, 0.0, 1.6], [-8.5, 1.05, 0.0, 0.1]]})
+    out = {}
+    for mode in ("offline", "shielded"):
+        env = formation_env.parallel_env(scn)
+        ctrl = SLDMPC.from_env(env, mode=mode)
+        w0 = ctrl.weights.copy()
+        traj = rollout(env, ctrl, seed=0)
+        out[mode] = episode_metrics(traj, env.model, scenario="chase", controller="s", mode=mode, seed=0), ctrl
+        for name in ("actor", "gain", "obstacle"):
+            np.testing.assert_array_equal(getattr(ctrl.weights, name), getattr(w0, name))
+    assert out["offline"][0]["robot_constraint_violations"] > 0
+    assert out["shielded"][0]["robot_constraint_violations"] == 0
+    assert out["shielded"][1].stats()["shield_interventions"] > 0
+
+
+def test_offline_training_is_seeded_and_returns_a_frozen_policy(tmp_path):
+    kw = dict(episodes=1, seed=5, progress=False, training_overrides={"duration": 3.0})
+    a = train_offline("paper_real", **kw)
+    b = train_offline("paper_real", **kw)
+    assert a.mode == "offline" and len(a.training_history) == 1
+    init = SLDMPC.from_env(formation_env.parallel_env("paper_real"), seed=5).weights
+    assert np.abs(a.weights.actor - init.actor).max() > 0               # it learned something
+    for name in ("actor", "gain", "obstacle"):
+        np.testing.assert_array_equal(getattr(a.weights, name), getattr(b.weights, name))
+    path = a.save(tmp_path / "p.npz")
+    env = formation_env.parallel_env("paper_real")
+    back = SLDMPC.load(path, env)
+    np.testing.assert_array_equal(back.weights.obstacle, a.weights.obstacle)
+
+
+def test_fused_relative_features_equal_the_reference_and_vanish_far_away():
+    scn = formation_env.make_scenario(num_robots=6, obstacles=[(0.5, 1.0, 0.25), (2, 0, 0.4)])
+    env = formation_env.parallel_env(scn)
+    env.reset(seed=0)
+    ctrl = SLDMPC.from_env(env)
+    rng = np.random.default_rng(0)
+    q = env.world.poses.copy()
+    q[:, :2] = rng.uniform(-1, 3, (6, 2))
+    q[:, 2] = rng.uniform(-3, 3, 6)
+    ctrl.network.connect_collision_sets(q[:, :2])
+    partners = ctrl.network.gather("collision", q[:, :2])
+    model = env.model
+    e = model.formation_error(q, model.reference(0))
+    bv = evaluate_barrier(model, q, e, model.reference(0), partners, ctrl.network.partner_mask, 0.3, 0.05, (2.0, 0.4))
+    c = model.constraints
+    ref = relative_features(q, c.obstacle_centers, c.obstacle_constraint_radii, partners, ctrl.network.partner_mask,
+                            2.0, c.robot_constraint_radius, 0.4)
+    np.testing.assert_allclose(bv.features, ref, rtol=1e-13, atol=1e-13)
+    assert np.abs(ref).max() > 0.1
+    far = q.copy()
+    far[:, 0] += 100.0
+    far[:, :2] += np.arange(6)[:, None] * 5.0            # robots 5 m apart, obstacles 100 m away
+    ctrl.network.connect_collision_sets(far[:, :2])
+    f2 = relative_features(far, c.obstacle_centers, c.obstacle_constraint_radii,
+                           ctrl.network.gather("collision", far[:, :2]), ctrl.network.partner_mask, 2.0,
+                           c.robot_constraint_radius, 0.4)
+    assert np.all(f2 == 0.0)
+
+
+def test_reverse_deliveries_equal_per_robot_sums():
+    model = formation_env.FormationModel.from_scenario(formation_env.load_scenario("paper_sim"))
+    g = model.graph
+    net = Network(g, max_partners=3)
+    rng = np.random.default_rng(2)
+    pos = rng.uniform(0, 3, (g.num_robots, 2))
+    net.set_sensing_radius(1.5)
+    net.connect_collision_sets(pos)
+    v = rng.standard_normal((g.num_robots, 2))
+    got = net.reverse_sum(v)
+    for i in range(g.num_robots):
+        np.testing.assert_allclose(got[i], sum((v[j] for j in g.out_neighbors(i)), np.zeros(2)), atol=1e-14)
+    blocks = rng.standard_normal((g.num_robots, net.max_partners, 2))
+    got = net.collision_reverse_sum(blocks)
+    for i in range(g.num_robots):
+        want = np.zeros(2)
+        for j in range(g.num_robots):
+            for c in range(net.max_partners):
+                if net.partner_index[j, c] == i:
+                    want += blocks[j, c]
+        np.testing.assert_allclose(got[i], want, atol=1e-14)
+
+
+def test_registry_has_the_reference_controllers():
+    from formation_env import registry
+    env = formation_env.parallel_env("paper_real", duration=1.0)
+    u0 = registry.build("sldmpc-u0", env, {}).controller
+    paper = registry.build("sldmpc-paper", env, {}).controller
+    assert u0.config.learner == "none" and paper.config.learner == "paper"
+    assert "shielded" in registry.get("sldmpc").modes and registry.get("sldmpc-shielded").policy == "required"
