@@ -1,7 +1,8 @@
 """Per-step controller time of every controller vs the number of robots M, single-threaded, in one run.
 
-Controllers: SL-DMPC online (learn + deploy, T_max = 1), SL-DMPC deployed (``mode="offline"`` on the initial
-weights: the same computation as a trained policy), DMPC (p_max = 1, CasADi SQP), the CBF-QP filter, PPO
+Controllers: SL-DMPC online (the default descent learner: prediction, adjoint gradient, line search and guard,
+then deploy), SL-DMPC deployed (``mode="offline"`` on the initial weights: the same computation as a trained
+policy), SL-DMPC u⁰ behind its guard (one prediction per step, no learning), DMPC (p_max = 1, CasADi SQP), the CBF-QP filter, PPO
 (an untrained network from ``baselines.ppo.build_ppo``: only its forward pass is timed), the shaped-cost
 actor-critic and the local LQR. Each is timed on the same short episode of ``make_scenario(M)`` with two
 obstacles on the front robots' lanes (reached within the episode, so barriers, CBF rows and NLP
@@ -36,7 +37,7 @@ from baselines.nominal import LQRController  # noqa: E402
 from baselines.ppo import PPOController, build_ppo  # noqa: E402
 from baselines.shaped_ac import ShapedACController  # noqa: E402
 from formation_env.evaluation import rollout  # noqa: E402
-from sldmpc_agents.controller import SLDMPC  # noqa: E402
+from sldmpc_agents.controller import SLDMPC, SLDMPCConfig  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -57,6 +58,7 @@ def _ppo(env, scn):
 MAKERS = {
     "sldmpc online": lambda env, scn: SLDMPC.from_env(env, mode="online"),
     "sldmpc deployed": lambda env, scn: SLDMPC.from_env(env, mode="offline"),
+    "sldmpc-u0 (guard only)": lambda env, scn: SLDMPC.from_env(env, SLDMPCConfig(learner="none")),
     "dmpc (sqp, p_max=1)": lambda env, scn: DMPCController.from_env(env, DMPCConfig(solver="sqp", max_iterations=1)),
     "cbf": lambda env, scn: CBFController.from_env(env),
     "ppo (forward pass)": _ppo,
@@ -137,7 +139,7 @@ def main() -> None:
         print(f"| {name} | " + " | ".join(cells) + f" | {last['median'] / sizes[-1]:.4f} |")
     dmpc = {r["M"]: r["median"] for r in rows if r["controller"].startswith("dmpc")}
     print()
-    for name in ("sldmpc online", "sldmpc deployed"):
+    for name in ("sldmpc online", "sldmpc deployed", "sldmpc-u0 (guard only)"):
         ratios = ", ".join(f"M={r['M']}: {r['median'] / dmpc[r['M']]:.3f}" for r in rows
                            if r["controller"] == name and r["M"] in dmpc)
         print(f"{name} / dmpc median ratio: {ratios}")

@@ -2,8 +2,9 @@
 
 Single-threaded (OMP/MKL/OPENBLAS threads = 1). Each figure is the median (and p95) over the timed steps of
 the controller's ``act`` call for all robots, measured by ``formation_env.evaluation.rollout``; the local LQR
-controller is timed in the same run as a peer. Targets (issue 3): online M = 8 under 5 ms per step, deployed
-under 0.02 ms per robot per step, both linear in M.
+controller is timed in the same run as a peer. Online is the default descent learner (prediction, adjoint
+gradient, up to 5 line-searched updates and the guard per step). Targets (issue 3): online M = 8 under 5 ms per
+step, deployed under 0.02 ms per robot per step, both linear in M.
 
     python benchmarks/controller_cost.py [--steps 60] [--sizes 2 8 32 128]
 """

@@ -277,7 +277,7 @@ class DescentLearner(TeamLearner):
         learning = cfg.learner == "descent" and cfg.learn
         ro = self.rollout(ctx, record=learning)
         base_safe = self._safe(ro.margins, now)
-        if learning and cfg.reset_to_initial:
+        if learning and cfg.reset_to_initial and not self._at_initial():
             # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
             w0 = self.w.copy()
             w0.restore_rows(self.initial, actor_only=True)
@@ -392,6 +392,12 @@ class DescentLearner(TeamLearner):
                     self.stats["guard_unsafe"] += 1
         self._step_weights = w0
         self.w = frozen
+
+    def _at_initial(self) -> bool:
+        """Whether the actor is u⁰'s (then u⁰'s prediction is the one just made: no need to repeat it)."""
+        w, w0 = self.w, self.initial
+        return (np.array_equal(w.actor, w0.actor) and np.array_equal(w.gain, w0.gain)
+                and not w.obstacle.any())
 
     def _descend(self, ctx: StepContext, ro: Rollout, base_safe: bool, now: np.ndarray) -> Rollout | None:
         """Try a descent step from the weights that produced ``ro``; the accepted candidate's (recorded)
