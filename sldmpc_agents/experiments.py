@@ -298,8 +298,8 @@ def plot_learning(results: dict, path: Path) -> Path:
         ax[1].legend(fontsize=8)
         dec = log[:, 1] - log[:, 2]
         ax[2].semilogy(t[dec > 0], dec[dec > 0], ".", ms=2, color="C2")
-        ax[2].set(xlabel="t [s]", ylabel="J̄_N before − after (> 0 at every accepted step)",
-                  title=f"accepted decrease: {int((dec > 0).sum())} of {len(dec)} steps, none negative", fontsize=9)
+        ax[2].set(xlabel="t [s]", ylabel="J̄_N before − after (> 0 at every accepted step)")
+        ax[2].set_title(f"accepted decrease: {int((dec > 0).sum())} of {len(dec)} steps, none negative", fontsize=9)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)

@@ -70,3 +70,11 @@ def test_deployment_targets_need_no_collision_and_no_worse_than_u0():
     assert [r[3] for r in ok] == [True, True, True] and "u⁰ frozen: 10" in ok[0][2]
     worse = deployment_targets({"trained, frozen": [_cost(110.0)], "u0, frozen": [_cost(100.0)]})
     assert not worse[2][3]
+
+
+def test_learning_curve_figure_is_written(tmp_path):
+    from sldmpc_agents.experiments import plot_learning
+    results = {"offline_sim_training_history": [200.0, 150.0, 120.0], "S2_training_history": [60.0, 50.0],
+               "descent_log": [[k, 10.0 + k, 9.5 + k if k % 2 else 10.0 + k] for k in range(40)]}
+    path = plot_learning(results, tmp_path / "lc.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
