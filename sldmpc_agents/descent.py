@@ -275,7 +275,7 @@ class DescentLearner(TeamLearner):
         self._plan_u = None
         now = self._stage0(ctx)[1].min_s
         learning = cfg.learner == "descent" and cfg.learn
-        ro = self.rollout(ctx, record=learning)
+        ro = self.rollout(ctx, record=True)
         base_safe = self._safe(ro.margins, now)
         if learning and cfg.reset_to_initial and not self._at_initial():
             # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
@@ -304,9 +304,12 @@ class DescentLearner(TeamLearner):
             return
         # the guard: the current policy is predicted to violate a constraint
         self.stats["guard_rejections"] += 1
-        w0 = self.w.copy()
-        w0.restore_rows(self.initial, actor_only=True)
-        r0 = self.rollout(ctx, w0)
+        if self._at_initial() and ro.u is not None:
+            w0, r0 = self.w, ro                     # the prediction just made is u⁰'s
+        else:
+            w0 = self.w.copy()
+            w0.restore_rows(self.initial, actor_only=True)
+            r0 = self.rollout(ctx, w0, record=True)
         self.stats["guard_fallbacks"] += 1
         self.w = w0
         if self._safe(r0.margins, now):

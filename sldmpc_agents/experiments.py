@@ -86,14 +86,14 @@ def acceptance_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
     rows.append(("AC4", "predicted violations in accepted rollouts (guard on)", f"{sum(pva)}", sum(pva) == 0))
     between = [v for v in col("formation_error_between_obstacles_m")]
     ok5 = sum(1 for v in between if v is not None and v <= 0.15)
-    rows.append(("AC5", "ε_p ≤ 0.15 m between obstacles (≥ 10/11)",
+    rows.append(("AC5", "ε_p ≤ 0.15 m between obstacles (all runs but one)",
                  f"{ok5}/{n}; worst {_fmt(max((v for v in between if v is not None), default=None))} m", ok5 >= n - 1))
     during = col("max_formation_error_during_avoidance_m")
     worst6 = max((v for v in during if v is not None), default=None)
     rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m", worst6 is not None and worst6 <= 1.0))
     after = col("formation_error_after_obstacles_m")
     ok7 = sum(1 for v in after if v is not None and v <= 0.15)
-    rows.append(("AC7", "ε_p ≤ 0.15 m from 10 s after the last obstacle (≥ 10/11)",
+    rows.append(("AC7", "ε_p ≤ 0.15 m from 10 s after the last obstacle (all runs but one)",
                  f"{ok7}/{n}; worst {_fmt(max((v for v in after if v is not None), default=None))} m", ok7 >= n - 1))
     fp, fth, fv = col("final_formation_error_m"), col("final_heading_error_rad"), col("final_speed_error_mps")
     ok8 = all(a <= 0.10 and b <= 0.05 and c <= 0.05 for a, b, c in zip(fp, fth, fv))
