@@ -90,6 +90,9 @@ class SLDMPCConfig:
     """Descent learner: the trust radius grows after full steps up to this bound."""
     descent_iterations: int = 5
     """Descent learner: accepted descent steps per control step at most (the next starts from the last)."""
+    quiet_steps: int = 5
+    """Descent learner: after a step that found no update worth taking, skip learning for up to this many steps
+    while the predicted horizon cost keeps falling (the guard's check still runs every step; 0: never skip)."""
     line_search_steps: int = 3
     """Descent learner: step halvings tried before an update is rejected."""
     descent_tolerance: float = 1e-4
@@ -138,6 +141,8 @@ class SLDMPCConfig:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not self.gain_step_scale >= 0 or not self.descent_tolerance >= 0:
             raise ValueError("SLDMPCConfig.gain_step_scale and descent_tolerance must be >= 0")
+        if self.quiet_steps < 0:
+            raise ValueError(f"SLDMPCConfig.quiet_steps must be >= 0, got {self.quiet_steps!r}")
         if self.descent_iterations < 1:
             raise ValueError(f"SLDMPCConfig.descent_iterations must be >= 1, got {self.descent_iterations!r}")
         if self.line_search_steps < 1:

@@ -74,13 +74,14 @@ class DescentLearner(TeamLearner):
         self.rank[order] = np.arange(self.m)
         self._last_plan: tuple[int, np.ndarray] | None = None
         self._adam: list | None = None
+        self._converged, self._converged_count, self._quiet, self._last_total = False, 0, 0, np.inf
         self.valid_actor = np.concatenate((self.valid, self.valid), axis=1)     # real rows of W_a (M, 2n)
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every control step that learned (after = before when no update was
         accepted; the J̄_N of the weights in force, after a reset to u⁰ when u⁰ was cheaper)."""
         self.stats.update({"descent_accepted": 0, "descent_rejected": 0, "descent_converged": 0,
                            "descent_decrease": 0.0, "guard_yields": 0, "guard_plans": 0, "gradients": 0,
-                           "initial_resets": 0, "shield_interventions": 0})
+                           "initial_resets": 0, "shield_interventions": 0, "descent_skipped": 0})
 
     # ------------------------------------------------------------------ prediction
     def rollout(self, ctx: StepContext, w: Weights | None = None, record: bool = False,
@@ -277,6 +278,15 @@ class DescentLearner(TeamLearner):
         learning = cfg.learner == "descent" and cfg.learn
         ro = self.rollout(ctx, record=True)
         base_safe = self._safe(ro.margins, now)
+        if learning and base_safe and self._settled(ro.total):
+            # Nothing worth learning was found at the previous step and the predicted cost keeps falling along
+            # the same trajectory: the previous step's certificate carries over (re-checked every few steps).
+            self._quiet += 1
+            self._last_total = ro.total
+            self.stats["descent_skipped"] += 1
+            self.log.append((ctx.k, ro.total, ro.total))
+            return
+        self._quiet = 0
         if learning and cfg.reset_to_initial and not self._at_initial():
             # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
             w0 = self.w.copy()
@@ -295,6 +305,9 @@ class DescentLearner(TeamLearner):
                     break
                 accepted, ro, base_safe = nxt, nxt, True
             self.log.append((ctx.k, before, ro.total if accepted is not None else before))
+            self._converged = accepted is None and self.stats["descent_converged"] > self._converged_count
+            self._converged_count = self.stats["descent_converged"]
+            self._last_total = ro.total
             if accepted is not None:
                 return
         if base_safe:
@@ -395,6 +408,12 @@ class DescentLearner(TeamLearner):
                     self.stats["guard_unsafe"] += 1
         self._step_weights = w0
         self.w = frozen
+
+    def _settled(self, total: float) -> bool:
+        """The previous learning step found no descent worth taking, this prediction costs no more than that
+        one did, and fewer than ``cfg.quiet_steps`` steps were skipped in a row."""
+        return (self.cfg.quiet_steps > 0 and self._converged and self._quiet < self.cfg.quiet_steps
+                and total <= self._last_total * (1.0 + 1e-6))
 
     def _at_initial(self) -> bool:
         """Whether the actor is u⁰'s (then u⁰'s prediction is the one just made: no need to repeat it)."""
