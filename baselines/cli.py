@@ -276,14 +276,17 @@ def build_parser() -> argparse.ArgumentParser:
     tppo.add_argument("--tensorboard", default=None, metavar="DIR", help="write TensorBoard logs to DIR")
     tppo.set_defaults(func=_cmd_train_ppo)
 
+    # the comparison's own default (imported here: baselines.compare pulls in the plotting stack)
+    from baselines.compare import DEFAULT_CONTROLLERS
+
     cmp_ = sub.add_parser("compare", help="run several controllers on the same seeds and compare them",
                           description="Run every controller on the same seeds/initial conditions of one scenario "
                                       "and write results.csv, results.md, compare_trajectories.png, "
                                       "compare_bars.png and one directory per run (baselines.compare).")
     cmp_.add_argument("--scenario", required=True, help="built-in name or a .toml file")
-    cmp_.add_argument("--controllers", default="sldmpc,dmpc,cbf,ppo,shaped-ac,lqr", metavar="LIST",
+    cmp_.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
                       help=f"comma-separated registered names: {', '.join(specs)} "
-                           "(default sldmpc,dmpc,cbf,ppo,shaped-ac,lqr)")
+                           f"(default {','.join(DEFAULT_CONTROLLERS)})")
     cmp_.add_argument("--seeds", default="0-9", metavar="SPEC", help="seeds, e.g. 0-9 or 0,3,5 (default 0-9)")
     cmp_.add_argument("--start", choices=("random", "fixed", "both"), default="random",
                       help="random: a seeded random start per seed (default); fixed: the scenario's own start "

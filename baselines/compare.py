@@ -75,7 +75,7 @@ from formation_env.runner import make_env, run_episode
 __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
            "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
 
-DEFAULT_CONTROLLERS = ("sldmpc", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
+DEFAULT_CONTROLLERS = ("sldmpc", "sldmpc-u0", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
 """The ``sldmpc compare`` default."""
 
 
