@@ -28,7 +28,7 @@ bench: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/controller_cost.py
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/compare_cost.py
 
-# The paper's acceptance checks and ablations (about 10 minutes on 2 cores) -> runs/reproduce/results.md
+# The learning targets, the paper's acceptance checks, offline deployment and ablations (about 16 minutes on 2 cores) -> runs/reproduce/results.md
 reproduce: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/sldmpc reproduce --out runs/reproduce
 

@@ -1,15 +1,19 @@
-"""Reproduce the paper: the acceptance criteria of spec §7 that concern SL-DMPC, and the ablations of §5.3.
+"""Reproduce the paper: the learning targets, the acceptance criteria of spec §7 that concern SL-DMPC, offline
+deployment, and the ablations.
 
-``python -m sldmpc_agents.experiments --out runs/reproduce`` (or ``sldmpc reproduce``) runs
+``sldmpc reproduce --out runs/reproduce`` (or ``python -m sldmpc_agents.experiments``) runs
 
-* S1 (``paper_sim``, online, 60 s): the fixed start and seeds 0-9 of the random start -> AC1-AC9;
-* S2 (``paper_real``): offline training on randomised starts and obstacles, then deployment with delay, noise
-  and the RK4 plant on 10 seeds, with obstacles the training never saw -> AC12;
-* AC14: messages per agent per step at M = 8 and 32;
-* ablations (ℓ = 0, no guard, random init, γ_L = 0, T_max ∈ {1, 3, 5}) and the u⁰-only reference on the fixed
-  start plus ``--ablation-seeds`` seeds,
+* S1 (``paper_sim``, online, 60 s): the fixed start and seeds 0-19 of the random start, for SL-DMPC, for its
+  initial policy u⁰ behind the same guard (``sldmpc-u0``) and for DMPC on the same starts -> the learning targets
+  L1-L4 (:func:`learning_targets`) and AC1-AC9 (:func:`acceptance_s1`);
+* offline on ``paper_sim`` and S2 on ``paper_real``: training on randomised starts and lane obstacles, then the
+  frozen policy (no learning, no guard), the same behind its shield, and u⁰ frozen, on obstacle layouts training
+  never saw (``paper_real`` with delays, noise and the RK4 plant) -> D1-D3 (:func:`deployment_targets`), AC12;
+* AC14: messages per agent per step and per predicted stage at M = 8, 32, 128;
+* ablations of the descent learner and the paper-literal learner on the fixed start plus ``--ablation-seeds``;
+* the learning-curve figure (:func:`plot_learning`),
 
-and writes ``results.md`` (tables with pass/fail and the numbers) and ``results.json``.
+and writes ``results.md`` (tables with pass/fail and the numbers), ``results.json`` and ``learning_curves.png``.
 """
 
 from __future__ import annotations
