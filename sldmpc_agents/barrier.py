@@ -181,9 +181,9 @@ def _padding(mask: np.ndarray) -> np.ndarray:
     if hit is None or hit[0] is not mask:
         if len(_PADDING) > 64:
             _PADDING.clear()
-        hit = (mask, None, np.where(mask > 0, 0.0, np.inf))
+        hit = (mask, np.where(mask > 0, 0.0, np.inf))
         _PADDING[key] = hit
-    return hit[2]
+    return hit[1]
 
 
 _CONSTANTS: dict = {}

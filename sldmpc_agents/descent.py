@@ -262,9 +262,15 @@ class DescentLearner(TeamLearner):
         return w
 
     @staticmethod
-    def _safe(margins: np.ndarray, now: np.ndarray) -> bool:
-        """Every robot's predicted margin stays positive, or, inside a constraint already, does not shrink."""
-        return bool(np.all((margins > 0.0) | ((now <= 0.0) & (margins >= now))))
+    def _violating(margins: np.ndarray, now: np.ndarray) -> np.ndarray:
+        """(M,) robots whose predicted margin does not stay positive — or, for a robot inside a constraint
+        already, shrinks."""
+        return ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
+
+    @classmethod
+    def _safe(cls, margins: np.ndarray, now: np.ndarray) -> bool:
+        """No robot is :meth:`_violating`."""
+        return not cls._violating(margins, now).any()
 
     def learn_step(self, ctx: StepContext) -> None:
         """One step of learning and safety checking (the paper learner's sweeps and guard for
@@ -289,8 +295,7 @@ class DescentLearner(TeamLearner):
         self._quiet = 0
         if learning and cfg.reset_to_initial and not self._at_initial():
             # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
-            w0 = self.w.copy()
-            w0.restore_rows(self.initial, actor_only=True)
+            w0 = self._u0_weights()
             r0 = self.rollout(ctx, w0, record=True)
             if self._safe(r0.margins, now) and (r0.total < ro.total or not base_safe):
                 self.w, ro, base_safe = w0, r0, True
@@ -320,8 +325,7 @@ class DescentLearner(TeamLearner):
         if self._at_initial() and ro.u is not None:
             w0, r0 = self.w, ro                     # the prediction just made is u⁰'s
         else:
-            w0 = self.w.copy()
-            w0.restore_rows(self.initial, actor_only=True)
+            w0 = self._u0_weights()
             r0 = self.rollout(ctx, w0, record=True)
         self.stats["guard_fallbacks"] += 1
         self.w = w0
@@ -396,8 +400,7 @@ class DescentLearner(TeamLearner):
         if self._safe(self.rollout(ctx).margins, now):
             return
         self.stats["shield_interventions"] = self.stats.get("shield_interventions", 0) + 1
-        w0 = self.w.copy()
-        w0.restore_rows(self.initial, actor_only=True)
+        w0 = self._u0_weights()
         r0 = self.rollout(ctx, w0)
         frozen = self.w
         if not self._safe(r0.margins, now):
@@ -414,6 +417,12 @@ class DescentLearner(TeamLearner):
         one did, and fewer than ``cfg.quiet_steps`` steps were skipped in a row."""
         return (self.cfg.quiet_steps > 0 and self._converged and self._quiet < self.cfg.quiet_steps
                 and total <= self._last_total * (1.0 + 1e-6))
+
+    def _u0_weights(self) -> Weights:
+        """The current weights with the actor (W_a, L̂, W_o) reset to u⁰'s; the critic is kept."""
+        w0 = self.w.copy()
+        w0.restore_rows(self.initial, actor_only=True)
+        return w0
 
     def _at_initial(self) -> bool:
         """Whether the actor is u⁰'s (then u⁰'s prediction is the one just made: no need to repeat it)."""
@@ -506,21 +515,14 @@ class DescentLearner(TeamLearner):
         need = np.where(now <= 0.0, now, 1e-6)
         return (float(np.maximum(need - ro.margins, 0.0).sum()), ro.total)
 
-    def _in_front(self, pose: np.ndarray) -> np.ndarray:
-        """(M, C) whether each collision partner is in front of the robot (within ±70° of its heading),
-        from its own heading and the partner's sensed position."""
-        partners = self.net.gather("collision", pose[:, :2])
-        d = partners - pose[:, None, :2]
-        h = np.stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])), axis=-1)
-        dist = np.sqrt((d * d).sum(-1))
-        return (self.net.partner_mask > 0) & ((d * h[:, None]).sum(-1) > 0.35 * np.maximum(dist, 1e-9))
-
-    def _lateral(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Body-frame lateral offset (M, C) and squared distance (M, C) of each collision partner."""
-        partners = self.net.gather("collision", pose[:, :2])
-        d = partners - pose[:, None, :2]
+    def _partner_frame(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each collision partner in the robot's body frame, from its own heading and the partner's sensed
+        position: (in front, within ±70° of the heading (M, C) bool; lateral offset (M, C); squared distance)."""
+        d = self.net.gather("collision", pose[:, :2]) - pose[:, None, :2]
         c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
-        return c * d[..., 1] - s * d[..., 0], (d * d).sum(-1)
+        d2 = (d * d).sum(-1)
+        ahead = (self.net.partner_mask > 0) & (c * d[..., 0] + s * d[..., 1] > 0.35 * np.sqrt(np.maximum(d2, 1e-18)))
+        return ahead, c * d[..., 1] - s * d[..., 0], d2
 
     def _resolve(self, ctx: StepContext, margins: np.ndarray, now: np.ndarray, w0: Weights) -> np.ndarray:
         """When even u⁰ is predicted unsafe, resolve the conflict instead of halting everyone: first, in every
@@ -530,7 +532,7 @@ class DescentLearner(TeamLearner):
         chaser can always be outrun and a conflict always has a robot that keeps moving. The choice holds for
         this step only: the next step starts again from the learned policy."""
         self.w = w0
-        flagged = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
+        flagged = self._violating(margins, now)
         alpha = np.ones(self.m)
         brake = np.zeros(self.m, dtype=bool)
         yaw = np.zeros(self.m)
@@ -540,7 +542,7 @@ class DescentLearner(TeamLearner):
             if level == "yield":
                 # A flagged robot yields to a flagged partner that is in front of it (it is the chaser); when
                 # each is in front of the other (head-on), the one lower in the formation order yields.
-                ahead = self._in_front(ctx.pose)
+                ahead, lateral, dist2 = self._partner_frame(ctx.pose)
                 ahead_back = np.zeros_like(ahead)          # whether I am in front of my partner (its view)
                 for c in range(partners.shape[1]):
                     j = safe_idx[:, c]
@@ -553,16 +555,15 @@ class DescentLearner(TeamLearner):
                     continue
                 brake = brake | yields
                 # ... and steers to pass: away from the side of the nearest robot it yields to
-                lat = self._lateral(ctx.pose)
-                d2 = np.where(gives, lat[1], np.inf)
-                side = np.take_along_axis(lat[0], d2.argmin(axis=1)[:, None], axis=1)[:, 0]
+                d2 = np.where(gives, dist2, np.inf)
+                side = np.take_along_axis(lateral, d2.argmin(axis=1)[:, None], axis=1)[:, 0]
                 side = np.where(np.abs(side) > 0.05, -np.sign(side), self.model.turn_preference)
                 yaw = np.where(yields, self.cfg.yield_yaw_rate * side, yaw)
                 self.stats["guard_yields"] += int(yields.sum())
             else:
                 alpha = np.where(flagged & ~brake, level, alpha)
             margins = self.rollout(ctx, w0, backup=(alpha, brake, yaw)).margins
-            bad = ~((margins > 0.0) | ((now <= 0.0) & (margins >= now)))
+            bad = self._violating(margins, now)
             if not bad.any():
                 break
             flagged = flagged | bad
