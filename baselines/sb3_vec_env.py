@@ -21,7 +21,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-__all__ = ["ObsFn", "ParallelVecEnv", "RewardFn"]
+__all__ = ["NativeVecEnv", "ObsFn", "ParallelVecEnv", "RewardFn"]
 
 RewardFn = Callable[[np.ndarray, np.ndarray, list], np.ndarray]
 """``reward_fn(rewards (A,), observations (A, D), infos: list of A dicts) -> (A,)``, called once per copy
@@ -248,3 +248,119 @@ class ParallelVecEnv(VecEnv):
             warnings.warn("render() called but the envs were built without a render_mode")
             return None
         return self.envs[0].render()
+
+
+class NativeVecEnv(VecEnv):
+    """SB3 ``VecEnv`` view of :class:`formation_env.vector_env.FormationVectorEnv` (all copies as arrays).
+
+    Two views of the same K copies (created with SAME_STEP autoreset, SB3's convention):
+
+    * centralised (``per_robot=False``): ``num_envs = K``, slot c is copy c; observation (M F,), action
+      (2 M,) in [-1, 1], reward the copy's team reward (:meth:`formation_env.rl.RLConfig.reward`).
+    * parameter sharing (``per_robot=True``): ``num_envs = K M``, slot ``c M + i`` is robot i of copy c;
+      observation (F,) (the robot's own :func:`formation_env.rl.rl_features`), action (2,) in [-1, 1],
+      reward ``1 - min(r_i / c_ref, 1)`` from the robot's own stage cost r_i.
+
+    Infos per slot: ``stage_cost`` and ``cost`` (the copy's sums centralised, the robot's own per robot),
+    ``formation_error`` (the copy's largest slot error), ``collision``; at an episode end
+    ``terminal_observation`` and ``TimeLimit.truncated``. Seeding: :meth:`seed` ``(s)`` makes the next
+    :meth:`reset` reset copy c with ``s + c``.
+
+    Args:
+        vec: a FormationVectorEnv created with ``autoreset_mode="SameStep"``, or None to build one from
+            ``num_copies`` and ``env_kwargs``.
+    """
+
+    def __init__(self, vec=None, *, per_robot: bool = False, num_copies: int = 16, **env_kwargs) -> None:
+        from gymnasium.vector import AutoresetMode
+
+        from formation_env.vector_env import FormationVectorEnv
+
+        if vec is None:
+            vec = FormationVectorEnv(num_copies, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
+        if vec.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
+            raise ValueError("NativeVecEnv needs a FormationVectorEnv with autoreset_mode='SameStep'")
+        self.vec = vec
+        self.per_robot = bool(per_robot)
+        self.n_copies, self.n_robots = vec.num_envs, vec.model.num_robots
+        if self.per_robot:
+            f = vec.single_observation_space.shape[0] // self.n_robots
+            clip = vec.single_observation_space.high.flat[0]
+            obs_space = gymnasium.spaces.Box(-clip, clip, (f,), dtype=np.float32)
+            act_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+            n = self.n_copies * self.n_robots
+        else:
+            obs_space, act_space, n = vec.single_observation_space, vec.single_action_space, self.n_copies
+        self.render_mode = None
+        super().__init__(n, obs_space, act_space)
+        self._actions: np.ndarray | None = None
+        self._cfg = vec.config
+
+    def _slot_obs(self, obs: np.ndarray) -> np.ndarray:
+        return obs.reshape(self.num_envs, -1)
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+        self._pending_seed = int(seed)
+        return [int(seed) + i // (self.n_robots if self.per_robot else 1) for i in range(self.num_envs)]
+
+    def reset(self) -> np.ndarray:
+        seed = getattr(self, "_pending_seed", None)
+        self._pending_seed = None
+        obs, _ = self.vec.reset(seed=seed)
+        self._actions = None
+        return self._slot_obs(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs, *self.action_space.shape):
+            raise ValueError(f"actions must have shape {(self.num_envs, *self.action_space.shape)}, "
+                             f"got {actions.shape}")
+        self._actions = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async(); call reset() then step()")
+        acts, self._actions = self._actions, None
+        obs, reward, term, trunc, info = self.vec.step(acts.reshape(self.n_copies, -1))
+        done = term | trunc
+        rep = self.n_robots if self.per_robot else 1
+        if self.per_robot:
+            rewards = 1.0 - np.minimum(info["robot_stage_cost"] / self._cfg.cost_scale, 1.0)
+            stage, cost = info["robot_stage_cost"].ravel(), info["robot_cost"].ravel()
+        else:
+            rewards, stage, cost = reward, info["stage_cost"], info["cost"]
+        dones = np.repeat(done, rep)
+        ferr, coll = np.repeat(info["formation_error"], rep), np.repeat(info["collision"], rep)
+        infos = [{"stage_cost": float(stage[i]), "cost": float(cost[i]), "formation_error": float(ferr[i]),
+                  "collision": bool(coll[i])} for i in range(self.num_envs)]
+        for c in np.flatnonzero(done):
+            final = info["final_obs"][c].reshape(rep, -1) if self.per_robot else [info["final_obs"][c]]
+            for j in range(rep):
+                slot = infos[c * rep + j]
+                slot["terminal_observation"] = final[j]
+                slot["TimeLimit.truncated"] = bool(trunc[c]) and not bool(term[c])
+        return self._slot_obs(obs), np.asarray(rewards, dtype=np.float32).ravel(), dones, infos
+
+    def close(self) -> None:
+        self.vec.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The vector env's attribute, once per requested slot (all slots share one env)."""
+        return [getattr(self.vec, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self.vec, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs
+                   ) -> list[Any]:
+        result = getattr(self.vec, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: VecEnvIndices = None) -> list[bool]:
+        return [isinstance(self.vec, wrapper_class) for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        warnings.warn("NativeVecEnv does not render; render a FormationEnv copy instead")
+        return [None] * self.num_envs

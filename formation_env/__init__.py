@@ -14,7 +14,10 @@ Public API (controllers may use these names and nothing else of this package):
   name, entry points), :mod:`formation_env.runner` (one episode), :mod:`formation_env.report` (its files)
 
 Importing the package registers ``formation_env/Formation-v0`` with PettingZoo (``pettingzoo.make("parallel",
-...)``) and, as a centralised single-agent adapter, with Gymnasium (``gymnasium.make(...)``).
+...)``) and, as a centralised single-agent adapter, with Gymnasium (``gymnasium.make(...)``; its RL view,
+:mod:`formation_env.rl`, has float32 [-1, 1] actions, bounded float32 observations and rewards in [0, 1]);
+``gymnasium.make_vec(ENV_ID, num_envs=K, vectorization_mode="vector_entry_point")`` gives the native vector env
+:class:`formation_env.vector_env.FormationVectorEnv`.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def _register() -> None:
         pettingzoo.register("aec", ENV_ID, entry_point="formation_env:env")
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(ENV_ID, entry_point="formation_env.gym_adapter:CentralizedFormationEnv",
+                           vector_entry_point="formation_env.vector_env:FormationVectorEnv",
                            disable_env_checker=False)
 
 

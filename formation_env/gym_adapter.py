@@ -14,9 +14,12 @@ import gymnasium
 import numpy as np
 
 from .env import FormationEnv, check_reset_args, real_array
+from .rl import RLConfig, RLParallelEnv
 from .scenario import Scenario
 
 __all__ = ["CentralizedFormationEnv"]
+
+_DEFAULT_RL = RLConfig()
 
 
 class CentralizedFormationEnv(gymnasium.Env):
@@ -99,19 +102,26 @@ class CentralizedFormationEnv(gymnasium.Env):
                 "render_fps": FormationEnv.metadata["render_fps"]}
 
     def __init__(self, scenario: str | os.PathLike | Scenario = "paper_sim", render_mode: str | None = None,
-                 **overrides: Any) -> None:
-        self.parallel_env = FormationEnv(scenario, render_mode=render_mode, **overrides)
+                 rl: RLConfig | None = _DEFAULT_RL, **overrides: Any) -> None:
+        if rl is not None and not isinstance(rl, RLConfig):
+            raise ValueError(f"rl must be an RLConfig or None (physical spaces), got {type(rl).__name__}")
+        self.config = rl
+        if rl is None:
+            self.parallel_env = FormationEnv(scenario, render_mode=render_mode, **overrides)
+            self._inner = self.parallel_env
+        else:
+            self._inner = RLParallelEnv(scenario, render_mode=render_mode, rl=rl, **overrides)
+            self.parallel_env = self._inner.env
         self.model = self.parallel_env.model
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": self.parallel_env.metadata["render_fps"]}
         self.agents: tuple[str, ...] = tuple(self.parallel_env.possible_agents)
         m = len(self.agents)
-        obs_space = self.parallel_env.observation_space(self.agents[0])
-        act_space = self.parallel_env.action_space(self.agents[0])
-        self.observation_space = gymnasium.spaces.Box(np.tile(obs_space.low, m), np.tile(obs_space.high, m),
-                                                      dtype=np.float64)
-        self.action_space = gymnasium.spaces.Box(np.tile(act_space.low, m), np.tile(act_space.high, m),
-                                                 dtype=np.float64)
+        obs_space = self._inner.observation_space(self.agents[0])
+        act_space = self._inner.action_space(self.agents[0])
+        dt = obs_space.dtype
+        self.observation_space = gymnasium.spaces.Box(np.tile(obs_space.low, m), np.tile(obs_space.high, m), dtype=dt)
+        self.action_space = gymnasium.spaces.Box(np.tile(act_space.low, m), np.tile(act_space.high, m), dtype=dt)
         self._act_shape = (m, 2)
         self._seeded = False
 
@@ -127,7 +137,7 @@ class CentralizedFormationEnv(gymnasium.Env):
             # never seeded: derive the ParallelEnv's seed from Gymnasium's (entropy-seeded) generator
             seed = int(self.np_random.integers(2**63))
         self._seeded = True
-        obs, infos = self.parallel_env.reset(seed=seed, options=options)
+        obs, infos = self._inner.reset(seed=seed, options=options)
         return self._joint(obs), self._info(infos)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -137,14 +147,19 @@ class CentralizedFormationEnv(gymnasium.Env):
             raise ValueError(f"action must have shape ({2 * len(self.agents)},) = (a, omega) per robot, "
                              f"got {u.shape}")
         u = u.reshape(self._act_shape)
-        obs, rewards, terms, truncs, infos = self.parallel_env.step(dict(zip(self.agents, u)))
-        return (self._joint(obs), float(sum(rewards.values())), any(terms.values()), any(truncs.values()),
-                self._info(infos))
+        obs, rewards, terms, truncs, infos = self._inner.step(dict(zip(self.agents, u)))
+        # the RL view gives every robot the team reward; the physical view sums the robots' rewards
+        reward = rewards[self.agents[0]] if self.config is not None else sum(rewards.values())
+        return (self._joint(obs), float(reward), any(terms.values()), any(truncs.values()), self._info(infos))
 
     @staticmethod
     def _info(infos: dict[str, dict]) -> dict[str, Any]:
-        return {"cost": float(sum(i["cost"] for i in infos.values())),
-                "collision": any(i["collision"] for i in infos.values()), "agents": infos}
+        out = {"cost": float(sum(i["cost"] for i in infos.values())),
+               "collision": any(i["collision"] for i in infos.values()),
+               "formation_error": max(i["formation_error"] for i in infos.values()), "agents": infos}
+        if "stage_cost" in next(iter(infos.values()), {}):
+            out["stage_cost"] = float(sum(i["stage_cost"] for i in infos.values()))
+        return out
 
     def render(self):
         """The ParallelEnv's frame: (H, W, 3) uint8 for ``"rgb_array"``, None for ``"human"``."""
