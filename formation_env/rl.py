@@ -42,7 +42,8 @@ class RLConfig:
 
     Attributes:
         max_formation_error: a robot's slot error ``||δ_i||`` [m] beyond which the formation counts as lost
-            (must exceed the largest slot error of the start: paper_sim's is 3.1 m).
+            (must exceed the largest slot error of the start: paper_sim's is 3.1 m). 10 m: with 5 m, stock
+            PPO's 30k-step run on paper_sim was cut off too early to learn much (README, "RL-ready").
         terminate_on_lost: end the episode (``terminated``) when the formation is lost.
         cost_scale: c_ref, the mean per-robot stage cost at and beyond which the reward is 0 (1 at zero cost);
             random actions on paper_sim cost about 37 per robot and step, the disordered start about 27.
@@ -51,7 +52,7 @@ class RLConfig:
         obs_clip: normalised entries are clipped to ``[-obs_clip, obs_clip]`` (the observation Box bounds).
     """
 
-    max_formation_error: float = 5.0
+    max_formation_error: float = 10.0
     terminate_on_lost: bool = True
     cost_scale: float = 100.0
     position_scale: float = 2.0

@@ -1,4 +1,8 @@
-"""The centralised Gymnasium adapter: API checkers, registration, and equivalence with the ParallelEnv."""
+"""The centralised Gymnasium adapter: API checkers, registration, and equivalence with the ParallelEnv.
+
+The id's default is the RL view (formation_env.rl, tests/env/test_rl_view.py); the tests of the physical
+spaces' equivalence with the ParallelEnv pass ``rl=None``.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ from gymnasium.utils.env_checker import check_env
 
 import formation_env as fe
 from formation_env.gym_adapter import CentralizedFormationEnv
+from formation_env.rl import rl_feature_size
 
 
 def _tight(m: int = 4, **kw) -> fe.Scenario:
@@ -20,34 +25,34 @@ def _tight(m: int = 4, **kw) -> fe.Scenario:
                             obstacles=[(-6.5, 1.0, 0.3)], **kw)
 
 
-def _quiet_check(env) -> None:
-    # The checker warns about the unbounded observation entries and the unnormalised action box: by design.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        check_env(env)
+def _no_warnings(check, *args, **kwargs) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check(*args, **kwargs)
+    assert [str(w.message) for w in caught] == []
 
 
-def test_gymnasium_check_env_paper_sim_through_make():
+def test_gymnasium_check_env_paper_sim_through_make_has_no_warnings():
     env = gymnasium.make(fe.ENV_ID)
     # unwrapped, as check_env recommends; its spec makes the checker also build every render mode
-    _quiet_check(env.unwrapped)
+    _no_warnings(check_env, env.unwrapped)
     env.close()
 
 
 def test_gymnasium_check_env_generated_scenario():
     env = CentralizedFormationEnv(fe.make_scenario(3))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        check_env(env, skip_render_check=True)
-    assert env.observation_space.shape == (3 * env.model.observation.size,)
+    _no_warnings(check_env, env, skip_render_check=True)
+    assert env.observation_space.shape == (3 * rl_feature_size(env.model.observation),)
     assert env.action_space.shape == (6,)
+    assert env.observation_space.dtype == env.action_space.dtype == np.float32
+    raw = CentralizedFormationEnv(fe.make_scenario(3), rl=None)
+    assert raw.observation_space.shape == (3 * env.model.observation.size,)
 
 
-def test_stable_baselines3_check_env():
+@pytest.mark.parametrize("scenario", ["paper_sim", "paper_real"])
+def test_stable_baselines3_check_env_has_no_warnings(scenario):
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        sb3_checker.check_env(CentralizedFormationEnv(fe.make_scenario(2)), warn=True)
+    _no_warnings(sb3_checker.check_env, gymnasium.make(fe.ENV_ID, scenario=scenario).unwrapped, warn=True)
 
 
 def _wrapper_chain(env) -> list[type]:
@@ -88,7 +93,7 @@ def test_make_forwards_scenario_overrides_and_render_mode():
 
 def test_matches_parallel_env_for_same_seed_and_actions():
     scn = _tight(4)
-    gym_env, par = CentralizedFormationEnv(scn), fe.parallel_env(scn)
+    gym_env, par = CentralizedFormationEnv(scn, rl=None), fe.parallel_env(scn)
     m, d = 4, gym_env.model.observation.size
     obs, info = gym_env.reset(seed=7)
     pobs, pinfo = par.reset(seed=7)
@@ -113,8 +118,8 @@ def test_matches_parallel_env_for_same_seed_and_actions():
     assert total_cost > 0                                                 # the comparison covered violations
 
 
-def test_reward_is_minus_total_stage_cost():
-    env = CentralizedFormationEnv("paper_sim")
+def test_physical_view_reward_is_minus_total_stage_cost():
+    env = CentralizedFormationEnv("paper_sim", rl=None)
     obs, _ = env.reset(seed=0)
     m = env.model
     e = m.observation.unpack(obs.reshape(m.num_robots, -1)).error        # perfect sensing: the true errors
@@ -171,7 +176,7 @@ def test_termination_on_collision():
     # 0.45 m apart (inside r_c = 0.5, outside contact at 2 x 0.2), driving head-on at 1 m/s
     poses = [[0.0, 0.0, 0.0, 1.0], [0.45, 0.0, np.pi, 1.0]]
     scn = fe.make_scenario(2, initial={"kind": "fixed", "poses": poses}, terminate_on_collision=True)
-    env = CentralizedFormationEnv(scn)
+    env = CentralizedFormationEnv(scn, rl=None)
     _, info = env.reset(seed=0)
     assert not info["collision"] and info["cost"] == 2.0                 # one violation per robot
     _, _, term, trunc, info = env.step(np.zeros(4))                      # 0.35 m apart after one step
