@@ -10,6 +10,8 @@ Examples::
     sldmpc train --scenario paper_real --episodes 20 --seed 0 --out policies/s2.npz
     sldmpc run --scenario paper_real --controller sldmpc --mode offline --policy policies/s2.npz --out runs/s2
     sldmpc train-ppo --scenario paper_sim --timesteps 500000 --out policies/ppo.zip --tensorboard runs/tb
+    sldmpc train-ppo --scenario paper_sim --lagrangian --timesteps 2000000 --out policies/ppo_lag.zip
+    sldmpc run --scenario paper_sim --controller ppo-lag --policy policies/ppo_lag.zip --video mp4 --out runs/lag
     sldmpc run --scenario paper_sim --controller ppo --policy policies/ppo.zip --out runs/s1_ppo
     sldmpc compare --scenario paper_sim --controllers sldmpc,dmpc,cbf,ppo,shaped-ac,lqr --seeds 0-9 \\
         --ppo-model policies/ppo.zip --out runs/compare
@@ -118,12 +120,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except registry.ControllerError as err:
         raise UsageError(str(err)) from None
     files = ["metrics", "plots", "trajectory"]
-    if not args.no_gif:
+    video = "none" if args.no_gif else args.video
+    if video != "none":
         try:
             from formation_env.video import save_video  # noqa: F401  (needs imageio)
         except ImportError as err:
-            raise UsageError(f"cannot write the GIF ({err}); pass --no-gif") from None
-        files.append("gif")
+            raise UsageError(f"cannot write the {video.upper()} ({err}); pass --video none") from None
+        if video == "mp4":
+            import importlib.util
+            if importlib.util.find_spec("imageio_ffmpeg") is None:
+                raise UsageError("--video mp4 needs the imageio-ffmpeg package; pip install imageio-ffmpeg "
+                                 "or pass --video gif")
+        files.append(video)
     scn = formation_env.load_scenario(args.scenario)   # fail fast, before --out is created
     out = report.prepare_out_dir(args.out)
     ep = run_episode(scn, args.controller, {"mode": mode, "policy": policy}, seed=args.seed,
@@ -174,6 +182,14 @@ def _cmd_train_ppo(args: argparse.Namespace) -> int:
         except ImportError:
             raise UsageError("--tensorboard needs the 'tensorboard' package, which is not installed") from None
     out = _out_file(args.out)
+    if args.lagrangian or args.vector:
+        # PPO / PPO-Lagrangian on the native vector env (baselines.rl_ppo): controllers ppo-lag / ppo-vec
+        name = "ppo-lag" if args.lagrangian else "ppo-vec"
+        _trainer(name)(args.scenario, out, timesteps=args.timesteps, seed=args.seed)
+        print(f"trained {'PPO-Lagrangian' if args.lagrangian else 'PPO'} on the native vector env of "
+              f"{args.scenario} for {args.timesteps} robot-steps (seed {args.seed}); wrote {out} "
+              f"(run it with --controller {name})")
+        return 0
     _trainer("ppo")(args.scenario, out, timesteps=args.timesteps, seed=args.seed, shaping=args.shaping,
                     kappa=args.kappa, tensorboard=args.tensorboard)
     print(f"trained shaped-cost PPO ({args.shaping}, kappa {args.kappa:g}) on {args.scenario} for "
@@ -210,9 +226,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if ppo_model is not None and "ppo" in names:
         # a bad model file is one line before any run, not a failure in a worker
         registry.build("ppo", formation_env.parallel_env(scn), {"policy": ppo_model})
+    policies = {}
+    for item in args.policy or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise UsageError(f"--policy must be NAME=FILE, got {item!r}")
+        if name not in names:
+            print(f"{PROG}: note: {name!r} is not among --controllers; --policy {item} ignored", file=sys.stderr)
+        _spec(name)
+        policies[name] = str(_existing_file(path, f"--policy file of {name!r}"))
+        if name in names:
+            registry.build(name, formation_env.parallel_env(scn), {"policy": policies[name]})
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
-                             sldmpc_policy=None if policy is None else str(policy))
+                             sldmpc_policy=None if policy is None else str(policy), policies=policies)
     if "ppo" in names and ppo_model is None:
         print(f"{PROG}: note: no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps",
               file=sys.stderr)
@@ -228,6 +255,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of ``sldmpc`` (errors raise :class:`UsageError` instead of exiting)."""
     parser = _Parser(prog=PROG, description="Safe formation control with SL-DMPC and baselines.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     run = sub.add_parser("run", help="run one episode and write metrics, plots, video and trajectory",
@@ -235,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--scenario", required=True, help="built-in name (paper_sim, paper_real) or a .toml file")
     specs = registry.controllers()
     controllers = "; ".join(f"{k}: {v.help}" for k, v in specs.items())
-    run.add_argument("--controller", default="sldmpc", metavar="NAME",
+    run.add_argument("--controller", default="sldmpc", metavar="{" + ",".join(specs) + "}",
                      help=f"a registered controller (default sldmpc): {controllers}")
     modes = "; ".join(f"{k}: {', '.join(v.modes)} (default {v.modes[0]}"
                       + (f", {v.policy_mode} with --policy" if v.policy_mode else "") + ")"
@@ -248,7 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the scenario's initial condition, or a seeded random start (spec §2.1)")
     run.add_argument("--steps", type=_positive_int, default=None, metavar="K",
                      help="stop after K steps (default: the whole episode)")
-    run.add_argument("--no-gif", action="store_true", help="do not render rollout.gif (faster)")
+    run.add_argument("--video", choices=("gif", "mp4", "none"), default="gif",
+                     help="rollout video: rollout.gif (default), rollout.mp4 (imageio-ffmpeg; much faster to "
+                          "encode) or none (fastest: nothing rendered)")
+    run.add_argument("--no-gif", action="store_true", help="same as --video none")
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.set_defaults(func=_cmd_run)
 
@@ -268,7 +299,16 @@ def build_parser() -> argparse.ArgumentParser:
                                       "the Stable-Baselines3 model.")
     tppo.add_argument("--scenario", required=True, help="built-in name or a .toml file")
     tppo.add_argument("--timesteps", type=_positive_int, default=200_000, metavar="T",
-                      help="training budget in robot-steps (default 200000)")
+                      help="training budget in robot-steps, exactly what SB3's learn(total_timesteps) counts "
+                           "(one per robot per env step: every robot is a slot of the shared policy; "
+                           "rounded up to whole rollouts by SB3) (default 200000)")
+    kind = tppo.add_mutually_exclusive_group()
+    kind.add_argument("--vector", action="store_true",
+                      help="plain PPO on the native vector env (RL view, baselines.rl_ppo): a model for "
+                           "--controller ppo-vec")
+    kind.add_argument("--lagrangian", action="store_true",
+                      help="PPO-Lagrangian on the native vector env (λ on info['cost'] adapted toward a cost "
+                           "limit): a model for --controller ppo-lag")
     tppo.add_argument("--out", required=True, metavar="FILE", help="model file to write (.zip)")
     tppo.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
     tppo.add_argument("--shaping", choices=("ipf", "apf"), default="ipf", help="penalty (default ipf)")
@@ -298,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--ppo-model", default=None, metavar="FILE", help="trained PPO model (.zip) for 'ppo'")
     cmp_.add_argument("--ppo-timesteps", type=_positive_int, default=50_000, metavar="T",
                       help="without --ppo-model: train PPO here for T robot-steps (default 50000)")
+    cmp_.add_argument("--policy", action="append", default=None, metavar="NAME=FILE",
+                      help="policy file of another controller, e.g. ppo-lag=runs/rl_ppo/best_ppo-lag.zip "
+                           "(repeatable)")
     cmp_.add_argument("--sldmpc-policy", default=None, metavar="FILE",
                       help="offline SL-DMPC policy (.npz from `sldmpc train`): adds 'sldmpc-deployed' (AC10)")
     cmp_.add_argument("--shaping", choices=("ipf", "apf"), default="ipf",
@@ -333,6 +376,14 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("safe-formation")
+    except PackageNotFoundError:      # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def _one_line(err: BaseException) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
@@ -351,6 +402,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     from formation_env import ScenarioError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:
+        # a bare `sldmpc`: what the commands are, rather than an error about a missing one
+        print(build_parser().format_help(), end="")
+        return 2
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)

@@ -1,5 +1,6 @@
 """The baselines' entries in the controller registry (entry points in ``pyproject.toml``, group
-``safe_formation.controllers``): ``lqr``, ``dmpc``, ``dmpc-p3``, ``cbf``, ``ppo``, ``shaped-ac``.
+``safe_formation.controllers``): ``lqr``, ``dmpc``, ``dmpc-p3``, ``cbf``, ``ppo``, ``ppo-vec``, ``ppo-lag``,
+``shaped-ac``.
 
 Each factory imports its module (and its heavy dependency: CasADi, OSQP, torch) only when it is called.
 """
@@ -13,7 +14,7 @@ from typing import Any, Mapping
 
 from formation_env.registry import ControllerError, ControllerSpec
 
-__all__ = ["CBF", "DMPC", "DMPC_P3", "LQR", "PPO", "SHAPED_AC"]
+__all__ = ["CBF", "DMPC", "DMPC_P3", "LQR", "PPO", "PPO_LAG", "PPO_VEC", "SHAPED_AC"]
 
 DMPC_MODES = ("sqp-p1", "sqp-p3", "ipopt-p1", "ipopt-p3")
 
@@ -70,6 +71,28 @@ def build_ppo(env, options: Mapping[str, Any]):
         raise ControllerError(f"cannot load PPO model {str(policy)!r}: {err}") from None
 
 
+def _build_rl_ppo(env, options: Mapping[str, Any], name: str):
+    import torch
+
+    from baselines.rl_ppo import RLPolicyController
+    torch.set_num_threads(1)
+    policy = options["policy"]
+    try:
+        return RLPolicyController(policy, env, name=name)
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+        raise ControllerError(f"cannot load {name} model {str(policy)!r}: {err}") from None
+
+
+def build_ppo_vec(env, options: Mapping[str, Any]):
+    """PPO trained on the native vector env (RL view features), deterministic; one torch thread."""
+    return _build_rl_ppo(env, options, "ppo-vec")
+
+
+def build_ppo_lag(env, options: Mapping[str, Any]):
+    """PPO-Lagrangian trained on the native vector env, deterministic; one torch thread."""
+    return _build_rl_ppo(env, options, "ppo-lag")
+
+
 def build_shaped_ac(env, options: Mapping[str, Any]):
     """SL-DMPC's learner with the penalty in the cost; mode = the penalty (ipf, apf), option ``kappa``."""
     from baselines.shaped_ac import ShapedACController
@@ -88,6 +111,16 @@ def train_ppo_model(scenario, out: Path, *, timesteps: int = 200_000, seed: int 
     return atomic_write(out, model.save)
 
 
+def train_rl_ppo_model(scenario, out: Path, *, timesteps: int = 1_000_000, seed: int = 0, lagrangian: bool = False,
+                       progress: bool = True, **_: Any) -> Path:
+    """``sldmpc train-ppo --vector`` / ``--lagrangian``: PPO / PPO-Lagrangian on the native vector env."""
+    from formation_env.report import atomic_write
+
+    from baselines.rl_ppo import train_rl_ppo
+    res = train_rl_ppo(scenario, timesteps, seed=seed, lagrangian=lagrangian, progress=progress)
+    return atomic_write(out, res.model.save)
+
+
 _SOLVER = "NLP solver: sqp (default) or ipopt"
 LQR = ControllerSpec("lqr", build_lqr, help="nominal local LQR on the formation error (no avoidance)")
 DMPC = ControllerSpec("dmpc", build_dmpc, modes=DMPC_MODES, label=_dmpc_label,
@@ -101,6 +134,15 @@ PPO = ControllerSpec("ppo", build_ppo, policy="required", label=lambda ctrl, opt
                      policy_hint="MODEL.zip, a trained SB3 model from `sldmpc train-ppo`",
                      help="shaped-cost PPO; needs --policy MODEL.zip from `sldmpc train-ppo`",
                      trainer=train_ppo_model)
+PPO_VEC = ControllerSpec("ppo-vec", build_ppo_vec, policy="required", label=lambda ctrl, options: "deterministic",
+                         policy_hint="MODEL.zip from `sldmpc train-ppo --vector`",
+                         help="PPO trained on the native vector env (parameter sharing); needs --policy MODEL.zip "
+                              "from `sldmpc train-ppo --vector`", trainer=train_rl_ppo_model)
+PPO_LAG = ControllerSpec("ppo-lag", build_ppo_lag, policy="required", label=lambda ctrl, options: "deterministic",
+                         policy_hint="MODEL.zip from `sldmpc train-ppo --lagrangian`",
+                         help="PPO-Lagrangian (λ on info['cost'] toward a cost limit); needs --policy MODEL.zip "
+                              "from `sldmpc train-ppo --lagrangian`",
+                         trainer=lambda *a, **k: train_rl_ppo_model(*a, lagrangian=True, **k))
 SHAPED_AC = ControllerSpec("shaped-ac", build_shaped_ac, modes=("ipf", "apf"), learner=True,
                            options={"kappa": "penalty weight κ (default 100)"},
                            label=lambda ctrl, options: ctrl.label,

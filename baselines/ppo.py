@@ -320,7 +320,8 @@ def _net_arch(data: dict) -> dict[str, list[int]]:
     return {"pi": list(arch["pi"]), "vf": list(arch["vf"])}
 
 
-def load_policy(path: str | os.PathLike, model) -> ActorCriticPolicy:
+def load_policy(path: str | os.PathLike, model, *, features_version: str = FEATURES_VERSION,
+                feature_dim: int | None = None, action_bound: np.ndarray | None = None) -> ActorCriticPolicy:
     """Load the policy of a model zip written by ``PPO.save`` (:func:`train_ppo`), without unpickling anything.
 
     ``PPO.load`` unpickles the ``:serialized:`` entries of the zip's ``data`` file, so a crafted file runs code.
@@ -333,6 +334,9 @@ def load_policy(path: str | os.PathLike, model) -> ActorCriticPolicy:
     Args:
         path: the ``.zip`` (``model.save("ppo")`` writes ``ppo.zip``; either name is accepted).
         model: ``env.model`` of the env the policy will act in.
+        features_version, feature_dim, action_bound: the input the policy must have been trained on, its
+            size and the action Box bound (defaults: :func:`policy_features` and ``u_max``; the RL-view
+            policies of :mod:`baselines.rl_ppo` pass ``rl_features-v1``, its size and 1).
 
     Returns:
         The policy, in evaluation mode, on the CPU.
@@ -347,7 +351,8 @@ def load_policy(path: str | os.PathLike, model) -> ActorCriticPolicy:
         p = Path(f"{path}.zip")
     if not p.is_file():
         raise ValueError(f"PPO model file {str(path)!r} does not exist")
-    f = feature_size(model.observation)
+    f = feature_size(model.observation) if feature_dim is None else int(feature_dim)
+    bound = model.u_max.astype(np.float32) if action_bound is None else np.asarray(action_bound, np.float32)
     try:
         if p.stat().st_size > MAX_MODEL_BYTES:
             raise ValueError(f"it is larger than {MAX_MODEL_BYTES // 2**20} MiB")
@@ -359,17 +364,16 @@ def load_policy(path: str | os.PathLike, model) -> ActorCriticPolicy:
             if not isinstance(data, dict):
                 raise ValueError(f"its 'data' entry is a JSON {type(data).__name__}, not an object")
             version = data.get("formation_features", FEATURES_VERSION)
-            if version != FEATURES_VERSION:
-                raise ValueError(f"it was trained on features {str(version)[:60]!r}, this code computes "
-                                 f"{FEATURES_VERSION!r}; retrain it")
+            if version != features_version:
+                raise ValueError(f"it was trained on features {str(version)[:60]!r}, this controller computes "
+                                 f"{features_version!r}; retrain it (or use the controller of its kind)")
             if data.get("use_sde", False) is not False:
                 raise ValueError("it uses state-dependent exploration (use_sde), which this loader does not rebuild")
             arch = _net_arch(data)
             weights = torch.load(io.BytesIO(_read_entry(archive, "policy.pth", MAX_MODEL_BYTES)),
                                  map_location="cpu", weights_only=True)
         obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (f,), dtype=np.float32)
-        act_space = gymnasium.spaces.Box(-model.u_max.astype(np.float32), model.u_max.astype(np.float32),
-                                         dtype=np.float32)
+        act_space = gymnasium.spaces.Box(-bound, bound, dtype=np.float32)
         policy = ActorCriticPolicy(obs_space, act_space, lambda _: 0.0, net_arch=arch)
         want = policy.state_dict()
         if not isinstance(weights, dict) or set(weights) != set(want):

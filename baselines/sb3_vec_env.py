@@ -325,6 +325,7 @@ class NativeVecEnv(VecEnv):
         acts, self._actions = self._actions, None
         obs, reward, term, trunc, info = self.vec.step(acts.reshape(self.n_copies, -1))
         done = term | trunc
+        self.last_info = info
         rep = self.n_robots if self.per_robot else 1
         if self.per_robot:
             rewards = 1.0 - np.minimum(info["robot_stage_cost"] / self._cfg.cost_scale, 1.0)

@@ -10,6 +10,8 @@ Public API (controllers may use these names and nothing else of this package):
   constraint penalties :func:`ipf_penalty`, :func:`apf_penalty`
 * evaluation helpers shared by every controller: :mod:`formation_env.evaluation`, :mod:`formation_env.metrics`,
   :mod:`formation_env.plotting`, :func:`save_video`, :mod:`formation_env.randomization`
+* the RL view and the native vector env: :class:`RLConfig`, :class:`RLParallelEnv`, :func:`rl_features`,
+  :func:`rl_feature_size`, :func:`feature_scales` (:mod:`formation_env.rl`), :class:`FormationVectorEnv`
 * the application layer every controller package may use: :mod:`formation_env.registry` (controllers by
   name, entry points), :mod:`formation_env.runner` (one episode), :mod:`formation_env.report` (its files)
 
@@ -31,15 +33,18 @@ from .env import FormationEnv, WorldState
 from .graph import Graph
 from .kinematics import integrate, wrap_angle
 from .model import FormationModel, ObservationBatch, ObservationLayout
+from .rl import RLConfig, RLParallelEnv, feature_scales, rl_feature_size, rl_features
 from .scenario import (Cost, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
                        Scenario, ScenarioError, builtin_scenarios, load_scenario, make_scenario)
+from .vector_env import FormationVectorEnv
 from .video import save_video
 
 __all__ = [
-    "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
-    "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "Reference", "Safety",
-    "Scenario", "ScenarioError", "WorldState", "apf_penalty", "builtin_scenarios", "env", "integrate",
-    "ipf_penalty", "load_scenario", "make_scenario", "parallel_env", "save_video", "wrap_angle",
+    "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "FormationVectorEnv", "Graph",
+    "Imperfections", "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "RLConfig",
+    "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "WorldState", "apf_penalty",
+    "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario", "make_scenario",
+    "parallel_env", "rl_feature_size", "rl_features", "save_video", "wrap_angle",
 ]
 
 ENV_ID = "formation_env/Formation-v0"

@@ -154,7 +154,7 @@ def write_episode_files(out: str | os.PathLike, traj, model, metrics: dict, *,
         model: the env's :class:`formation_env.FormationModel`.
         metrics: the JSON-ready metrics dict.
         files: any of ``"metrics"`` (metrics.json), ``"trajectory"`` (trajectory.npz), ``"plots"``
-            (trajectories.png, errors.png), ``"gif"`` (rollout.gif from ``traj.frames``).
+            (trajectories.png, errors.png), ``"gif"`` / ``"mp4"`` (rollout.gif / rollout.mp4 from ``traj.frames``).
         title: plot title.
         render_every: the frame interval of ``traj.frames`` (sets the GIF's frame rate).
 
@@ -175,10 +175,11 @@ def write_episode_files(out: str | os.PathLike, traj, model, metrics: dict, *,
         put("errors.png", lambda p: plot_errors(traj, model, p, title=title))
     if "trajectory" in files:
         put("trajectory.npz", traj.save)
-    if "gif" in files and traj.frames:
-        from .video import save_video
-        fps = max(1, min(50, round(GIF_SPEEDUP / (model.dt * render_every))))
-        put("rollout.gif", lambda p: save_video(traj.frames, p, fps))
+    for kind in ("gif", "mp4"):
+        if kind in files and traj.frames:
+            from .video import save_video
+            fps = max(1, min(50, round(GIF_SPEEDUP / (model.dt * render_every))))
+            put(f"rollout.{kind}", lambda p: save_video(traj.frames, p, fps, progress=f"encoding rollout.{kind}"))
     return written
 
 

@@ -83,7 +83,7 @@ def run_episode(scenario, controller: str, options: Mapping[str, Any] | None = N
         label: what ``metrics["seed"]`` shows (default: ``seed``; e.g. None or ``"fixed"`` for the fixed start).
         out: the run folder (created); None writes nothing.
         files: what to write into ``out`` (see :func:`formation_env.report.write_episode_files`); with
-            ``"gif"`` the episode is rendered.
+            ``"gif"`` or ``"mp4"`` the episode is rendered.
         progress: a tqdm bar over steps (a string is its description).
         run_info: extra entries of ``metrics["run"]``.
         policy_option: how the caller spells the policy file (for the error message).
@@ -93,7 +93,7 @@ def run_episode(scenario, controller: str, options: Mapping[str, Any] | None = N
     """
     if out is not None:
         out = report.prepare_out_dir(out)
-    gif = out is not None and "gif" in files
+    gif = out is not None and ("gif" in files or "mp4" in files)
     env = make_env(scenario, random_start=random_start, overrides=overrides,
                    render_mode="rgb_array" if gif else None)
     written: dict[str, Path] = {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -14,7 +15,8 @@ __all__ = ["save_video"]
 _SUFFIXES = (".gif", ".mp4")
 
 
-def save_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 20) -> Path:
+def save_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 20,
+               progress: str | bool | None = None) -> Path:
     """Write frames (e.g. from ``env.render()`` in ``rgb_array`` mode) to a GIF or MP4, chosen by suffix.
 
     GIF notes: frame delays are stored in 10 ms units (``fps`` above 50 plays slower in most viewers),
@@ -25,6 +27,8 @@ def save_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int =
         frames: T >= 1 arrays, all of the same shape (H, W, 3), dtype uint8 (RGB).
         path: output file ending in ``.gif`` or ``.mp4``; missing parent directories are created.
         fps: playback rate [frames/s], a positive int.
+        progress: a tqdm bar over the frames being encoded (a string is its description; on stderr, and
+            only where stderr is a terminal unless forced by ``True``).
 
     Returns:
         The path written.
@@ -57,14 +61,33 @@ def save_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int =
         raise ValueError("writing .mp4 needs an ffmpeg plugin for imageio: pip install imageio-ffmpeg "
                          "(or save as .gif)")
     path.parent.mkdir(parents=True, exist_ok=True)
+    bar = _bar(len(video), progress)
     if suffix == ".gif":
-        import imageio.v3 as iio
+        from PIL import Image
 
-        # loop=0: repeat forever. Pillow takes the per-frame delay in ms.
-        iio.imwrite(path, video, plugin="pillow", duration=1000.0 / fps, loop=0)
-    else:  # pragma: no cover - imageio-ffmpeg is not a dependency of the test environment
+        # Pillow quantises each frame to a palette (the slow part), then writes them in one call.
+        # loop=0: repeat forever; the per-frame delay is in ms.
+        images = []
+        for f in video:
+            images.append(Image.fromarray(f).quantize(256, method=Image.Quantize.MEDIANCUT))
+            bar.update(1)
+        images[0].save(path, format="GIF", save_all=True, append_images=images[1:],
+                       duration=round(1000.0 / fps), loop=0)
+    else:
         import imageio.v2 as iio2
 
         # macro_block_size=2: yuv420p needs even sizes; pad by at most one pixel instead of resizing to 16.
-        iio2.mimwrite(path, list(video), format="FFMPEG", fps=fps, macro_block_size=2)
+        with iio2.get_writer(path, format="FFMPEG", fps=fps, macro_block_size=2) as writer:
+            for f in video:
+                writer.append_data(f)
+                bar.update(1)
+    bar.close()
     return path
+
+
+def _bar(total: int, progress: str | bool | None):
+    from tqdm.auto import tqdm
+
+    disable = not progress or (progress is not True and not sys.stderr.isatty())
+    return tqdm(total=total, desc=progress if isinstance(progress, str) else "encoding", unit="frame",
+                disable=disable, leave=False)

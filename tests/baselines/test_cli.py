@@ -100,7 +100,6 @@ def _bad_field(tmp_path):
     (lambda tmp: ["train", "--scenario", "no_such_scenario"], "unknown scenario"),
     (lambda tmp: ["train", "--scenario", "paper_sim", "--episodes", "0"], "--episodes"),
     (lambda tmp: ["train", "--scenario", "paper_sim", "--out", "policy.txt"], ".npz"),
-    (lambda tmp: [], "required"),
     (lambda tmp: ["fly"], "invalid choice"),
 ])
 def test_user_mistakes_print_one_line_and_exit_2(make_args, needle, tmp_path, capsys):
@@ -123,6 +122,30 @@ def test_lqr_rejects_a_policy(tmp_path, capsys):
     assert cli.main(["run", "--scenario", "paper_sim", "--controller", "lqr", "--policy", str(pol),
                      "--out", str(tmp_path / "o")]) == 2
     assert "takes no --policy" in capsys.readouterr().err
+
+
+def test_bare_command_prints_usage_and_version_works(capsys):
+    assert cli.main([]) == 2                                   # intentionally changed: usage, not an error line
+    out = capsys.readouterr().out
+    assert out.startswith("usage: sldmpc") and "train-ppo" in out and "compare" in out
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.startswith("sldmpc 0.")
+    assert cli.main(["run", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "{cbf,dmpc," in text and "ppo-lag" in text and "--video {gif,mp4,none}" in text
+
+
+def test_run_writes_an_mp4_or_no_video(tmp_path, capsys):
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio.v2 as iio2
+
+    base = ["run", "--scenario", "paper_sim", "--controller", "lqr", "--steps", "8"]
+    assert cli.main(base + ["--video", "mp4", "--out", str(tmp_path / "m")]) == 0, capsys.readouterr().err
+    assert not (tmp_path / "m" / "rollout.gif").exists()
+    with iio2.get_reader(tmp_path / "m" / "rollout.mp4", format="FFMPEG") as reader:
+        assert reader.count_frames() >= 2
+    assert cli.main(base + ["--video", "none", "--out", str(tmp_path / "n")]) == 0
+    assert not any(p.suffix in (".gif", ".mp4") for p in (tmp_path / "n").iterdir())
 
 
 def test_help_exits_zero(capsys):
