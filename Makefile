@@ -6,10 +6,25 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test bench reproduce clean
 
+TORCH := torch==2.13.0
+TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
+
+# torch first, pinned, and its CPU build: a bare `torch` (pulled by SB3) would fetch a multi-GB CUDA build,
+# and so does the pin itself on Linux from PyPI (its Linux wheels depend on the nvidia-* packages). So ask pip
+# what the pin resolves to (a dry run reads metadata only): if that pulls no nvidia-* package (a local CPU
+# wheel, as on the offline build machine, or macOS / Windows wheels), install it; otherwise install
+# torch==2.13.0+cpu from PyTorch's CPU wheel index.
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	# torch first, pinned: a bare `torch` (pulled by SB3) would fetch a multi-GB CUDA build.
-	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet --dry-run --ignore-installed --report $(VENV)/torch-resolution.json $(TORCH)
+	if $(BIN)/python -c "import json, sys; r = json.load(open('$(VENV)/torch-resolution.json')); \
+	    sys.exit(any(i['metadata']['name'].lower().startswith('nvidia') for i in r['install']))"; then \
+	  echo "torch: the pin resolves to a CPU build; installing $(TORCH)"; \
+	  $(BIN)/pip install --quiet $(TORCH); \
+	else \
+	  echo "torch: the pin resolves to a CUDA build; installing $(TORCH)+cpu from $(TORCH_CPU_INDEX)"; \
+	  $(BIN)/pip install --quiet "$(TORCH)+cpu" --extra-index-url $(TORCH_CPU_INDEX); \
+	fi
 	$(BIN)/pip install --quiet -e ".[baselines,dev]"
 	touch $(STAMP)
 
