@@ -56,7 +56,7 @@ def plot(curves: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     keys = (("stage_cost", "stage cost r_i per robot-step"), ("cost", "violations per robot-step"),
-            ("formation_error", "formation error ||δ|| [m] (episode max)"))
+            ("formation_error", "largest slot error max_i ||δ_i|| of the copy [m]"))
     for kind, color in (("ppo", "tab:blue"), ("ppo-lag", "tab:red")):
         runs = [c for k, c in curves.items() if k.startswith(kind + "_seed")]
         if not runs:
@@ -83,7 +83,11 @@ def main() -> int:
     ap.add_argument("--kinds", default="ppo,ppo-lag")
     ap.add_argument("--out", type=Path, default=Path("runs/rl_ppo"))
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--plot-only", action="store_true", help="re-plot OUT/curves.json, train nothing")
     args = ap.parse_args()
+    if args.plot_only:
+        plot(json.loads((args.out / "curves.json").read_text()), args.plot)
+        return 0
     args.out.mkdir(parents=True, exist_ok=True)
     curves_path = args.out / "curves.json"
     curves = json.loads(curves_path.read_text()) if curves_path.exists() else {}
