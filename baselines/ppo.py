@@ -455,12 +455,12 @@ class PPOController:
 
 # ---------------------------------------------------------------------------------------------- centralised
 def train_centralized(scenario: str | os.PathLike | Scenario, timesteps: int, seed: int = 0, *,
-                      reward_scale: float = 0.001, progress: bool = False, ppo_kwargs: dict[str, Any] | None = None,
+                      reward_scale: float = 1.0, progress: bool = False, ppo_kwargs: dict[str, Any] | None = None,
                       torch_threads: int | None = 1, verbose: int = 0):
     """Plain single-agent SB3 PPO on the centralised Gymnasium env ``formation_env/Formation-v0``.
 
     One policy sees the joint observation and outputs the joint action (no parameter sharing, no shaping:
-    the env's own reward, multiplied by ``reward_scale``). This shows the Gymnasium registration working
+    the env's own reward, multiplied by ``reward_scale``; the id's RL view already gives rewards in [0, 1]). This shows the Gymnasium registration working
     with off-the-shelf SB3; the shaped-cost baseline is :func:`train_ppo`.
 
     Returns:

@@ -23,49 +23,55 @@ _DEFAULT_RL = RLConfig()
 
 
 class CentralizedFormationEnv(gymnasium.Env):
-    """All robots of a :class:`FormationEnv` as one agent (Gymnasium ``Env``).
+    """All robots of a :class:`FormationEnv` as one agent (Gymnasium ``Env``), by default in the RL view.
 
     ## Description
 
     The leader-follower formation task of :class:`FormationEnv` (M unicycle robots holding their slots
     around a virtual leader while avoiding obstacles and each other), seen by a single centralised
-    controller: it receives every robot's local observation and sends every robot's input. Dynamics,
-    observations, rewards and costs are exactly those of the wrapped ParallelEnv (``self.parallel_env``);
-    robot i is ``parallel_env.possible_agents[i]`` (``robot_{i+1}``) and occupies block i of the joint vectors.
+    controller: it receives every robot's local observation and sends every robot's input. Dynamics and
+    costs are those of the wrapped ParallelEnv (``self.parallel_env``); robot i is
+    ``parallel_env.possible_agents[i]`` (``robot_{i+1}``) and occupies block i of the joint vectors. With the
+    default ``rl=RLConfig()`` (the registered id's default) spaces and reward are those of
+    :mod:`formation_env.rl`, ready for stock RL libraries; ``rl=None`` gives the ParallelEnv's physical ones.
 
     ## Action Space
 
-    ``Box(low, high, (2 M,), float64)``: the per-robot action ``(a, ω)`` of :class:`FormationEnv` tiled over
-    the robots, ``[a_1, ω_1, a_2, ω_2, ...]``:
+    RL view: ``Box(-1, 1, (2 M,), float32)``, ``[a_1, ω_1, a_2, ω_2, ...]`` as fractions of the input bounds
+    (the env applies ``u = a * u_max``). Physical (``rl=None``): ``Box(-u_max, u_max, (2 M,), float64)``:
 
-    | index | action | unit | default bound |
+    | index | action | unit | default bound (physical) |
     |---|---|---|---|
     | 2i | longitudinal acceleration a of robot i+1 | m/s² | ±3 |
     | 2i + 1 | yaw rate ω of robot i+1 | rad/s | ±3 |
 
-    Out-of-range values are clipped by the ParallelEnv. A NaN/inf entry raises the ParallelEnv's
-    ``ValueError`` naming the robot; an action with other than 2 M entries, or one that is not real numbers
-    (bool, complex, str, datetime, object, beyond the float range), raises ``ValueError`` naming ``action``;
-    the state is unchanged.
+    Out-of-range values are clipped. A NaN/inf entry raises ``ValueError`` naming the robot; an action with
+    other than 2 M entries, or one that is not real numbers (bool, complex, str, datetime, object, beyond
+    the float range), raises ``ValueError`` naming ``action``; the state is unchanged.
 
     ## Observation Space
 
-    ``Box(low, high, (M D,), float64)``: the concatenation of the robots' observations (D =
-    ``model.observation.size``, the layout of :class:`FormationEnv`: formation error, own pose, leader
-    information, in-neighbour states, nearest robots, nearest obstacles). Block i, entries ``[i D, (i + 1) D)``,
-    is robot i+1's observation; ``model.observation.unpack(obs.reshape(M, D))`` gives named arrays.
+    RL view: ``Box(-obs_clip, obs_clip, (M F,), float32)`` (``obs_clip = 5``): block i, entries
+    ``[i F, (i + 1) F)``, is robot i+1's :func:`formation_env.rl.rl_features` (F = ``rl_feature_size``): its
+    formation error, speed, the leader's speed and inputs, pinning, in-neighbour poses relative to its own
+    (body frame), sensed robots and obstacles (body frame), each divided by a documented scale and clipped.
+    Physical: ``Box(low, high, (M D,), float64)``, the concatenated raw observations (D =
+    ``model.observation.size``; ``model.observation.unpack(obs.reshape(M, D))`` gives named arrays).
 
     ## Rewards
 
-    ``reward = sum_i reward_i = -sum_i (||x_Ni||²_Q + ||u_i||²_R)``: the sum of the robots' rewards, i.e.
-    minus the total stage cost of eq. (5) (each robot's cost includes its in-neighbours' errors).
+    RL view: ``1 - min(sum_i r_i / (M c_ref), 1)`` in [0, 1] (``c_ref = RLConfig.cost_scale``), with
+    ``r_i = ||x_Ni||²_Q + ||u_i||²_R`` the stage cost of eq. (5) (each robot's cost includes its in-neighbours'
+    errors). Physical: ``-sum_i r_i``.
 
     ## Costs and info
 
     ``info["cost"]``: the summed safety cost (> 0 iff some robot violates an obstacle or an inter-robot
-    constraint; the count of violations over all robots). ``info["collision"]``: any robot in physical contact.
-    ``info["agents"]``: the per-robot info dicts of :class:`FormationEnv` (``cost``, ``collision``,
-    ``obstacle_clearance``, ``robot_distance``, ``formation_error``, ``error``, ``step``), keyed by agent name.
+    constraint; the count of violations over all robots). ``info["stage_cost"]`` (RL view, after a step):
+    ``sum_i r_i``, the raw stage cost. ``info["collision"]``: any robot in physical contact.
+    ``info["formation_error"]``: the largest slot error ``||δ_i||`` [m]. ``info["agents"]``: the per-robot
+    info dicts of :class:`FormationEnv` (``cost``, ``collision``, ``obstacle_clearance``, ``robot_distance``,
+    ``formation_error``, ``error``, ``step``, and ``stage_cost`` in the RL view), keyed by agent name.
 
     ## Starting State
 
@@ -77,25 +83,29 @@ class CentralizedFormationEnv(gymnasium.Env):
 
     ## Episode End
 
-    * Termination: only with ``terminate_on_collision = true``, at the first physical collision of any robot.
+    * Termination: with ``terminate_on_collision = true``, at the first physical collision of any robot;
+      in the RL view with ``terminate_on_lost`` (default), when some slot error exceeds
+      ``RLConfig.max_formation_error`` (10 m): the formation is lost.
     * Truncation: after ``round(duration / dt)`` steps (the ParallelEnv truncates itself, so the registered
       id has no ``max_episode_steps`` and ``gymnasium.make`` adds no ``TimeLimit``).
 
     ## Arguments
 
-    ``CentralizedFormationEnv(scenario="paper_sim", render_mode=None, **overrides)``, or
-    ``gymnasium.make("formation_env/Formation-v0", scenario=..., render_mode=..., **overrides)``: the same
-    arguments as :class:`FormationEnv` (a built-in scenario name, a TOML path or a :class:`Scenario`; field
-    overrides such as ``dt=0.1``). ``render_mode``: ``"rgb_array"`` or ``"human"``, forwarded.
+    ``CentralizedFormationEnv(scenario="paper_sim", render_mode=None, rl=RLConfig(), **overrides)``, or
+    ``gymnasium.make("formation_env/Formation-v0", scenario=..., render_mode=..., rl=..., **overrides)``: the
+    arguments of :class:`FormationEnv` (a built-in scenario name, a TOML path or a :class:`Scenario`; field
+    overrides such as ``dt=0.1``); ``rl``: an :class:`formation_env.rl.RLConfig` or None (physical view).
+    ``render_mode``: ``"rgb_array"`` or ``"human"``, forwarded.
 
     ## Attributes
 
     ``parallel_env``: the wrapped :class:`FormationEnv`. ``model``: its published :class:`FormationModel`.
-    ``agents``: the robot names in block order.
+    ``agents``: the robot names in block order. ``config``: the RLConfig (None in the physical view).
 
     ## Version History
 
-    * v0: initial release.
+    * v0: initial release; the RL view became the default (float32 [-1, 1] actions, bounded float32
+      observations, rewards in [0, 1], termination on lost formation); ``rl=None`` keeps the physical view.
     """
 
     metadata = {"render_modes": list(FormationEnv.metadata["render_modes"]),

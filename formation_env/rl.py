@@ -175,12 +175,17 @@ class RLParallelEnv(ParallelEnv):
     def state(self) -> np.ndarray:
         return self.env.state()
 
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self.observation_spaces:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]} .. "
+                             f"{self.possible_agents[-1]}")
+
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
-        self.env._check_agent(agent)
+        self._check_agent(agent)
         return self._obs_space
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        self.env._check_agent(agent)
+        self._check_agent(agent)
         return self._act_space
 
     def _features(self, obs: dict) -> dict[str, np.ndarray]:
