@@ -181,7 +181,8 @@ class FormationModel:
     @classmethod
     def from_scenario(cls, scn: Scenario) -> "FormationModel":
         m = scn.num_robots
-        graph = Graph(np.asarray(scn.formation.adjacency, float), np.asarray(scn.formation.pinning, float))
+        src, dst, pin = scn.formation.graph_arrays()
+        graph = Graph.from_edges(m, src, dst, pin)
         offsets = np.asarray(scn.formation.offsets, float)
         sf = scn.safety
         radii = np.array([o.radius for o in scn.obstacles], float)

@@ -54,8 +54,7 @@ class ScenarioError(ValueError):
 
 # Sane ranges (each field's docstring repeats its own). Every number must be finite and inside its range; the
 # resource-sized values are capped so that no scenario can ask for unbounded memory or time (the sizes below
-# keep the env's per-step arrays well under 2 GB; the dense M x M adjacency tuples of the current graph
-# representation are the one M^2 term, ~1.6 GB at MAX_ROBOTS). See docs/errors.md.
+# keep the env's per-step arrays well under 2 GB; the graph is stored as edges, O(M + E)). See docs/errors.md.
 MAX_COORD = 1e6
 """|px|, |py| of poses, offsets, obstacle centres, waypoints; lengths such as spreads and radii [m]."""
 MAX_ANGLE = 1e3
@@ -72,10 +71,18 @@ MAX_STEPS = 1_000_000
 """round(duration / dt): the reference plan holds (MAX_STEPS + 1) x 4 floats (32 MB)."""
 MAX_HORIZON = 1_000
 """Prediction horizon N [steps] (controllers allocate O(M N) per step)."""
-MAX_ROBOTS = 10_000
-"""Followers M (room for the large-formation work; see the note above on the adjacency)."""
+MAX_ROBOTS = 100_000
+"""Followers M (the graph is sparse; every per-step array of the env is O(M))."""
+MAX_DENSE_ROBOTS = 1_024
+"""Largest M a dense ``adjacency`` may describe (M^2 entries; larger formations use ``edges`` or ``graph``)."""
+MAX_EDGES = 1_000_000
+"""Edges of the communication graph."""
+MAX_KNN = 64
+"""``k`` of the ``knn`` graph generator."""
 MAX_OBSTACLES = 1_000
-"""Obstacles K (the env computes (M, K, 2) offsets each step: 160 MB at M = MAX_ROBOTS)."""
+"""Obstacles K."""
+MAX_ROBOT_OBSTACLE_PAIRS = 10_000_000
+"""M x K (the env computes (M, K, 2) offsets each step: 160 MB at this cap)."""
 MAX_WAYPOINTS = 10_000
 """Reference waypoints."""
 MAX_OBSERVED = 128
@@ -277,17 +284,68 @@ class Reference:
         return q, u
 
 
+class EdgeList(tuple):
+    """Directed edges ``((j, i), ...)``, i receives j (0-based robot indices), as a tuple of pairs.
+
+    Built from a list, tuple or (E, 2) integer array in one vectorised pass (:meth:`parse`); ``array`` is the
+    (E, 2) int64 form, kept so that the graph code never walks the tuples.
+    """
+
+    @classmethod
+    def parse(cls, value: Any, path: str) -> "EdgeList":
+        if isinstance(value, EdgeList):
+            return value
+        if not isinstance(value, (list, tuple, np.ndarray)):
+            _fail(path, f"must be an array of [j, i] pairs, got {type(value).__name__} {_show(value)}")
+        if len(value) > MAX_EDGES:
+            _fail(path, f"at most {MAX_EDGES:,} edges allowed, got {len(value):,}")
+        if isinstance(value, np.ndarray):
+            arr = value
+        else:
+            try:
+                arr = np.asarray(value)
+            except (ValueError, TypeError):          # ragged
+                arr = np.empty(0, dtype=object)
+        if len(value) == 0:
+            arr = np.zeros((0, 2), dtype=np.int64)
+        if arr.dtype.kind not in "iu" or arr.ndim != 2 or arr.shape[1] != 2:
+            # name the first bad pair: not a pair, or an entry that is not a plain integer (bools refused)
+            for e, pair in enumerate(value):
+                if not isinstance(pair, (list, tuple, np.ndarray)) or len(pair) != 2:
+                    _fail(f"{path}[{e}]", f"must be a pair [j, i] (robot i receives robot j), got {_show(pair)}")
+                for c, x in enumerate(pair):
+                    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+                        _fail(f"{path}[{e}][{c}]", f"must be an integer robot index, got {type(x).__name__} "
+                                                   f"{_show(x)}")
+            _fail(path, f"must be an array of [j, i] integer pairs, got {_show(value)}")
+        arr = np.array(arr, dtype=np.int64)
+        out = cls(map(tuple, arr.tolist()))
+        arr.setflags(write=False)
+        out.array = arr
+        return out
+
+
 @dataclass(frozen=True)
 class Formation:
-    """Formation shape and the directed communication graph."""
+    """Formation shape and the directed communication graph.
+
+    The graph is given either densely (``adjacency``, for small files) or as an edge list (``edges``, for any
+    size); TOML files may also name a generator (``graph = "paper" | "chain" | "star" | "knn"``, see
+    :func:`column_edges` and :func:`knn_edges`) and list the pinned robots (``pinned = [i, ...]``) instead of
+    ``pinning``. Validation is O(M + E) for the edge form.
+    """
 
     offsets: tuple[tuple[float, float], ...]
     """Desired offset d_i of each follower from the leader, in the leader frame (forward, left) [m];
-    1 to 10,000 followers, |d| <= 1e6 per coordinate."""
-    adjacency: tuple[tuple[int, ...], ...]
-    """c_ij in {0, 1}: ``adjacency[i][j] = 1`` iff robot i+1 receives robot j+1's state (M x M, zero diagonal)."""
-    pinning: tuple[int, ...]
+    1 to 100,000 followers, |d| <= 1e6 per coordinate."""
+    adjacency: tuple[tuple[int, ...], ...] | None = None
+    """c_ij in {0, 1}: ``adjacency[i][j] = 1`` iff robot i+1 receives robot j+1's state (M x M, zero diagonal);
+    at most 1,024 robots (use ``edges`` above). Exactly one of ``adjacency`` and ``edges``."""
+    pinning: tuple[int, ...] = ()
     """s_i in {0, 1}: 1 iff robot i+1 receives the leader's position."""
+    edges: EdgeList | None = None
+    """Edges ``[j, i]``: robot i+1 receives robot j+1's state (0-based indices, no self-loops, no duplicates,
+    at most 1,000,000). Exactly one of ``adjacency`` and ``edges``."""
 
     def __post_init__(self) -> None:
         _items("offsets", self.offsets, MAX_ROBOTS)
@@ -296,10 +354,44 @@ class Formation:
             _fail("offsets", "need at least one follower")
         for i, d in enumerate(self.offsets):
             _point(f"offsets[{i}]", d, "(forward, left)", _XY)
-        _items("adjacency", self.adjacency, MAX_ROBOTS)
+        if (self.adjacency is None) == (self.edges is None):
+            _fail("adjacency", "give exactly one of 'adjacency' (dense) and 'edges' (edge list)")
+        if self.adjacency is not None:
+            src, dst = self._check_adjacency(m)
+        else:
+            if not isinstance(self.edges, EdgeList):
+                object.__setattr__(self, "edges", EdgeList.parse(self.edges, "edges"))
+            src, dst = self._check_edges(m)
         _items("pinning", self.pinning, MAX_ROBOTS)
+        if len(self.pinning) != m:
+            _fail("pinning", f"must have {m} entries (one per offset), got {len(self.pinning)}")
+        for i, s in enumerate(self.pinning):
+            if not _is_real(s) or s not in (0, 1):
+                _fail(f"pinning[{i}]", f"must be 0 or 1, got {_show(s)}")
+        pin = np.array(self.pinning, dtype=float)
+        for arr in (src, dst, pin):
+            arr.setflags(write=False)
+        # the validated graph arrays, for FormationModel (not fields: equality and TOML use the given form)
+        object.__setattr__(self, "_graph_arrays", (src, dst, pin))
+        # Every follower must be reachable from the leader, or L + D_s is singular and e = 0 does not
+        # imply formation (spec §1.4).
+        missing = np.flatnonzero(~reachable_from_leader(m, src, dst, pin))
+        if len(missing):
+            names = ", ".join(f"robot_{i + 1}" for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
+            _fail("adjacency" if self.adjacency is not None else "edges",
+                  f"graph is disconnected: {names} cannot be reached from the leader "
+                  "(pin one of them or add an edge towards it)")
+        ds = np.round(np.asarray(self.offsets, dtype=float), 9)
+        _, first, counts = np.unique(ds, axis=0, return_index=True, return_counts=True)
+        if np.any(counts > 1):
+            slot = ds[first[np.argmax(counts > 1)]]
+            dup = np.flatnonzero(np.all(ds == slot, axis=1))
+            _fail("offsets", f"robot_{dup[0] + 1} and robot_{dup[1] + 1} have the same slot {tuple(slot.tolist())}")
+
+    def _check_adjacency(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        _items("adjacency", self.adjacency, MAX_DENSE_ROBOTS)
         for i, row in enumerate(self.adjacency):
-            _items(f"adjacency[{i}]", row, MAX_ROBOTS)
+            _items(f"adjacency[{i}]", row, MAX_DENSE_ROBOTS)
         if len(self.adjacency) != m:
             _fail("adjacency", f"must have {m} rows (one per offset), got {len(self.adjacency)}")
         for i, row in enumerate(self.adjacency):
@@ -310,35 +402,51 @@ class Formation:
                     _fail(f"adjacency[{i}][{j}]", f"must be 0 or 1, got {_show(c)}")
             if row[i] != 0:
                 _fail(f"adjacency[{i}][{i}]", "a robot cannot listen to itself (diagonal must be 0)")
-        if len(self.pinning) != m:
-            _fail("pinning", f"must have {m} entries (one per offset), got {len(self.pinning)}")
-        for i, s in enumerate(self.pinning):
-            if not _is_real(s) or s not in (0, 1):
-                _fail(f"pinning[{i}]", f"must be 0 or 1, got {_show(s)}")
-        # Every follower must be reachable from the leader, or L + D_s is singular and e = 0 does not
-        # imply formation (spec §1.4).
-        adj = np.asarray(self.adjacency, dtype=bool)
-        reached = np.asarray(self.pinning, dtype=bool)
-        while True:  # breadth-first over "i listens to j", vectorised: O(M^2 / 64) per level
-            grown = reached | adj[:, reached].any(axis=1)
-            if grown.sum() == reached.sum():
-                break
-            reached = grown
-        missing = np.flatnonzero(~reached)
-        if len(missing):
-            names = ", ".join(f"robot_{i + 1}" for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
-            _fail("adjacency", f"graph is disconnected: {names} cannot be reached from the leader "
-                               "(pin one of them or add an edge towards it)")
-        ds = np.round(np.asarray(self.offsets, dtype=float), 9)
-        _, first, counts = np.unique(ds, axis=0, return_index=True, return_counts=True)
-        if np.any(counts > 1):
-            slot = ds[first[np.argmax(counts > 1)]]
-            dup = np.flatnonzero(np.all(ds == slot, axis=1))
-            _fail("offsets", f"robot_{dup[0] + 1} and robot_{dup[1] + 1} have the same slot {tuple(slot.tolist())}")
+        dst, src = np.nonzero(np.asarray(self.adjacency, dtype=float))
+        return src.astype(np.int64), dst.astype(np.int64)
+
+    def _check_edges(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        arr = self.edges.array
+        src, dst = arr[:, 0], arr[:, 1]
+        bad = np.flatnonzero((arr < 0).any(axis=1) | (arr >= m).any(axis=1))
+        if len(bad):
+            e = int(bad[0])
+            _fail(f"edges[{e}]", f"robot indices must be in [0, {m - 1}] (0-based), got {list(arr[e])}")
+        loops = np.flatnonzero(src == dst)
+        if len(loops):
+            e = int(loops[0])
+            _fail(f"edges[{e}]", f"a robot cannot listen to itself, got {list(arr[e])}")
+        key = dst * m + src
+        order = np.argsort(key, kind="stable")
+        dup = np.flatnonzero(key[order][1:] == key[order][:-1])
+        if len(dup):
+            a, b = sorted((int(order[dup[0]]), int(order[dup[0] + 1])))
+            _fail(f"edges[{b}]", f"duplicate of edges[{a}] {list(arr[a])}")
+        return src[order], dst[order]
+
+    def graph_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The validated graph: ``edge_src`` (E,), ``edge_dst`` (E,) sorted by (dst, src), pinning (M,)."""
+        return self._graph_arrays
 
     @property
     def num_robots(self) -> int:
         return len(self.offsets)
+
+
+def reachable_from_leader(m: int, src: np.ndarray, dst: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """(M,) bool: which robots the leader's information reaches (pinned robots, then along j -> i). O(M + E)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    pinned = np.flatnonzero(np.asarray(pinning) > 0)
+    # node m is the leader, linked to every pinned robot
+    rows = np.concatenate((np.asarray(src, dtype=np.int64), np.full(len(pinned), m)))
+    cols = np.concatenate((np.asarray(dst, dtype=np.int64), pinned))
+    g = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m + 1, m + 1))
+    order = breadth_first_order(g, m, directed=True, return_predecessors=False)
+    reached = np.zeros(m + 1, dtype=bool)
+    reached[order] = True
+    return reached[:m]
 
 
 @dataclass(frozen=True)
@@ -548,6 +656,9 @@ class Scenario:
             if not isinstance(getattr(self, name), cls):
                 _fail(name, f"must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
         _items("obstacles", self.obstacles, MAX_OBSTACLES)
+        if self.formation.num_robots * len(self.obstacles) > MAX_ROBOT_OBSTACLE_PAIRS:
+            _fail("obstacles", f"{len(self.obstacles)} obstacles x {self.formation.num_robots} robots exceeds "
+                               f"{MAX_ROBOT_OBSTACLE_PAIRS:,} robot-obstacle pairs (the env's per-step arrays)")
         for i, ob in enumerate(self.obstacles):
             if not isinstance(ob, Obstacle):
                 _fail(f"obstacles[{i}]", f"must be an Obstacle, got {type(ob).__name__} {_show(ob)}")
@@ -654,6 +765,8 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         if not isinstance(value, dict):
             _fail(path, f"must be a table, got {type(value).__name__} {_show(value)}")
         return _build(tp, value, path)
+    if tp is EdgeList:
+        return EdgeList.parse(value, path)
     if origin is typing.Union or (sys.version_info >= (3, 10) and origin is getattr(__import__("types"), "UnionType", None)):
         if value is None and type(None) in args:
             return None
@@ -736,48 +849,151 @@ def from_dict(data: dict) -> Scenario:
     return _build(Scenario, data, "")
 
 
+GRAPH_KINDS = ("paper", "chain", "star", "knn")
+
+
 def _expand_formation(f: dict) -> dict:
-    """Allow ``graph = "paper" | "chain" | "star"`` instead of explicit adjacency/pinning."""
+    """Expand the file forms of the graph into the :class:`Formation` fields.
+
+    ``graph = "paper" | "chain" | "star"`` (with ``columns``, default 2) or ``graph = "knn"`` (with ``k``,
+    default 3) replaces ``adjacency``/``edges``/``pinning``; ``pinned = [i, ...]`` (0-based) replaces
+    ``pinning``. Everything is built as arrays: O(M + E).
+    """
     f = dict(f)
     graph = f.pop("graph", None)
+    columns = f.pop("columns", None)
+    k = f.pop("k", None)
+    if graph is None and (columns is not None or k is not None):
+        _fail("formation.columns" if columns is not None else "formation.k", "only used with 'graph'")
+    offsets = f.get("offsets")
+    if "pinned" in f:
+        if "pinning" in f or graph is not None:
+            _fail("formation.pinned", "give one of 'pinned' (indices), 'pinning' (0/1 per robot) or 'graph'")
+        if not isinstance(offsets, (list, tuple, np.ndarray)):
+            _fail("formation.offsets", "missing (required with 'pinned')")
+        f["pinning"] = _pinned_to_pinning(f.pop("pinned"), len(offsets), "formation.pinned")
     if graph is not None:
-        if "adjacency" in f or "pinning" in f:
-            _fail("formation.graph", "give either 'graph' or 'adjacency'/'pinning', not both")
-        offsets = f.get("offsets")
-        if not isinstance(offsets, (list, tuple)):
+        if "adjacency" in f or "pinning" in f or "edges" in f:
+            _fail("formation.graph", "give either 'graph' or 'adjacency'/'edges' and 'pinning', not both")
+        if not isinstance(offsets, (list, tuple, np.ndarray)):
             _fail("formation.offsets", "missing (required to build a named graph)")
-        _items("formation.offsets", offsets, MAX_ROBOTS)   # before the M x M graph is built
-        adj, pin = column_graph(len(offsets), graph, path="formation.graph")
-        f["adjacency"], f["pinning"] = adj, pin
+        _items("formation.offsets", offsets, MAX_ROBOTS)
+        if not isinstance(graph, str) or graph not in GRAPH_KINDS:
+            _fail("formation.graph", f"must be one of {', '.join(map(repr, GRAPH_KINDS))}, got {_show(graph)}")
+        if graph == "knn":
+            if columns is not None:
+                _fail("formation.columns", "not used by graph 'knn' (give 'k')")
+            k = _integer("formation.k", 3 if k is None else k, 1, MAX_KNN)
+            pts = np.asarray(offsets, dtype=float) if _numeric_pairs(offsets) else None
+            if pts is None:
+                return f                      # let Formation name the bad offset
+            edges, pin = knn_edges(pts, k)
+        else:
+            if k is not None:
+                _fail("formation.k", f"not used by graph {graph!r} (give 'columns')")
+            columns = _integer("formation.columns", 2 if columns is None else columns, 1, MAX_ROBOTS)
+            edges, pin = column_edges(len(offsets), graph, columns)
+        f["edges"], f["pinning"] = edges, tuple(pin.tolist())
     return f
 
 
-def column_graph(m: int, kind: str = "paper", columns: int = 2, path: str = "graph"
-                 ) -> tuple[list[list[int]], list[int]]:
-    """Adjacency and pinning for robots numbered row by row in ``columns`` columns (spec §2.1).
+def _numeric_pairs(offsets: Any) -> bool:
+    try:
+        arr = np.asarray(offsets)
+    except (ValueError, TypeError):
+        return False
+    return arr.dtype.kind in "iuf" and arr.ndim == 2 and arr.shape[1] == 2 and bool(np.isfinite(arr).all())
+
+
+def _pinned_to_pinning(pinned: Any, m: int, path: str) -> tuple[int, ...]:
+    _items(path, pinned, MAX_ROBOTS)
+    for n, i in enumerate(pinned):
+        _integer(f"{path}[{n}]", i, 0, max(m - 1, 0), "(0-based robot index)")
+    pin = np.zeros(m, dtype=int)
+    idx = np.asarray(pinned, dtype=np.int64)
+    if len(np.unique(idx)) != len(idx):
+        _fail(path, f"lists a robot twice: {_show(list(pinned))}")
+    pin[idx] = 1
+    return tuple(pin.tolist())
+
+
+def column_edges(m: int, kind: str = "paper", columns: int = 2, path: str = "graph"
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Edges and pinning for robots numbered row by row in ``columns`` columns (spec §2.1), as arrays.
 
     ``paper``: front row pinned, row partners listen to each other, each robot listens to the one ahead
     in its column. ``chain``: front row pinned, each robot listens only to the one ahead in its column.
     ``star``: every robot pinned, no edges.
+
+    Returns:
+        edges (E, 2) int64 of ``[j, i]`` (i receives j), sorted by (i, j); pinning (M,) int64 of s_i.
     """
     if not isinstance(kind, str) or kind not in ("paper", "chain", "star"):
         _fail(path, f"must be 'paper', 'chain' or 'star', got {_show(kind)}")
-    adj = [[0] * m for _ in range(m)]
-    pin = [0] * m
-    for i in range(m):
-        row, col = divmod(i, columns)
-        if kind == "star" or row == 0:
-            pin[i] = 1
-        if kind == "star":
-            continue
-        if row > 0:
-            adj[i][i - columns] = 1
-        if kind == "paper":
-            for c in range(columns):
-                j = row * columns + c
-                if j != i and j < m:
-                    adj[i][j] = 1
-    return adj, pin
+    i = np.arange(m, dtype=np.int64)
+    row, col = np.divmod(i, columns)
+    if kind == "star":
+        return np.zeros((0, 2), dtype=np.int64), np.ones(m, dtype=np.int64)
+    pin = (row == 0).astype(np.int64)
+    dst = [i[row > 0]]
+    src = [i[row > 0] - columns]
+    if kind == "paper":
+        for c in range(columns):         # the row partner in column c (short loop: columns << M)
+            j = row * columns + c
+            ok = (j != i) & (j < m)
+            dst.append(i[ok])
+            src.append(j[ok])
+    dst_a, src_a = np.concatenate(dst), np.concatenate(src)
+    order = np.lexsort((src_a, dst_a))
+    return np.stack((src_a[order], dst_a[order]), axis=1), pin
+
+
+def knn_edges(offsets: np.ndarray, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A nearest-neighbour graph over the slots: robot i listens to the ``k`` slots nearest its own (ties by
+    index). The robots of the front rank (largest forward offset) are pinned, and so is the front-most robot
+    of any group the leader's information would not otherwise reach. O(M log M) (one KD-tree).
+
+    Returns:
+        edges (E, 2) int64 of ``[j, i]``, sorted by (i, j); pinning (M,) int64.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(offsets, dtype=float)
+    m = len(pts)
+    kk = min(k, m - 1)
+    pin = (pts[:, 0] == pts[:, 0].max()).astype(np.int64)
+    if kk < 1:
+        return np.zeros((0, 2), dtype=np.int64), pin
+    _, idx = cKDTree(pts).query(pts, k=kk + 1)
+    idx = np.asarray(idx).reshape(m, kk + 1)
+    dst = np.repeat(np.arange(m, dtype=np.int64), kk + 1)
+    src = idx.reshape(-1).astype(np.int64)
+    keep = src != dst                       # the query returns each point itself (or a twin slot) first
+    src, dst = src[keep], dst[keep]
+    # exactly k per robot: a robot whose own index was not among the first kk + 1 results loses the farthest
+    first = np.ones(len(dst), dtype=bool)
+    first[1:] = dst[1:] != dst[:-1]
+    rank = np.arange(len(dst)) - np.maximum.accumulate(np.where(first, np.arange(len(dst)), 0))
+    src, dst = src[rank < kk], dst[rank < kk]
+    order = np.lexsort((src, dst))
+    src, dst = src[order], dst[order]
+    front = np.argsort(-pts[:, 0], kind="stable")       # front-most first
+    while True:
+        reached = reachable_from_leader(m, src, dst, pin)
+        if reached.all():
+            break
+        pin[front[~reached[front]][0]] = 1
+    return np.stack((src, dst), axis=1), pin
+
+
+def column_graph(m: int, kind: str = "paper", columns: int = 2, path: str = "graph"
+                 ) -> tuple[list[list[int]], list[int]]:
+    """Dense adjacency and pinning lists of :func:`column_edges` (small teams: M <= 1,024)."""
+    _integer("num_robots", m, 1, MAX_DENSE_ROBOTS)
+    edges, pin = column_edges(m, kind, columns, path)
+    adj = np.zeros((m, m), dtype=int)
+    adj[edges[:, 1], edges[:, 0]] = 1
+    return adj.tolist(), pin.tolist()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -803,6 +1019,7 @@ def make_scenario(
     name: str | None = None,
     graph: str = "paper",
     columns: int = 2,
+    k: int = 3,
     lateral_spacing: float = 2.0,
     longitudinal_spacing: float = 1.0,
     obstacles: Sequence[tuple[float, float, float]] = (),
@@ -814,7 +1031,8 @@ def make_scenario(
 
     Args:
         num_robots: M, the number of followers (>= 1).
-        graph: ``"paper"``, ``"chain"`` or ``"star"`` (see :func:`column_graph`).
+        graph: ``"paper"``, ``"chain"``, ``"star"`` (see :func:`column_edges`) or ``"knn"`` (see
+            :func:`knn_edges`, with ``k``). The graph is built as an edge list: O(M + E).
         columns: files in the formation.
         lateral_spacing, longitudinal_spacing: slot spacing [m].
         obstacles: (x, y, radius) triples [m].
@@ -824,14 +1042,21 @@ def make_scenario(
     """
     num_robots = _integer("num_robots", num_robots, 1, MAX_ROBOTS)
     columns = _integer("columns", columns, 1, MAX_ROBOTS)
+    if not isinstance(graph, str) or graph not in GRAPH_KINDS:
+        _fail("graph", f"must be one of {', '.join(map(repr, GRAPH_KINDS))}, got {_show(graph)}")
+    k = _integer("k", k, 1, MAX_KNN)
     _positive("lateral_spacing", lateral_spacing)
     _positive("longitudinal_spacing", longitudinal_spacing)
     _items("obstacles", obstacles, MAX_OBSTACLES)
     offsets = column_offsets(num_robots, lateral_spacing, longitudinal_spacing, columns)
-    adj, pin = column_graph(num_robots, graph, columns)
+    if graph == "knn":
+        edges, pin = knn_edges(np.asarray(offsets, dtype=float), k)
+    else:
+        edges, pin = column_edges(num_robots, graph, columns, path="graph")
     data: dict[str, Any] = {
         "name": name or f"formation_{num_robots}",
-        "formation": {"offsets": [list(o) for o in offsets], "adjacency": adj, "pinning": pin},
+        "formation": {"offsets": offsets, "edges": EdgeList.parse(edges, "formation.edges"),
+                      "pinning": tuple(pin.tolist())},
         "obstacles": [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)],
     }
     if reference is not None:

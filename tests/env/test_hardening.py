@@ -61,10 +61,11 @@ def test_bad_scenario_fields_name_the_field_and_the_range(overrides, field, says
 
 
 def test_caps_on_sizes_and_robot_count():
-    with pytest.raises(ScenarioError, match="'num_robots'.*10000"):
-        formation_env.make_scenario(10_001)
-    with pytest.raises(ScenarioError, match="'formation.offsets': at most 10000"):
-        formation_env.scenario.from_dict({"name": "x", "formation": {"offsets": [[0, i] for i in range(10_001)],
+    cap = formation_env.scenario.MAX_ROBOTS
+    with pytest.raises(ScenarioError, match=f"'num_robots'.*{cap}"):
+        formation_env.make_scenario(cap + 1)
+    with pytest.raises(ScenarioError, match=f"'formation.offsets': at most {cap}"):
+        formation_env.scenario.from_dict({"name": "x", "formation": {"offsets": [[0, i] for i in range(cap + 1)],
                                                                      "graph": "star"}})
     with pytest.raises(ScenarioError, match="'num_robots'.*got bool"):
         formation_env.make_scenario(True)

@@ -134,7 +134,8 @@ def test_make_scenario_sizes_and_graphs(m, kind):
     scn = make_scenario(m, graph=kind)
     assert scn.num_robots == m
     assert len(scn.formation.offsets) == m and len(set(scn.formation.offsets)) == m
-    adj = np.array(scn.formation.adjacency)
+    assert scn.formation.adjacency is None and scn.formation.edges is not None   # generated as an edge list
+    adj = FormationModel.from_scenario(scn).graph.adjacency
     pin = np.array(scn.formation.pinning)
     assert adj.shape == (m, m) and np.all(np.diag(adj) == 0)
     assert _reachable_from_leader(adj, pin)
