@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -216,9 +217,7 @@ class FormationEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (4 * m + 4,), dtype=np.float64)
         g = self.model.graph
         # Slot of each edge inside its receiver's neighbour block (edges are sorted by receiver, sender).
-        slot = np.zeros(g.num_edges, dtype=int)
-        for e in range(1, g.num_edges):
-            slot[e] = slot[e - 1] + 1 if g.edge_dst[e] == g.edge_dst[e - 1] else 0
+        slot = g.edge_slot
         self._edge_slot = slot
         # Observation entries that never change (pinning flag, in-neighbour valid flags), copied each step,
         # and the flat positions of the received neighbour poses, so that one np.put fills them.
@@ -270,6 +269,19 @@ class FormationEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.reset_arrays(seed=seed, options=options)
+        return dict(zip(self.possible_agents, obs)), self._infos(infos)
+
+    def reset_arrays(self, seed: int | None = None, options: dict | None = None
+                     ) -> tuple[np.ndarray, dict[str, Any]]:
+        """:meth:`reset` with arrays instead of per-agent dicts (the batched API, for large teams).
+
+        Returns:
+            observations (M, D) (row i is agent ``robot_{i+1}``'s observation) and the infos as arrays:
+            ``{"step": int, "cost": (M,), "collision": (M,) bool, "obstacle_clearance": (M,),
+            "robot_distance": (M,), "formation_error": (M,), "error": (M, 4)}``. The dict API is built on these
+            and gives the same numbers.
+        """
         seed = check_reset_args(seed, options)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
@@ -291,8 +303,7 @@ class FormationEnv(ParallelEnv):
             self._age_e = np.zeros(self.model.graph.num_edges)
             self._age_r = np.zeros(self.model.num_robots)
         obs, self._e_true, safety = self._sense(meas)
-        infos = self._infos(self._e_true, *safety)
-        return obs, infos
+        return obs, self._info_arrays(self._e_true, *safety)
 
     def _initial_poses(self) -> np.ndarray:
         ic = self.scenario.initial
@@ -303,18 +314,29 @@ class FormationEnv(ParallelEnv):
         c, s = np.cos(qr[2]), np.sin(qr[2])
         obst = self.model.constraints.obstacle_centers
         out = np.zeros((m, 4))
+        # Robots already placed, hashed into square cells at least min_robot_distance wide: a robot closer
+        # than that to p lies in p's cell or one of its 8 neighbours, so each check is O(1) instead of O(i)
+        # (the draws, their order and every decision are those of the all-pairs check).
+        d_min = ic.min_robot_distance
+        cell = max(d_min, 1e-6)
+        grid: dict[tuple[int, int], list[int]] = {}
         for i in range(m):  # sequential rejection: each robot is redrawn against those already placed
             for _ in range(ic.max_tries):
                 dx = ic.lag + self._rng.uniform(-ic.lag_spread, ic.lag_spread)
                 dy = self._rng.uniform(-ic.lateral_spread, ic.lateral_spread)
                 d = self.model.offsets[i] + (dx, dy)
                 p = qr[:2] + (c * d[0] - s * d[1], s * d[0] + c * d[1])
-                if i and np.min(np.hypot(*(out[:i, :2] - p).T)) < ic.min_robot_distance:
-                    continue
+                gx, gy = math.floor(p[0] / cell), math.floor(p[1] / cell)
+                if i and d_min > 0:
+                    near = [j for a in (gx - 1, gx, gx + 1) for b in (gy - 1, gy, gy + 1)
+                            for j in grid.get((a, b), ())]
+                    if near and np.min(np.hypot(*(out[near, :2] - p).T)) < d_min:
+                        continue
                 if len(obst) and np.min(np.hypot(*(obst - p).T)) < ic.min_obstacle_distance:
                     continue
                 th = qr[2] + self._rng.uniform(-ic.heading_spread, ic.heading_spread)
                 out[i] = (p[0], p[1], wrap_angle(th), self._rng.uniform(*ic.speed_range))
+                grid.setdefault((gx, gy), []).append(i)
                 break
             else:
                 raise ScenarioError(
@@ -365,7 +387,48 @@ class FormationEnv(ParallelEnv):
     def step(self, actions: dict):
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        u = self.model.saturate(self._actions_to_array(actions))
+        obs, rew, _, term, trunc, infos = self._step(self._actions_to_array(actions))
+        names = self.possible_agents
+        rewards = dict(zip(names, rew.tolist()))
+        terminations = dict.fromkeys(names, term)
+        truncations = dict.fromkeys(names, trunc and not term)
+        return dict(zip(names, obs)), rewards, terminations, truncations, self._infos(infos)
+
+    def step_arrays(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, bool, dict]:
+        """:meth:`step` with arrays instead of per-agent dicts (the batched API, for large teams).
+
+        Args:
+            actions: (M, 2) inputs (a, omega), row i for agent ``robot_{i+1}``; clipped as in :meth:`step`.
+                A wrong shape, a non-real dtype or a NaN/inf row raise ``ValueError`` naming the agent, with the
+                state unchanged.
+
+        Returns:
+            observations (M, D), rewards (M,), safety costs (M,) (``infos[agent]["cost"]``), terminated (bool,
+            every agent alike), truncated (bool; False when terminated), and the infos as arrays (see
+            :meth:`reset_arrays`). The dict API is built on this method and gives the same numbers.
+        """
+        if self._done:
+            raise RuntimeError("step_arrays() called on a finished episode; call reset_arrays() first")
+        obs, rew, cost, term, trunc, infos = self._step(self._check_action_array(actions))
+        return obs, rew, cost, term, trunc and not term, infos
+
+    def _check_action_array(self, actions: Any) -> np.ndarray:
+        if not isinstance(actions, np.ndarray):
+            actions = real_array(actions, "actions")
+        if actions.dtype.kind not in _REAL_KINDS:
+            raise ValueError(f"actions must be real numbers, got dtype {actions.dtype}")
+        if actions.shape != self._u_shape:
+            raise ValueError(f"actions must have shape {self._u_shape} = (M, (a, omega)), got {actions.shape}")
+        u = actions.astype(np.float64, copy=False)
+        finite = np.isfinite(u).all(axis=1)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            raise ValueError(f"action of agent {self.possible_agents[i]!r} (row {i}) is not finite: {u[i].tolist()}")
+        return u
+
+    def _step(self, u_raw: np.ndarray):
+        """One step from a validated (M, 2) input: the one implementation behind both APIs."""
+        u = self.model.saturate(u_raw)
         m = self.model
         rew = -m.stage_cost(self._e_true, u)
         scn = self.scenario
@@ -380,19 +443,15 @@ class FormationEnv(ParallelEnv):
         if self._imperfect:
             self._receive(meas)
         obs, self._e_true, safety = self._sense(meas)
-        infos = self._infos(self._e_true, *safety)
+        infos = self._info_arrays(self._e_true, *safety)
         term = scn.terminate_on_collision and bool(safety[3].any())
         trunc = self._k >= m.num_steps
-        names = self.agents
-        rewards = dict(zip(names, rew.tolist()))
-        terminations = dict.fromkeys(names, term)
-        truncations = dict.fromkeys(names, trunc and not term)
         if term or trunc:
             self._done = True
             self.agents = []
         if self.render_mode == "human":
             self.render()
-        return obs, rewards, terminations, truncations, infos
+        return obs, rew, infos["cost"], term, trunc, infos
 
     # ------------------------------------------------------------------ sensing and messages
     def _measure(self) -> np.ndarray:
@@ -484,7 +543,7 @@ class FormationEnv(ParallelEnv):
             collision |= clear < 0
         slot = q[:, :2] - (qr[:2] + dr)                      # world-frame slot errors (model.slot_errors)
         safety = (clear, d_rob, cost, collision, np.hypot(slot[:, 0], slot[:, 1]))
-        return dict(zip(self.possible_agents, obs)), e_true, safety
+        return obs, e_true, safety
 
     def _robot_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
                         safety: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -600,12 +659,20 @@ class FormationEnv(ParallelEnv):
             slots[:, :kk, 3] = valid * cons.obstacle_radii[order]
         return clear, n_viol
 
-    def _infos(self, e, clear, d_rob, cost, collision, slot) -> dict[str, dict]:
-        k = self._k
+    def _info_arrays(self, e, clear, d_rob, cost, collision, slot) -> dict[str, Any]:
+        return {"step": self._k, "cost": cost, "collision": collision, "obstacle_clearance": clear,
+                "robot_distance": d_rob, "formation_error": slot, "error": e.copy()}   # (e is env state)
+
+    def _infos(self, arrays: dict[str, Any]) -> dict[str, dict]:
+        """Per-agent info dicts from :meth:`_info_arrays` (the PettingZoo form)."""
+        k = arrays["step"]
         return {a: {"step": k, "cost": co, "collision": col, "obstacle_clearance": cl, "robot_distance": dr,
                     "formation_error": sl, "error": ei}
-                for a, co, col, cl, dr, sl, ei in zip(self.possible_agents, cost.tolist(), collision.tolist(),
-                                                      clear.tolist(), d_rob.tolist(), slot.tolist(), e)}
+                for a, co, col, cl, dr, sl, ei in zip(self.possible_agents, arrays["cost"].tolist(),
+                                                      arrays["collision"].tolist(),
+                                                      arrays["obstacle_clearance"].tolist(),
+                                                      arrays["robot_distance"].tolist(),
+                                                      arrays["formation_error"].tolist(), arrays["error"])}
 
     # ------------------------------------------------------------------ observers
     @property

@@ -80,6 +80,10 @@ class Graph:
         self._in_degree = np.bincount(dst, minlength=m).astype(float)
         self._out_degree = np.bincount(src, minlength=m).astype(float)
         self._in_ptr = np.concatenate(([0], np.cumsum(self._in_degree.astype(np.intp))))
+        # slot of each edge among its receiver's in-edges (edges are sorted by receiver, then sender)
+        slot = np.arange(ne) - self._in_ptr[dst]
+        slot.setflags(write=False)
+        self._edge_slot = slot
         self._out_order = np.lexsort((dst, src))                # edges by (src, dst): the reverse links
         self._out_ptr = np.concatenate(([0], np.cumsum(self._out_degree.astype(np.intp))))
         # cached eta_i (the property returns it read-only) for the hot paths of formation.py
@@ -99,6 +103,11 @@ class Graph:
     @property
     def num_edges(self) -> int:
         return len(self.edge_dst)
+
+    @property
+    def edge_slot(self) -> np.ndarray:
+        """(E,) position of each edge among its receiver's in-edges (0 for the lowest sender), read-only."""
+        return self._edge_slot
 
     @property
     def edges(self) -> np.ndarray:

@@ -43,9 +43,7 @@ class Network:
         self.max_neighbors = h
         # (M, H) in-neighbour index per slot (ascending), -1 where padded.
         self.neighbor_index = np.full((m, h), -1, dtype=int)
-        slot = np.zeros(graph.num_edges, dtype=int)
-        for e in range(1, graph.num_edges):
-            slot[e] = slot[e - 1] + 1 if graph.edge_dst[e] == graph.edge_dst[e - 1] else 0
+        slot = graph.edge_slot
         self.edge_slot = slot
         self.neighbor_index[graph.edge_dst, slot] = graph.edge_src
         self.neighbor_mask = (self.neighbor_index >= 0).astype(float)
@@ -55,7 +53,7 @@ class Network:
             (np.ones(graph.num_edges), (graph.edge_src, np.arange(graph.num_edges))), shape=(m, graph.num_edges))
         # a dense product beats scipy.sparse's per-call overhead for small teams (same result for 0/1 entries)
         self._src_incidence = inc.toarray() if m <= 64 else inc
-        self._adjacency = graph.adjacency if m <= 64 else sp.csr_matrix(graph.adjacency)
+        self._adjacency = graph.adjacency if m <= 64 else graph.sparse_adjacency
         self.max_partners = max_partners
         self.partner_index = np.full((m, max_partners), -1, dtype=int)
         self.partner_mask = np.zeros((m, max_partners))
@@ -70,7 +68,7 @@ class Network:
         if kind == "graph":
             return set(int(j) for j in self.neighbor_index[receiver] if j >= 0)
         if kind == "reverse":
-            return set(int(j) for j in np.flatnonzero(self.graph.adjacency[:, receiver]))
+            return set(self.graph.out_neighbors(receiver))
         if kind == "collision":
             return set(int(j) for j in self.partner_index[receiver] if j >= 0)
         raise ValueError(f"unknown link kind {kind!r}")
