@@ -93,6 +93,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from formation_env.evaluation import observation_array
+
 __all__ = ["CBFConfig", "CBFController", "ConstraintRows", "whisker_barrier"]
 
 # Numerical floor below which a normalised row has no input authority.
@@ -293,15 +295,16 @@ class CBFController:
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Per-agent observations -> per-agent filtered actions (a, ω), shape (2,) each."""
-        missing = [a for a in self.agents if a not in observations]
-        if missing:
-            raise ValueError(f"no observation for agent {missing[0]!r}")
-        obs = self.model.observation.unpack(np.stack([observations[a] for a in self.agents]))
+        return dict(zip(self.agents, self.act_arrays(observations)))
+
+    def act_arrays(self, observations: np.ndarray) -> np.ndarray:
+        """(M, D) observations -> (M, 2) filtered inputs (the batched form of :meth:`act`)."""
+        obs = self.model.observation.unpack(observation_array(observations, self.model))
         u_nom = self.nominal(obs.error)
         pos, ok = obs.robot_world_positions(), obs.robot_valid > 0.5
         vel = self.estimate_robot_velocities(pos, ok)
         u, _ = self.filter(obs.pose, u_nom, pos, ok, vel)
-        return dict(zip(self.agents, u))
+        return u
 
     def stats(self) -> dict[str, int]:
         """Counters since :meth:`reset`.

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from formation_env.evaluation import observation_array
+
 __all__ = ["LQRController"]
 
 
@@ -29,7 +31,10 @@ class LQRController:
         pass
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        obs = np.stack([observations[a] for a in self.agents])
+        return dict(zip(self.agents, self.act_arrays(observations)))
+
+    def act_arrays(self, observations: np.ndarray) -> np.ndarray:
+        """(M, D) observations -> (M, 2) inputs (the batched form of :meth:`act`)."""
+        obs = observation_array(observations, self.model)
         e = self.model.observation.unpack(obs).error
-        u = self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))
-        return dict(zip(self.agents, u))
+        return self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))

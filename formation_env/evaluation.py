@@ -16,7 +16,31 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Controller", "Trajectory", "rollout"]
+__all__ = ["Controller", "Trajectory", "observation_array", "rollout"]
+
+
+def observation_array(observations: Any, model) -> np.ndarray:
+    """The (M, D) observation array of ``model``'s agents from a per-agent dict or an (M, D) array.
+
+    The one conversion every controller's ``act`` (dicts) and ``act_arrays`` (arrays) share.
+
+    Raises:
+        ValueError: a missing agent (named), a wrong shape, or a non-real dtype.
+    """
+    agents = model.agents
+    if isinstance(observations, dict):
+        try:
+            obs = np.stack([observations[a] for a in agents])
+        except KeyError as err:
+            raise ValueError(f"no observation for agent {err.args[0]!r}") from None
+    else:
+        obs = np.asarray(observations)
+    shape = (len(agents), model.observation.size)
+    if obs.shape != shape:
+        raise ValueError(f"observations must have shape {shape} = (M, observation size), got {obs.shape}")
+    if obs.dtype.kind not in "fiu":
+        raise ValueError(f"observations must be real numbers, got dtype {obs.dtype}")
+    return obs
 
 
 @runtime_checkable
@@ -34,6 +58,11 @@ class Controller(Protocol):
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Map per-agent observations to per-agent actions (a, omega)."""
+
+
+# Optional batched form (SL-DMPC, LQR, CBF have it): ``act_arrays(obs (M, D)) -> (M, 2)``, row i for agent
+# ``robot_{i+1}``, the same numbers as ``act``. :func:`rollout` uses it, with the env's ``step_arrays``, when
+# both sides have it: at thousands of robots the per-agent dicts are the bottleneck.
 
 
 @dataclass
@@ -84,6 +113,14 @@ class Trajectory:
                        errors=z["errors"], rewards=z["rewards"], costs=z["costs"], compute_s=z["compute_s"])
 
 
+def _acts_on_arrays(controller) -> bool:
+    """Whether ``controller.act_arrays`` is its ``act``: present, and not below an ``act`` that a subclass
+    overrides (a wrapper that changes ``act`` must be called through it)."""
+    mro = type(controller).__mro__
+    owner = {name: next((i for i, c in enumerate(mro) if name in vars(c)), None) for name in ("act", "act_arrays")}
+    return owner["act_arrays"] is not None and owner["act"] is not None and owner["act"] >= owner["act_arrays"]
+
+
 def rollout(env, controller: Controller, seed: int | None = None, *, max_steps: int | None = None,
             render_every: int = 0, progress: bool | str = False) -> Trajectory:
     """Run one episode of ``controller`` on a :class:`formation_env.FormationEnv`.
@@ -97,15 +134,21 @@ def rollout(env, controller: Controller, seed: int | None = None, *, max_steps: 
         progress: show a tqdm bar (a string is used as its description).
 
     Returns:
-        The recorded :class:`Trajectory`.
+        The recorded :class:`Trajectory` (the same numbers whether the batched or the dict API ran).
     """
-    obs, infos = env.reset(seed=seed)
+    batched = hasattr(env, "step_arrays") and _acts_on_arrays(controller)
+    if batched:
+        obs, infos = env.reset_arrays(seed=seed)
+        errs, costs = [infos["error"]], [infos["cost"]]
+    else:
+        obs, infos = env.reset(seed=seed)
+        agents = list(env.possible_agents)
+        errs = [np.array([infos[a]["error"] for a in agents])]
+        costs = [np.array([infos[a]["cost"] for a in agents])]
     controller.reset(seed)
-    agents = list(env.possible_agents)
     n_total = env.model.num_steps if max_steps is None else min(max_steps, env.model.num_steps)
     w = env.world
-    poses, refs, errs = [w.poses], [w.reference], [np.array([infos[a]["error"] for a in agents])]
-    costs = [np.array([infos[a]["cost"] for a in agents])]
+    poses, refs = [w.poses], [w.reference]
     acts, rews, comp = [], [], []
     frames = []
     if render_every:
@@ -117,16 +160,22 @@ def rollout(env, controller: Controller, seed: int | None = None, *, max_steps: 
                    unit="step", leave=False)
     for k in range(n_total):
         t0 = time.perf_counter()
-        actions = controller.act(obs)
+        actions = controller.act_arrays(obs) if batched else controller.act(obs)
         comp.append(time.perf_counter() - t0)
-        obs, rew, term, trunc, infos = env.step(actions)
+        if batched:
+            obs, rew, cost, term, trunc, infos = env.step_arrays(actions)
+            rews.append(rew)
+            errs.append(infos["error"])
+            costs.append(cost)
+        else:
+            obs, rew, term, trunc, infos = env.step(actions)
+            rews.append([rew[a] for a in agents])
+            errs.append([infos[a]["error"] for a in agents])
+            costs.append([infos[a]["cost"] for a in agents])
         w = env.world
         poses.append(w.poses)
         refs.append(w.reference)
         acts.append(w.actions)
-        rews.append([rew[a] for a in agents])
-        errs.append([infos[a]["error"] for a in agents])
-        costs.append([infos[a]["cost"] for a in agents])
         if render_every and (k + 1) % render_every == 0:
             frames.append(env.render())
         if bar is not None:

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 
 import formation_env
-from formation_env.evaluation import rollout
+from formation_env.evaluation import observation_array, rollout
 from formation_env.metrics import closed_loop_cost
 from formation_env.randomization import random_lane_obstacles  # re-exported: its home is formation_env
 from formation_env.report import atomic_paths
@@ -86,11 +86,12 @@ class SLDMPC:
         self.weight_history = []
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        try:
-            obs = np.stack([observations[a] for a in self.agents])
-        except KeyError as err:
-            raise ValueError(f"no observation for agent {err.args[0]!r}") from None
-        ob = self.model.observation.unpack(obs)
+        return dict(zip(self.agents, self.act_arrays(observations)))
+
+    def act_arrays(self, observations: np.ndarray) -> np.ndarray:
+        """(M, D) observations (row i: agent ``robot_{i+1}``) -> (M, 2) inputs; the batched form of :meth:`act`,
+        the same numbers."""
+        ob = self.model.observation.unpack(observation_array(observations, self.model))
         learning = self.mode == "online" and self.config.learn
         shielded = self.mode in ("shielded", "train")
         # deployment needs only the current leader state; the horizon's plan only when predicting
@@ -110,7 +111,7 @@ class SLDMPC:
                 self.weight_history.append({"step": self._k, **self.learner.w.max_abs()})
         u = self.learner.act(ctx)
         self._k += 1
-        return dict(zip(self.agents, u))
+        return u
 
     def _compensate(self, ob) -> tuple[np.ndarray, np.ndarray]:
         """e_i(k) and the leader position from messages advanced to step k by their ages (each robot uses only
