@@ -309,13 +309,19 @@ class FormationModel:
         if scale not in self._lqr_cache:
             a, _, b = self.linearization()
             r = self.input_weight
+            users = self.graph.num_users
+            # Robots with the same (A_ii, B_i, |N̄_i|) have the same DARE: solve each distinct one once (a
+            # large formation has a handful), so the cost is O(M log M) sorting plus a few small DAREs.
+            key = np.concatenate((a.reshape(len(a), -1), b.reshape(len(b), -1), users[:, None]), axis=1)
+            uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
             ps, ks = [], []
-            for i in range(self.num_robots):  # one small DARE per robot, computed once and cached
-                q = scale * self.graph.num_users[i] * np.diag(self.q_weights)
+            for i in first.tolist():
+                q = scale * users[i] * np.diag(self.q_weights)
                 p = scipy.linalg.solve_discrete_are(a[i], b[i], q, r)
                 k = -np.linalg.solve(r + b[i].T @ p @ b[i], b[i].T @ p @ a[i])
                 ps.append(p)
                 ks.append(k)
-            self._lqr_cache[scale] = (np.array(ps), np.array(ks))
+            inverse = np.asarray(inverse).reshape(-1)
+            self._lqr_cache[scale] = (np.array(ps)[inverse], np.array(ks)[inverse])
         p, k = self._lqr_cache[scale]
         return p.copy(), k.copy()
