@@ -99,6 +99,11 @@ class FormationRenderer:
         zoom_tau: time constant for zooming back in [s]; zooming out is immediate so nothing leaves view.
         fps: frame rate the human window is paced at (default: 1 / dt).
         legend: draw the key in the bottom-right corner.
+        crowd_threshold: above this many robots the zoomed-out crowd view is drawn: robots as a density
+            shading (robots per cell of ``crowd_cell`` px, log-scaled), robots closer than r_c to another in
+            red, no per-robot trails, slots, labels, links or pinning lines (thousands of them would hide
+            everything and cost a draw call each).
+        crowd_cell: cell size of the density shading [px].
 
     Attributes:
         columns: (M,) formation column of each robot (index of its distinct lateral offset ``d_i,y``,
@@ -107,7 +112,8 @@ class FormationRenderer:
 
     def __init__(self, scenario: Scenario, model: FormationModel, mode: str = "rgb_array", *, width: int = 700,
                  height: int = 700, min_window: float = 12.0, margin: float = 1.5, follow_tau: float = 0.5,
-                 zoom_tau: float = 2.0, fps: int | None = None, legend: bool = True) -> None:
+                 zoom_tau: float = 2.0, fps: int | None = None, legend: bool = True,
+                 crowd_threshold: int = 256, crowd_cell: int = 3) -> None:
         if mode not in ("rgb_array", "human"):
             raise ValueError(f"mode must be 'rgb_array' or 'human', got {mode!r}")
         for name, val in (("width", width), ("height", height)):
@@ -118,8 +124,13 @@ class FormationRenderer:
             if not (np.isfinite(val) and val >= 0) or (name == "min_window" and val <= 0):
                 raise ValueError(f"{name} must be a finite {'positive' if name == 'min_window' else 'non-negative'}"
                                  f" number, got {val!r}")
+        for name, val, lo in (("crowd_threshold", crowd_threshold, 0), ("crowd_cell", crowd_cell, 1)):
+            if isinstance(val, (bool, np.bool_)) or not isinstance(val, (int, np.integer)) or val < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {val!r}")
         self.pg = import_pygame()
         pg = self.pg
+        self.crowd = model.num_robots > crowd_threshold
+        self.crowd_cell = int(crowd_cell)
         self.scenario = scenario
         self.model = model
         self.mode = mode
@@ -145,8 +156,9 @@ class FormationRenderer:
             pg.font.init()
         self._font = pg.font.Font(None, 22)
         self._font_small = pg.font.Font(None, 16)
-        self._labels = [self._font_small.render(str(i + 1), True, tuple(int(c) for c in self._dark[i]))
-                        for i in range(model.num_robots)]
+        self._labels = [] if self.crowd else [
+            self._font_small.render(str(i + 1), True, tuple(int(c) for c in self._dark[i]))
+            for i in range(model.num_robots)]
         self._panel = pg.Surface((286, 100), pg.SRCALPHA)
         self._legend = self._make_legend() if legend else None
         self._last_time: float | None = None
@@ -233,16 +245,22 @@ class FormationRenderer:
         self._draw_grid(s)
         self._draw_path(s)
         self._draw_obstacles(s)
-        if trail is not None and len(trail) > 1:
+        if self.crowd:
+            self._draw_crowd(s, q)
+            self._draw_leader(s, q_r)
+            self._draw_overlay(s, world)
+        elif trail is not None and len(trail) > 1:
             pix = self.world_to_pixel(trail.reshape(-1, 2)).reshape(trail.shape)
             for i in range(m):
                 pg.draw.lines(s, self._trail_color[i], False, pix[:, i].tolist(), 2)
-        self._draw_slots(s, q, slots)
-        self._draw_graph(s, q, q_r)
-        self._draw_leader(s, q_r)
-        self._draw_robots(s, q)
-        self._draw_overlay(s, world)
+        if not self.crowd:
+            self._draw_slots(s, q, slots)
+            self._draw_graph(s, q, q_r)
+            self._draw_leader(s, q_r)
+            self._draw_robots(s, q)
+            self._draw_overlay(s, world)
 
+        self._pairs_cache = None
         if self.mode == "human":
             self._show()
             return None
@@ -380,6 +398,63 @@ class FormationRenderer:
             gfx.aapolygon(s, pts, tuple(self._dark[i]))
             s.blit(self._labels[i], (x + lab_off, y - lab_off - 6))
 
+    def _close_pairs(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs (P, 2) of robots within the sensing radius and their distances (P,), from one KD-tree per
+        drawn frame (the crowd shading and the overlay share them)."""
+        cached = getattr(self, "_pairs_cache", None)
+        if cached is not None and cached[0] is q:
+            return cached[1]
+        from scipy.spatial import cKDTree
+        pairs = cKDTree(q[:, :2]).query_pairs(self.model.constraints.sensing_radius, output_type="ndarray")
+        rel = q[pairs[:, 0], :2] - q[pairs[:, 1], :2]
+        out = (pairs, np.hypot(rel[:, 0], rel[:, 1]))
+        self._pairs_cache = (q, out)
+        return out
+
+    def _min_robot_distance(self, q: np.ndarray) -> float:
+        if len(q) < 2:
+            return math.inf
+        if len(q) > 64:
+            _, d = self._close_pairs(q)
+            if len(d):                 # the nearest pair is within the sensing radius: it is among these
+                return float(d.min())
+        return float(self.model.constraints.nearest_robot_distance(q[:, :2]).min())
+
+    def _draw_crowd(self, s, q: np.ndarray) -> None:
+        """Robots as a density shading written straight into the frame's pixels: O(M) numpy, no draw call
+        per robot. Cells with robots closer than r_c to another are drawn red, so a conflict is never hidden."""
+        pg = self.pg
+        cell = self.crowd_cell
+        wc, hc = -(-self.width // cell), -(-self.height // cell)
+        pix = self.world_to_pixel(q[:, :2])
+        cx, cy = np.floor(pix[:, 0] / cell), np.floor(pix[:, 1] / cell)
+        inside = (cx >= 0) & (cx < wc) & (cy >= 0) & (cy < hc)
+        flat = (cy[inside] * wc + cx[inside]).astype(np.intp)
+        counts = np.bincount(flat, minlength=wc * hc)
+        full = np.flatnonzero(counts)
+        if not len(full):
+            return
+        level = np.log1p(counts[full]) / math.log1p(int(counts[full].max()))
+        base = np.asarray(PALETTE[0], dtype=float)
+        # from a light tint of the palette colour (one robot) to the full colour (the densest cell)
+        color = 255.0 - (255.0 - base) * (0.4 + 0.6 * level[:, None])
+        if len(q) > 1:
+            pairs, d = self._close_pairs(q)
+            close = pairs[d < self.model.constraints.robot_constraint_radius].ravel()
+            if len(close):
+                hot = np.zeros(len(q), dtype=bool)
+                hot[close] = True
+                hot_cells = np.unique(flat[hot[inside]])
+                color[np.searchsorted(full, hot_cells)] = _WARN
+        rows, cols = np.divmod(full, wc)
+        oy, ox = np.divmod(np.arange(cell * cell), cell)
+        px = (cols[:, None] * cell + ox).ravel()
+        py = (rows[:, None] * cell + oy).ravel()
+        keep = (px < self.width) & (py < self.height)
+        view = pg.surfarray.pixels3d(s)            # (W, H, 3), a view: the surface is locked while it lives
+        view[px[keep], py[keep]] = np.repeat(color.astype(np.uint8), cell * cell, axis=0)[keep]
+        del view
+
     def stats(self, world: WorldState) -> dict[str, float]:
         """The numbers of the text overlay.
 
@@ -392,7 +467,7 @@ class FormationRenderer:
         cons = self.model.constraints
         delta = self.model.slot_errors(q, np.asarray(world.reference, dtype=float))
         rms = float(np.sqrt(np.mean(np.sum(delta * delta, axis=1))))
-        d_rob = float(cons.nearest_robot_distance(q[:, :2]).min()) if len(q) > 1 else math.inf
+        d_rob = self._min_robot_distance(q)
         if cons.num_obstacles:
             clear = float((cons.obstacle_distances(q[:, :2]) - cons.obstacle_radii - cons.robot_radius).min())
         else:
@@ -432,7 +507,8 @@ class FormationRenderer:
     def _make_legend(self):
         """The static key (drawn once): robot, slot, leader, link, pinning, obstacle and its radii."""
         pg = self.pg
-        items = ["robot", "slot", "leader", "link j -> i", "pinned", "obstacle", "r_o / activation"]
+        items = (["robots (density)", "closer than r_c", "leader", "obstacle", "r_o / activation"] if self.crowd
+                 else ["robot", "slot", "leader", "link j -> i", "pinned", "obstacle", "r_o / activation"])
         font = self._font_small
         row, w = 17, 34 + max(font.size(x)[0] for x in items) + 8
         surf = pg.Surface((w, 8 + row * len(items)), pg.SRCALPHA)
@@ -444,6 +520,12 @@ class FormationRenderer:
             x = 18
             if label == "robot":
                 pg.draw.polygon(surf, c0, [(x + 7, y), (x - 5, y - 5), (x - 5, y + 5)])
+            elif label == "robots (density)":
+                for dx, shade in ((-6, 0.35), (0, 0.7), (6, 1.0)):
+                    col = tuple(int(255 - (255 - v) * shade) for v in PALETTE[0])
+                    pg.draw.rect(surf, col, (x + dx - 3, y - 3, 6, 6))
+            elif label == "closer than r_c":
+                pg.draw.rect(surf, _WARN, (x - 3, y - 3, 6, 6))
             elif label == "slot":
                 pg.draw.line(surf, c0, (x - 4, y - 4), (x + 4, y + 4), 2)
                 pg.draw.line(surf, c0, (x - 4, y + 4), (x + 4, y - 4), 2)
