@@ -10,6 +10,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import formation as _fm
@@ -607,19 +608,31 @@ class FormationEnv(ParallelEnv):
                 # pairs with |p_i - p_j| <= r_c, as ConstraintSet.collision_pairs(p, r_c) finds them
                 n_viol = (np.bincount(ii[d2 <= rc * rc], minlength=n) if rc <= rs
                           else np.bincount(cons.collision_pairs(p, rc)[0], minlength=n))
-        if kr:
-            if len(ii):
-                dist = np.hypot(rel[:, 0], rel[:, 1])
-                order = np.lexsort((jj, dist, ii))               # by robot, nearest first, ties by index
-                ii, rel = ii[order], rel[order]
-                counts = np.bincount(ii, minlength=n)
-                rank = np.arange(len(ii)) - (np.cumsum(counts) - counts)[ii]
-                sel = rank < kr
-                ii, rank, rel = ii[sel], rank[sel], rel[sel]
-                c, s = cs[0][ii], cs[1][ii]
-                slots[ii, rank, 0] = 1.0
-                slots[ii, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
-                slots[ii, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
+        if kr and len(ii):
+            # nearest first, ties by ascending index: pairs grouped by robot (CSR, columns sorted), then a
+            # stable sort of each robot's few distances in an (M, max degree) block; O(P log deg), not a
+            # lexsort of all P pairs
+            npair = len(ii)
+            dist = np.hypot(rel[:, 0], rel[:, 1])
+            by_row = sp.csr_matrix((np.arange(1, npair + 1), (ii, jj)), shape=(n, n))
+            by_row.sort_indices()
+            e = by_row.data - 1                              # pair indices in (i, j) order
+            cnt = np.diff(by_row.indptr)
+            rows = np.repeat(np.arange(n), cnt)
+            col = np.arange(npair) - by_row.indptr[rows]
+            width = int(cnt.max())
+            block = np.full((n, width), np.inf)
+            block[rows, col] = dist[e]
+            pair_of = np.full((n, width), -1)
+            pair_of[rows, col] = e
+            order = np.argsort(block, axis=1, kind="stable")[:, :kr]
+            sel = np.take_along_axis(pair_of, order, axis=1)     # (M, <= Kr) pair index, -1 where none
+            r_i, rank = np.nonzero(sel >= 0)
+            rel = rel[sel[r_i, rank]]
+            c, s = cs[0][r_i], cs[1][r_i]
+            slots[r_i, rank, 0] = 1.0
+            slots[r_i, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
+            slots[r_i, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
         return d_rob, n_viol
 
     def _obstacle_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
