@@ -301,6 +301,9 @@ class EdgeList(tuple):
             _fail(path, f"at most {MAX_EDGES:,} edges allowed, got {len(value):,}")
         if isinstance(value, np.ndarray):
             arr = value
+        elif any(type(x) is not int and (type(x) is bool or not isinstance(x, (int, np.integer)))
+                 for pair in value if isinstance(pair, (list, tuple)) for x in pair):
+            arr = np.empty(0, dtype=object)             # a bool, float or other entry: named below
         else:
             try:
                 arr = np.asarray(value)

@@ -26,7 +26,7 @@ from .config import SLDMPCConfig
 from .descent import DescentLearner
 from .learner import StepContext, Weights
 from .network import Network
-from .policy_file import POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
+from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
 
@@ -154,9 +154,12 @@ class SLDMPC:
             path = path.with_suffix(".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
         w = self.learner.w
+        g = self.model.graph
+        # the dense adjacency for small teams (the format older readers know), the edge list above
+        graph = ({"adjacency": g.adjacency.astype(int).tolist()} if g.num_robots <= DENSE_META_MAX
+                 else {"edges": g.edges.tolist()})
         meta = {"format": POLICY_FORMAT, "config": self.config.to_dict(), "scenario": self.model.scenario_name,
-                "agents": self.agents, "adjacency": self.model.graph.adjacency.astype(int).tolist(),
-                "pinning": self.model.graph.pinning.astype(int).tolist(), **(extra or {})}
+                "agents": self.agents, **graph, "pinning": g.pinning.astype(int).tolist(), **(extra or {})}
         with atomic_paths(path, path.with_suffix(".json")) as (tmp, tmp_json):
             np.savez(tmp, actor=w.actor, gain=w.gain, omega0=w.omega0, omega1=w.omega1,
                      barrier_weight=w.barrier_weight, obstacle=w.obstacle, meta=np.array(json.dumps(meta)))

@@ -45,6 +45,10 @@ WEIGHT_NAMES = ("actor", "gain", "omega0", "omega1", "barrier_weight", "obstacle
 OPTIONAL_WEIGHTS = frozenset({"obstacle"})
 ENTRIES = frozenset(f"{name}.npy" for name in WEIGHT_NAMES + ("meta",))
 META_TYPES = {"format": str, "config": dict, "scenario": str, "agents": list, "adjacency": list, "pinning": list}
+"""The keys of ``meta``; a policy of more than :data:`DENSE_META_MAX` robots has ``edges`` (a list of ``[j, i]``
+pairs, as :attr:`formation_env.Graph.edges`) in place of the dense ``adjacency``."""
+DENSE_META_MAX = 1024
+"""Largest team whose ``meta`` holds the dense adjacency (M^2 entries); larger ones store the edge list."""
 _JSON_NAMES = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", int: "a number",
                float: "a number", type(None): "null"}
 _SHOW = reprlib.Repr()
@@ -202,16 +206,29 @@ class PolicyArchive:
         meta = self.raw_meta()
         if meta.get("format") != POLICY_FORMAT:
             raise PolicyFileError(f"it has format {short(meta.get('format'))}, expected {POLICY_FORMAT!r}")
+        sparse = "adjacency" not in meta and "edges" in meta
         for key, kind in META_TYPES.items():
+            if sparse and key == "adjacency":
+                key = "edges"
             if key not in meta:
                 raise PolicyFileError(f"its 'meta' has no {key!r}")
             if not isinstance(meta[key], kind):
                 raise PolicyFileError(f"its meta {key!r} must be {_JSON_NAMES[kind]}, got {json_type(meta[key])} "
                                       f"{short(meta[key])}")
-        if not _int_lists(meta["adjacency"], 2) or not _int_lists(meta["pinning"], 1):
+        if sparse:
+            if not _int_lists(meta["edges"], 2) or not _int_lists(meta["pinning"], 1):
+                raise PolicyFileError("its meta 'edges' must be a list of [j, i] integer pairs and 'pinning' a list "
+                                      f"of integers, got {short(meta['edges'])} and {short(meta['pinning'])}")
+            if meta["edges"] != model.graph.edges.tolist() or \
+                    meta["pinning"] != model.graph.pinning.astype(int).tolist():
+                raise PolicyFileError(f"it was trained on a different graph ({len(meta['pinning'])} robots, "
+                                      f"{len(meta['edges'])} edges) than this scenario's ({model.num_robots} robots, "
+                                      f"{model.graph.num_edges} edges): edges and pinning must match")
+        elif not _int_lists(meta["adjacency"], 2) or not _int_lists(meta["pinning"], 1):
             raise PolicyFileError("its meta 'adjacency' must be a list of lists of integers and 'pinning' a list of "
                                   f"integers, got {short(meta['adjacency'])} and {short(meta['pinning'])}")
-        if meta["adjacency"] != model.graph.adjacency.astype(int).tolist() or \
+        elif len(meta["adjacency"]) != model.num_robots or \
+                meta["adjacency"] != model.graph.adjacency.astype(int).tolist() or \
                 meta["pinning"] != model.graph.pinning.astype(int).tolist():
             raise PolicyFileError(f"it was trained on a different graph ({len(meta['adjacency'])} robots) than "
                                   f"this scenario's ({model.num_robots} robots): adjacency and pinning must match")
