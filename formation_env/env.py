@@ -21,6 +21,7 @@ from .scenario import Scenario, ScenarioError, _show, load_scenario
 
 __all__ = ["FormationEnv", "WorldState", "check_reset_args", "real_array"]
 
+_LEXSORT_PAIRS = 2_000      # below this many sensed pairs one lexsort beats grouping them by robot (measured)
 _REAL_KINDS = "fiu"       # numpy dtype kinds taken as numbers: float, signed and unsigned integer
 
 
@@ -608,10 +609,21 @@ class FormationEnv(ParallelEnv):
                 # pairs with |p_i - p_j| <= r_c, as ConstraintSet.collision_pairs(p, r_c) finds them
                 n_viol = (np.bincount(ii[d2 <= rc * rc], minlength=n) if rc <= rs
                           else np.bincount(cons.collision_pairs(p, rc)[0], minlength=n))
-        if kr and len(ii):
-            # nearest first, ties by ascending index: pairs grouped by robot (CSR, columns sorted), then a
-            # stable sort of each robot's few distances in an (M, max degree) block; O(P log deg), not a
-            # lexsort of all P pairs
+        if kr and 0 < len(ii) < _LEXSORT_PAIRS:
+            dist = np.hypot(rel[:, 0], rel[:, 1])
+            order = np.lexsort((jj, dist, ii))               # by robot, nearest first, ties by index
+            ii, rel = ii[order], rel[order]
+            counts = np.bincount(ii, minlength=n)
+            rank = np.arange(len(ii)) - (np.cumsum(counts) - counts)[ii]
+            sel = rank < kr
+            ii, rank, rel = ii[sel], rank[sel], rel[sel]
+            c, s = cs[0][ii], cs[1][ii]
+            slots[ii, rank, 0] = 1.0
+            slots[ii, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
+            slots[ii, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
+        elif kr and len(ii):
+            # the same order for many pairs: pairs grouped by robot (CSR, columns sorted), then a stable sort
+            # of each robot's few distances in an (M, max degree) block; O(P log deg), not a lexsort of all P
             npair = len(ii)
             dist = np.hypot(rel[:, 0], rel[:, 1])
             by_row = sp.csr_matrix((np.arange(1, npair + 1), (ii, jj)), shape=(n, n))

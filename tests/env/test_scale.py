@@ -327,3 +327,31 @@ def test_crowd_view_draws_density_and_conflicts():
     small.reset(seed=0)
     small.render()
     assert not small._renderer.crowd
+
+
+@pytest.mark.parametrize("m, fixed", [(100, True), (300, False), (1500, True), (1500, False)])
+def test_sensed_robot_slots_are_the_nearest_ties_by_index(m, fixed):
+    """Both large-M orderings (one lexsort for few pairs, grouped per robot for many) against brute force,
+    on an exact grid (many equal distances; none exactly at the sensing radius, where the dense and the
+    KD-tree paths differ: < vs <=) and on a random start."""
+    cols = 30
+    kw = {"initial": {"kind": "fixed", "poses": [(-0.9 * float(i // cols), 1.5 * float(i % cols), 0.0, 1.0)
+                                                 for i in range(m)]}} if fixed else {}
+    env = formation_env.parallel_env(make_scenario(m, columns=cols, **kw))
+    obs, _ = env.reset_arrays(seed=1)
+    q = env.world.poses
+    kr = env.scenario.max_observed_robots
+    rs = env.scenario.safety.sensing_radius
+    rel = q[None, :, :2] - q[:, None, :2]                             # p_j - p_i
+    d = np.hypot(rel[..., 0], rel[..., 1])
+    np.fill_diagonal(d, np.inf)
+    idx = np.arange(m)
+    c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+    for i in np.random.default_rng(m).choice(m, 40, replace=False):
+        near = np.lexsort((idx, d[i]))[:kr]
+        near = near[d[i, near] < rs]
+        want = np.zeros((kr, 3))
+        want[:len(near), 0] = 1.0
+        want[:len(near), 1] = c[i] * rel[i, near, 0] + s[i] * rel[i, near, 1]
+        want[:len(near), 2] = c[i] * rel[i, near, 1] - s[i] * rel[i, near, 0]
+        np.testing.assert_array_equal(obs[i, env.model.observation.slices["robots"]].reshape(kr, 3), want)
