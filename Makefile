@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench reproduce clean
+.PHONY: setup demo test bench bench-scale reproduce clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -27,6 +27,10 @@ bench: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/env_throughput.py
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/controller_cost.py
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/compare_cost.py
+
+# Formations of 8 to 100,000 robots: build time, env step, SL-DMPC deployed/online, LQR, peak memory (a few minutes)
+bench-scale: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/scale.py --plot docs/scale.png
 
 # The learning targets, the paper's acceptance checks, offline deployment and ablations (about 16 minutes on 2 cores) -> runs/reproduce/results.md
 reproduce: $(STAMP)

@@ -144,7 +144,8 @@ def plot(rows: list[dict], path: Path) -> None:
 
     ms = np.array([r["M"] for r in rows], float)
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    series = [("step_ms", "env step (arrays)"), ("deployed_ms", "SL-DMPC deployed act"),
+    series = [("step_plus_deployed_ms", "env step + deployed act (arrays)"), ("step_ms", "env step (arrays)"),
+              ("deployed_ms", "SL-DMPC deployed act"),
               ("online_ms", "SL-DMPC online act"), ("lqr_ms", "LQR act"), ("dict_step_ms", "env step (dicts)")]
     for key, label in series:
         pts = [(r["M"], r[key]) for r in rows if r.get(key) is not None]

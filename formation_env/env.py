@@ -181,6 +181,14 @@ class FormationEnv(ParallelEnv):
     ``render_mode``: ``"rgb_array"`` (an (H, W, 3) uint8 frame, headless) or ``"human"`` (a window where a
     display exists).
 
+    ## Batched array API
+
+    ``reset_arrays(seed, options) -> (obs (M, D), infos)`` and ``step_arrays(actions (M, 2)) -> (obs (M, D),
+    rewards (M,), costs (M,), terminated, truncated, infos)`` do the same as ``reset``/``step`` without per-agent
+    dicts (row i is agent ``robot_{i+1}``; ``infos`` maps each key above to an (M,) or (M, 4) array, ``step`` to
+    k). The dict API is built on them and gives bitwise the same numbers. For large teams (thousands of robots)
+    the dicts cost more than the step itself.
+
     ## The published model
 
     ``env.model`` (:class:`FormationModel`) gives a controller everything model-based control needs:
