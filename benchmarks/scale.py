@@ -16,8 +16,13 @@ obstacles ahead), the env, and times on one core (OMP_NUM_THREADS=1):
 * ``dict step``: ``env.step`` with per-agent dicts, for comparison with the batched API;
 * ``peak MB``: the child's peak resident set (``ru_maxrss``), everything above included.
 
-Figures are medians over the timed steps; per-robot figures are divided by M, and the ratio column compares
-each size's per-robot cost with that of M = 1,024 measured in the same run. The issue-12 targets are checked
+Timing: the sizes up to ``--interleave-max`` (10,000) are built side by side in one process and timed in
+rounds (per round a block of 10 steps of every size, and one online step of every size), so that load from
+other jobs on a shared machine falls on all of them alike; the clock is this process's CPU time by default
+(``--clock wall`` for perf_counter). Larger sizes are timed in their own process. Build time and peak memory
+come from a fresh child process per size (build, 10 steps, one online step). Figures are medians over the
+timed steps; per-robot figures are divided by M, and the ratio columns compare each size's per-robot cost
+with that of M = 1,024 measured in the same run. The issue-12 targets are checked
 at the end (exit status 1 if one fails): ``make_scenario(10_000)`` <= 2 s, peak memory at 10,000 <= 2 GB,
 env step + deployed act at 10,000 <= 50 ms and <= 1.5x the per-robot cost at 1,024, online per-robot cost at
 10,000 <= 1.5x that at 1,024.
@@ -52,81 +57,117 @@ def _columns(m: int) -> int:
     return max(2, math.ceil(math.sqrt(m) / 2))
 
 
+class _Case:
+    """One size: its env, controllers, the last observations and the timings gathered so far."""
+
+    def __init__(self, m: int, steps_hint: int, online: bool, graph: str, columns: int | None, clock,
+                 seed: int = 0) -> None:
+        import formation_env
+        from baselines.nominal import LQRController
+        from sldmpc_agents.controller import SLDMPC
+
+        self.m, self.clock = m, clock
+        cols = _columns(m) if columns is None else columns
+        rows = math.ceil(m / cols)
+        # obstacles in the formation's path, half a formation length ahead (barriers and sensing exercised)
+        ahead = 8.0 + 0.5 * rows
+        obstacles = [(ahead, 1.0, 0.5), (ahead + 4.0, -2.0, 0.5)]
+        duration = (steps_hint + 20) * DT
+        self.info: dict = {"M": m, "graph": graph, "columns": cols}
+        t = time.perf_counter()
+        scn = formation_env.make_scenario(m, columns=cols, graph=graph, obstacles=obstacles, duration=duration,
+                                          dt=DT)
+        self.info["make_scenario_s"] = time.perf_counter() - t
+        self.env = formation_env.parallel_env(scn)
+        self.info["build_s"] = time.perf_counter() - t
+        self.info["edges"] = self.env.model.graph.num_edges
+        self.deployed = SLDMPC.from_env(self.env, mode="offline")
+        self.lqr = LQRController.from_env(self.env)
+        self.obs, _ = self.env.reset_arrays(seed=seed)
+        self.deployed.reset(seed)
+        self.t_step, self.t_dep, self.t_lqr, self.t_sum, self.t_dict, self.t_on = [], [], [], [], [], []
+        self.online = None
+        if online:
+            self.env_on = formation_env.parallel_env(scn)
+            self.online = SLDMPC.from_env(self.env_on, mode="online")
+            self.obs_on, _ = self.env_on.reset_arrays(seed=seed)
+            self.online.reset(seed)
+
+    def block(self, steps: int) -> None:
+        """``steps`` timed steps of the batched loop (LQR, deployed act, env step), then one dict step."""
+        clock = self.clock
+        obs = self.obs
+        for _ in range(steps):
+            t0 = clock()
+            self.lqr.act_arrays(obs)
+            t1 = clock()
+            u = self.deployed.act_arrays(obs)
+            t2 = clock()
+            obs, *_ = self.env.step_arrays(u)
+            t3 = clock()
+            self.t_lqr.append(t1 - t0)
+            self.t_dep.append(t2 - t1)
+            self.t_step.append(t3 - t2)
+            self.t_sum.append(t3 - t1)
+        acts = self.deployed.act(dict(zip(self.env.possible_agents, obs)))
+        t0 = clock()
+        obs_d, *_ = self.env.step(acts)
+        self.t_dict.append(clock() - t0)
+        self.obs = np.stack([obs_d[a] for a in self.env.possible_agents])
+
+    def online_step(self) -> None:
+        t0 = self.clock()
+        u = self.online.act_arrays(self.obs_on)
+        self.t_on.append(self.clock() - t0)
+        self.obs_on, *_ = self.env_on.step_arrays(u)
+
+    def row(self) -> dict:
+        med = lambda xs: float(np.median(xs)) * 1e3 if xs else None      # noqa: E731
+        out = dict(self.info)
+        out.update(step_ms=med(self.t_step), deployed_ms=med(self.t_dep), lqr_ms=med(self.t_lqr),
+                   dict_step_ms=med(self.t_dict), step_plus_deployed_ms=med(self.t_sum), online_ms=med(self.t_on),
+                   online_steps=len(self.t_on), timed_steps=len(self.t_step))
+        return out
+
+
 def measure(m: int, steps: int, online_steps: int, graph: str = "knn", columns: int | None = None,
-            seed: int = 0) -> dict:
-    """Everything for one M, in this process (the parent runs it in a child)."""
+            clock_name: str = "cpu") -> dict:
+    """Everything for one M in this process (run in a child: its peak memory is that size's own)."""
     import torch
     torch.set_num_threads(1)
-    import formation_env
-    from baselines.nominal import LQRController
-    from sldmpc_agents.controller import SLDMPC
-
-    out: dict = {"M": m}
-    cols = _columns(m) if columns is None else columns
-    rows = math.ceil(m / cols)
-    # obstacles in the formation's path, half a formation length ahead (barriers and sensing exercised)
-    ahead = 8.0 + 0.5 * rows
-    obstacles = [(ahead, 1.0, 0.5), (ahead + 4.0, -2.0, 0.5)]
-    duration = (max(steps, online_steps) + 10) * DT
-    t = time.perf_counter()
-    scn = formation_env.make_scenario(m, columns=cols, graph=graph, obstacles=obstacles, duration=duration, dt=DT)
-    out["make_scenario_s"] = time.perf_counter() - t
-    env = formation_env.parallel_env(scn)
-    out["build_s"] = time.perf_counter() - t
-    out["edges"] = env.model.graph.num_edges
-    out["graph"], out["columns"] = graph, cols
-    t = time.perf_counter()
-    deployed = SLDMPC.from_env(env, mode="offline")
-    lqr = LQRController.from_env(env)
-    out["controllers_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    obs, _ = env.reset_arrays(seed=seed)
-    out["reset_s"] = time.perf_counter() - t
-    deployed.reset(seed)
-    lqr.reset(seed)
-    t_step, t_dep, t_lqr = [], [], []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        lqr.act_arrays(obs)
-        t1 = time.perf_counter()
-        u = deployed.act_arrays(obs)
-        t2 = time.perf_counter()
-        obs, *_ = env.step_arrays(u)
-        t3 = time.perf_counter()
-        t_lqr.append(t1 - t0)
-        t_dep.append(t2 - t1)
-        t_step.append(t3 - t2)
-    # the dict API on the same episode continuation, for comparison (few steps: it is the slow path)
-    obs_d = dict(zip(env.possible_agents, obs))
-    t_dict = []
-    for _ in range(min(steps, 10)):
-        acts = deployed.act(obs_d)
-        t0 = time.perf_counter()
-        obs_d, *_ = env.step(acts)
-        t_dict.append(time.perf_counter() - t0)
-    med = lambda xs: float(np.median(xs)) * 1e3           # noqa: E731
-    out.update(step_ms=med(t_step), deployed_ms=med(t_dep), lqr_ms=med(t_lqr), dict_step_ms=med(t_dict))
-    out["step_plus_deployed_ms"] = float(np.median(np.add(t_step, t_dep))) * 1e3
-    if online_steps:
-        env2 = formation_env.parallel_env(scn)
-        online = SLDMPC.from_env(env2, mode="online")
-        obs, _ = env2.reset_arrays(seed=seed)
-        online.reset(seed)
-        t_on = []
-        for _ in range(online_steps):
-            t0 = time.perf_counter()
-            u = online.act_arrays(obs)
-            t_on.append(time.perf_counter() - t0)
-            obs, *_ = env2.step_arrays(u)
-        out["online_ms"] = med(t_on)
-        out["online_steps"] = online_steps
+    clock = time.process_time if clock_name == "cpu" else time.perf_counter
+    case = _Case(m, max(steps, online_steps), online_steps > 0, graph, columns, clock)
+    for _ in range(max(1, steps // 10)):
+        case.block(min(10, steps))
+    for _ in range(online_steps):
+        case.online_step()
+    out = case.row()
     out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return out
 
 
-def _child(m: int, steps: int, online_steps: int, graph: str, columns: int | None) -> dict:
+def interleaved(sizes: list[int], steps: int, online_steps: int, online_max: int, graph: str,
+                columns: int | None, clock_name: str) -> list[dict]:
+    """Timings of several sizes in one process, in rounds (a block of steps of every size per round), so that
+    load from other jobs on a shared machine falls on every size alike."""
+    import torch
+    torch.set_num_threads(1)
+    clock = time.process_time if clock_name == "cpu" else time.perf_counter
+    cases = [_Case(m, steps + online_steps, online_steps > 0 and m <= online_max, graph, columns, clock)
+             for m in sizes]
+    rounds = max(1, steps // 10)
+    for r in range(max(rounds, online_steps)):
+        for case in cases:
+            if r < rounds:
+                case.block(min(10, steps))
+            if r < online_steps and case.online is not None:
+                case.online_step()
+    return [c.row() for c in cases]
+
+
+def _child(m: int, steps: int, online_steps: int, graph: str, columns: int | None, clock: str) -> dict:
     cmd = [sys.executable, __file__, "--child", str(m), "--steps", str(steps), "--online-steps", str(online_steps),
-           "--graph", graph] + ([] if columns is None else ["--columns", str(columns)])
+           "--graph", graph, "--clock", clock] + ([] if columns is None else ["--columns", str(columns)])
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"M = {m} failed:\n{res.stderr[-2000:]}")
@@ -179,18 +220,38 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the rows as JSON here")
     ap.add_argument("--graph", choices=("knn", "paper", "chain", "star"), default="knn")
     ap.add_argument("--columns", type=int, default=None, help="formation columns (default ceil(sqrt(M) / 2))")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="cpu: this process's CPU time (default: less noisy on a shared machine); wall: perf_counter")
+    ap.add_argument("--interleave-max", type=int, default=10_000,
+                    help="sizes up to this are timed together in one process, in rounds (the figures of the table "
+                         "and the targets); larger ones in their own process only")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child is not None:
-        print(json.dumps(measure(args.child, args.steps, args.online_steps, args.graph, args.columns)))
+        print(json.dumps(measure(args.child, args.steps, args.online_steps, args.graph, args.columns, args.clock)))
         return 0
     if args.steps < 1 or args.online_steps < 0:
         ap.error("--steps must be >= 1 and --online-steps >= 0")
+    # each size alone in a child: its peak memory and build time (and the timings of sizes not interleaved)
+    alone = {}
+    for m in args.sizes:
+        big = m > args.interleave_max
+        # (one online step even when not timed here, so that the peak memory includes the learner's)
+        online = (args.online_steps if big else min(1, args.online_steps)) if m <= args.online_max else 0
+        r = _child(m, args.steps if big else 10, online, args.graph, args.columns, args.clock)
+        alone[m] = r
+        print(f"M = {m:,}: built in {r['build_s']:.2f} s, peak {r['peak_mb']:.0f} MB", file=sys.stderr)
+    small = [m for m in args.sizes if m <= args.interleave_max]
+    timed = {r["M"]: r for r in interleaved(small, args.steps, args.online_steps, args.online_max, args.graph,
+                                            args.columns, args.clock)}
     rows = []
     for m in args.sizes:
-        r = _child(m, args.steps, args.online_steps if m <= args.online_max else 0, args.graph, args.columns)
+        r = dict(timed.get(m, alone[m]))
+        # build time and memory from the fresh process (the interleaved one holds every size at once)
+        for key in ("make_scenario_s", "build_s", "peak_mb"):
+            r[key] = alone[m][key]
+        r["timed_in"] = "interleaved" if m in timed else "own process"
         rows.append(r)
-        print(f"M = {m:,}: done (step {r['step_ms']:.2f} ms, peak {r['peak_mb']:.0f} MB)", file=sys.stderr)
     ref = next((r for r in rows if r["M"] == 1024), None)
 
     def ratio(r, key):
@@ -198,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
             return None
         return (r[key] / r["M"]) / (ref[key] / 1024)
 
-    print("\n| M | edges | make_scenario s | env step ms | deployed act ms | step + deployed ms | per robot µs "
+    print(f"\n{args.clock} clock; sizes <= {args.interleave_max:,} timed together in rounds, larger ones alone\n")
+    print("| M | edges | make_scenario s | env step ms | deployed act ms | step + deployed ms | per robot µs "
           "| vs 1,024 | online act ms | online per robot µs | vs 1,024 | LQR act ms | dict step ms | peak MB |")
     print("|---:" * 14 + "|")
     for r in rows:
