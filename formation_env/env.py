@@ -21,7 +21,7 @@ from .scenario import Scenario, ScenarioError, _show, load_scenario
 
 __all__ = ["FormationEnv", "WorldState", "check_reset_args", "real_array"]
 
-_LEXSORT_PAIRS = 2_000      # below this many sensed pairs one lexsort beats grouping them by robot (measured)
+_LEXSORT_PAIRS = 8_000      # below this many sensed pairs one lexsort beats grouping them by robot (measured in a step)
 _REAL_KINDS = "fiu"       # numpy dtype kinds taken as numbers: float, signed and unsigned integer
 
 
