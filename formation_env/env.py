@@ -446,9 +446,10 @@ class FormationEnv(ParallelEnv):
         self._u = u
         self._k += 1
         self._q_r = m.reference(self._k).copy()
-        self._trail.append(self._q[:, :2].copy())
-        if len(self._trail) > 400:
-            del self._trail[0]
+        if self.render_mode is not None:            # the trail is only ever drawn (400 x M x 2 floats)
+            self._trail.append(self._q[:, :2].copy())
+            if len(self._trail) > 400:
+                del self._trail[0]
         meas = self._measure()
         if self._imperfect:
             self._receive(meas)
@@ -725,7 +726,9 @@ class FormationEnv(ParallelEnv):
         if self._renderer is None:
             from .render import FormationRenderer
             self._renderer = FormationRenderer(self.scenario, self.model, mode=self.render_mode)
-        frame = self._renderer.draw(self.world, np.array(self._trail))
+        # the crowd view draws no trails: do not copy 400 x M positions for it
+        trail = None if self._renderer.crowd else np.array(self._trail)
+        frame = self._renderer.draw(self.world, trail)
         return frame if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:

@@ -43,6 +43,7 @@ _ACTIVATION_RING = (240, 190, 180)
 _LEADER = (25, 25, 25)
 _TEXT = (30, 30, 30)
 _WARN = (200, 40, 30)
+_CROWD_KEY = (255, 0, 255)      # transparent colour of the crowd layer (never a shading colour)
 
 
 def import_pygame():
@@ -421,8 +422,8 @@ class FormationRenderer:
         return float(self.model.constraints.nearest_robot_distance(q[:, :2]).min())
 
     def _draw_crowd(self, s, q: np.ndarray) -> None:
-        """Robots as a density shading written straight into the frame's pixels: O(M) numpy, no draw call
-        per robot. Cells with robots closer than r_c to another are drawn red, so a conflict is never hidden."""
+        """Robots as a density shading: one keyed image blit, O(M) numpy, no draw call per robot. Cells with
+        robots closer than r_c to another are drawn red, so a conflict is never hidden."""
         pg = self.pg
         cell = self.crowd_cell
         wc, hc = -(-self.width // cell), -(-self.height // cell)
@@ -446,14 +447,16 @@ class FormationRenderer:
                 hot[close] = True
                 hot_cells = np.unique(flat[hot[inside]])
                 color[np.searchsorted(full, hot_cells)] = _WARN
-        rows, cols = np.divmod(full, wc)
-        oy, ox = np.divmod(np.arange(cell * cell), cell)
-        px = (cols[:, None] * cell + ox).ravel()
-        py = (rows[:, None] * cell + oy).ravel()
-        keep = (px < self.width) & (py < self.height)
-        view = pg.surfarray.pixels3d(s)            # (W, H, 3), a view: the surface is locked while it lives
-        view[px[keep], py[keep]] = np.repeat(color.astype(np.uint8), cell * cell, axis=0)[keep]
-        del view
+        # a (cells) image with a colour key where no robot is, scaled up and blitted: SDL's keyed blit does
+        # the compositing (no per-pixel alpha, no per-robot draw call)
+        img = np.empty((hc * wc, 3), dtype=np.uint8)
+        img[:] = _CROWD_KEY
+        img[full] = color.astype(np.uint8)
+        layer = pg.image.frombuffer(img.tobytes(), (wc, hc), "RGB")
+        if cell > 1:
+            layer = pg.transform.scale(layer, (wc * cell, hc * cell))
+        layer.set_colorkey(_CROWD_KEY)
+        s.blit(layer, (0, 0))
 
     def stats(self, world: WorldState) -> dict[str, float]:
         """The numbers of the text overlay.
