@@ -227,7 +227,8 @@ class _AgentProblem:
 
         self.par = par = _Layout()
         q0 = par.add("q0", 4, 1)
-        ref = par.add("ref", 2, n + 1)                       # theta_r, v_r (heading unwrapped)
+        ref = par.add("ref", 2, n + 1)                       # own targets theta*_i, v*_i (heading unwrapped)
+        ref_out = [par.add(f"ref_out{j}", 2, n + 1) for j in self.out]    # out-neighbour j's targets
         kappa = par.add("kappa", 2, n + 1)                   # own context of eq. (23)
         nbr_q = [par.add(f"q_out{j}", 4, n + 1) for j in self.out]
         nbr_b = [par.add(f"b_out{j}", 2, n + 1) for j in self.out]    # eps_j - p_i at the last iterate
@@ -244,12 +245,12 @@ class _AgentProblem:
         r_o2 = (cons.obstacle_constraint_radii + cfg.constraint_margin) ** 2
         r_c2 = (cons.robot_constraint_radius + cfg.constraint_margin) ** 2
         for t in range(n + 1):
-            th_r, v_r = ref[0, t], ref[1, t]
-            e_own = formation_error_casadi(x[:, t], kappa[:, t], eta, th_r, v_r)
+            # (targets: the leader's theta_r, v_r, or each robot's own slot's under formation.reference = "slot")
+            e_own = formation_error_casadi(x[:, t], kappa[:, t], eta, ref[0, t], ref[1, t])
             errs = [(i, e_own)]
-            for j, qj, bj in zip(self.out, nbr_q, nbr_b):
+            for j, qj, bj, rj in zip(self.out, nbr_q, nbr_b, ref_out):
                 # eps_j is affine in p_i: the rest of j's sum was sent by j (as eps_j minus i's old term)
-                errs.append((j, _error_from_eps(bj[:, t] + x[:2, t], qj[:, t], th_r, v_r)))
+                errs.append((j, _error_from_eps(bj[:, t] + x[:2, t], qj[:, t], rj[0, t], rj[1, t])))
             for l, e in errs:
                 if t < n:
                     cost += weight[l] * ca.dot(qw * e, e)
@@ -448,15 +449,16 @@ class DMPCController:
         m, n, dt = model.num_robots, model.horizon, model.dt
         ref_q, _ = model.reference_window(self._k)
         th_r = np.unwrap(ref_q[:, 2])
-        v_r = ref_q[:, 3]
-        ref = np.stack((th_r, v_r), -1)                                  # (N+1, 2)
+        # per-robot heading/speed targets (N+1, M, 2), headings unwrapped along the horizon
+        tgt = model.target_window(self._k, n)
+        tgt[..., 0] = np.unwrap(tgt[..., 0], axis=0)
         c, s = np.cos(th_r), np.sin(th_r)
         d = model.offsets
         rd = np.stack((c[:, None] * d[None, :, 0] - s[:, None] * d[None, :, 1],
                        s[:, None] * d[None, :, 0] + c[:, None] * d[None, :, 1]), -1)   # (N+1, M, 2) R_r d_i
-        # Own measured poses, heading moved within pi of theta_r so the NLP's unwrapped error is right.
+        # Own measured poses, heading moved within pi of the own target so the NLP's unwrapped error is right.
         q0 = obs.pose.copy()
-        q0[:, 2] = th_r[0] - wrap_angle(th_r[0] - q0[:, 2])
+        q0[:, 2] = tgt[0, :, 0] - wrap_angle(tgt[0, :, 0] - q0[:, 2])
         # A pinned robot knows p_r(k) (received) and the plan's displacement over the horizon.
         p_r = obs.reference[:, None, :2] + (ref_q[None, :, :2] - ref_q[None, :1, :2])  # (M, N+1, 2)
         eta, pin = model.graph.eta, model.graph.pinning
@@ -490,9 +492,10 @@ class DMPCController:
                 t0 = time.perf_counter()
                 inbox = {j: (traj[j], eps[j]) for j in (*self._in[i], *self._out[i], *partners[i])}
                 prob = self._problems[i]
-                values = {"q0": q0[i], "ref": ref, "kappa": kappa[i]}
+                values = {"q0": q0[i], "ref": tgt[:, i], "kappa": kappa[i]}
                 for j in self._out[i]:
                     qj, epsj = inbox[j]
+                    values[f"ref_out{j}"] = tgt[:, j]
                     values[f"q_out{j}"] = qj
                     values[f"b_out{j}"] = epsj - traj[i, :, :2]      # j's sum without i's old term
                 active = np.zeros(prob.n_partners, bool)
@@ -524,7 +527,7 @@ class DMPCController:
         shifted = np.empty_like(plan)
         shifted[:, :-1] = plan[:, 1:]
         if cfg.terminal_lqr_warm_start:
-            e_n = np.stack([formation_error_np(traj[i, -1], kappa[i, -1], eta[i], th_r[-1], v_r[-1])
+            e_n = np.stack([formation_error_np(traj[i, -1], kappa[i, -1], eta[i], tgt[-1, i, 0], tgt[-1, i, 1])
                             for i in range(m)])
             shifted[:, -1] = model.saturate(np.einsum("mij,mj->mi", self._gains, e_n))
         else:

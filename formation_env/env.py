@@ -128,15 +128,16 @@ class FormationEnv(ParallelEnv):
     |---|---|---|
     | 0-3 | formation error e_i = (e_x, e_y, e_θ, e_v) (corrected eq. 23, body frame), from robot i's own information | m, m, rad, m/s |
     | 4-7 | measured own pose (px, py, θ, v), world frame | m, m, rad, m/s |
-    | 8-13 | leader (px_r, py_r, θ_r, v_r, ω_r, a_r); px_r, py_r are 0 unless pinned | m, m, rad, m/s, rad/s, m/s² |
+    | 8-13 | leader position px_r, py_r (0 unless pinned), then the robot's targets θ*, v*, ω*, a*: the leader's θ_r, v_r, ω_r, a_r, or under ``formation.reference = "slot"`` its own slot path's (``model.targets``) | m, m, rad, m/s, rad/s, m/s² |
     | 14 | pinned s_i | - |
     | 15 + 5h .. | in-neighbour slot h < H: (valid, px, py, θ, v) as received, ascending robot index | -, m, m, rad, m/s |
     | then 3 per slot | nearest robots within ``sensing_radius``: (valid, dx, dy) in the body frame | -, m, m |
     | then 4 per slot | nearest obstacles within ``obstacle_sensing_radius``: (valid, dx, dy, radius), body frame | -, m, m, m |
     | last 1 + H | age of the received leader position (0 unless pinned), then of each in-neighbour slot | steps |
 
-    Invalid slots are all zeros. With ``imperfections`` on, received states are delayed by
-    ``U{0..delay_max}`` steps, lost with ``drop_prob`` (the last received one is kept, one step older), and
+    Invalid slots are all zeros. With ``imperfections`` on, received states are delayed (``delay``: exactly
+    d steps or ``U{0..d}``; ``delay_max`` = d is the uniform one), lost in bursts of ``drop_burst`` steps that
+    start with probability ``drop_prob`` per step and link (the last received one is kept, one step older), and
     every measured pose carries Gaussian noise; the ages say how old each received message is (as a timestamp
     on a real radio message would), so a controller can compensate.
 
@@ -284,8 +285,10 @@ class FormationEnv(ParallelEnv):
         self._imperfect = imp.active
         meas = self._measure()
         if self._imperfect:
-            self._hist = np.repeat(meas[None], imp.delay_max + 1, axis=0)
-            self._hist_pr = np.repeat(self._q_r[None, :2], imp.delay_max + 1, axis=0)
+            self._hist = np.repeat(meas[None], imp.max_delay + 1, axis=0)
+            self._hist_pr = np.repeat(self._q_r[None, :2], imp.max_delay + 1, axis=0)
+            # steps each link (edges, then leader links) stays down in the current burst of drops
+            self._down = np.zeros(self.model.graph.num_edges + self.model.num_robots, dtype=np.int64)
             self._recv_q = meas[self.model.graph.edge_src].copy()
             self._recv_pr = np.repeat(self._q_r[None, :2], self.model.num_robots, axis=0)
             self._age_e = np.zeros(self.model.graph.num_edges)
@@ -412,16 +415,25 @@ class FormationEnv(ParallelEnv):
         self._hist_pr = np.roll(self._hist_pr, 1, axis=0)
         self._hist_pr[0] = self._q_r[:2]
         ne, m = g.num_edges, self.model.num_robots
-        d_e = self._rng.integers(0, imp.delay_max + 1, size=ne)
-        d_r = self._rng.integers(0, imp.delay_max + 1, size=m)
+        delay = imp.delay_model
+        if delay.kind == "uniform":
+            d_e = self._rng.integers(0, delay.steps + 1, size=ne)
+            d_r = self._rng.integers(0, delay.steps + 1, size=m)
+        else:                                         # "fixed" (or "none": 0); no draw, so no rng use
+            d_e = np.full(ne, delay.max_steps)
+            d_r = np.full(m, delay.max_steps)
         new_q = self._hist[d_e, g.edge_src]
         new_pr = self._hist_pr[d_r]
         # the history starts filled with the first measurement, so nothing is older than the episode
         age_e = np.minimum(d_e, self._k).astype(float)
         age_r = np.minimum(d_r, self._k).astype(float)
         if imp.drop_prob > 0:
-            keep_e = self._rng.random(ne) < imp.drop_prob
-            keep_r = self._rng.random(m) < imp.drop_prob
+            # a link that is up starts a burst of drop_burst lost steps with probability drop_prob
+            start = (self._down == 0) & (self._rng.random(ne + m) < imp.drop_prob)
+            self._down[start] = imp.drop_burst
+            lost = self._down > 0
+            self._down[lost] -= 1
+            keep_e, keep_r = lost[:ne], lost[ne:]
             new_q = np.where(keep_e[:, None], self._recv_q, new_q)
             new_pr = np.where(keep_r[:, None], self._recv_pr, new_pr)
             # a lost message leaves the last one received, one step older
@@ -445,22 +457,29 @@ class FormationEnv(ParallelEnv):
         # R(theta_r) d_i, bitwise as formation._rotate: (c d0 + s (-d1), c d1 + s d0)
         dr = self._ref_cos[k_ref] * m.offsets + self._ref_sin[k_ref] * self._offsets_perp
         cs = (np.cos(meas[:, 2]), np.sin(meas[:, 2]))
+        # per-robot heading/speed targets of formation.reference = "slot" (None: the leader's, eq. 23)
+        tg = m.targets(self._k) if m.reference_mode == "slot" else None
+        tp = None if tg is None else (tg.heading, tg.speed)
         if self._imperfect:
             nbr_q, p_r = self._recv_q, self._recv_pr
-            e = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, nbr_q, cs)
-            e_true = _fm._formation_error(q, qr[:2], qr[2], qr[3], dr, g, None, cs if exact else None)
+            e = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, nbr_q, cs, tp)
+            e_true = _fm._formation_error(q, qr[:2], qr[2], qr[3], dr, g, None, cs if exact else None, tp)
         else:
             nbr_q, p_r = meas[g.edge_src], qr[:2]
             # the sum over in-neighbours of their true poses gives the same numbers as the per-edge sum
-            e = e_true = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, None, cs)
+            e = e_true = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, None, cs, tp)
         n = len(meas)
         obs = self._obs_template.copy()
         c_err, c_pose, c_lead, c_plan, c_inputs = self._obs_cols
         obs[:, c_err] = e
         obs[:, c_pose] = meas
         obs[:, c_lead] = g._pin_col * p_r
-        obs[:, c_plan] = qr[2:4]
-        obs[:, c_inputs] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
+        if tg is None:
+            obs[:, c_plan] = qr[2:4]
+            obs[:, c_inputs] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
+        else:
+            obs[:, c_plan] = np.stack(tp, -1)
+            obs[:, c_inputs] = np.stack((tg.yaw_rate, tg.accel), -1)
         if g.num_edges:
             np.put(obs, self._nb_flat, nbr_q)
         sl = self._obs_slices

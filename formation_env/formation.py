@@ -7,12 +7,15 @@ Shapes: ``M`` robots, ``E`` graph edges. Poses ``q`` (M, 4) = (px, py, theta, v)
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .graph import Graph
 from .kinematics import wrap_angle
 
 __all__ = [
+    "SlotTargets",
     "error_jacobians",
     "error_model",
     "formation_error",
@@ -21,6 +24,7 @@ __all__ = [
     "rotation",
     "slot_errors",
     "slot_positions",
+    "slot_targets",
 ]
 
 
@@ -62,8 +66,52 @@ def slot_errors(q: np.ndarray, q_r: np.ndarray, offsets: np.ndarray) -> np.ndarr
     return q[..., :2] - (q_r[..., None, :2] + _rotate(q_r[..., 2, None], offsets))
 
 
+class SlotTargets(NamedTuple):
+    """Per-robot heading, speed and their rates that the error asks each robot to track (each (M,)).
+
+    Under ``formation.reference = "leader"`` (the paper's eq. 23) these are the leader's theta_r, v_r, a_r,
+    omega_r for every robot; under ``"slot"`` they are those of robot i's own slot path p_r + R(theta_r) d_i.
+    """
+
+    heading: np.ndarray
+    """theta*_i [rad]."""
+    speed: np.ndarray
+    """v*_i [m/s] (>= 0)."""
+    accel: np.ndarray
+    """a*_i = d v*_i / dt over the coming step [m/s^2]."""
+    yaw_rate: np.ndarray
+    """omega*_i = d theta*_i / dt over the coming step [rad/s]."""
+
+
+def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarray) -> np.ndarray:
+    """Heading and speed of every slot path p_r + R(theta_r) d_i (issue 11; spec §1.4).
+
+    A slot at offset d = (d_x, d_y) in the leader frame moves with the world velocity
+    ``v_r t(theta_r) + omega_r S R(theta_r) d``, i.e. at heading ``theta_r + atan2(omega_r d_x, v_r - omega_r d_y)``
+    and speed ``hypot(v_r - omega_r d_y, omega_r d_x)``. On a straight reference (omega_r = 0) both equal the
+    leader's.
+
+    Args:
+        q_r: (..., 4) leader states (px, py, theta_r, v_r). omega_r: (...) leader yaw rates [rad/s].
+        offsets: (M, 2) slots d_i.
+
+    Returns:
+        (..., M, 2) = (theta*_i wrapped to [-pi, pi), v*_i).
+    """
+    q_r = np.asarray(q_r, float)
+    om = np.asarray(omega_r, float)[..., None]
+    v = q_r[..., 3, None]
+    fwd = v - om * offsets[:, 1]
+    side = om * offsets[:, 0]
+    out = np.empty(np.broadcast_shapes(fwd.shape, side.shape) + (2,))
+    out[..., 0] = wrap_angle(q_r[..., 2, None] + np.arctan2(side, fwd))
+    out[..., 1] = np.hypot(fwd, side)
+    return out
+
+
 def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, offsets: np.ndarray,
-                    graph: Graph, neighbor_q: np.ndarray | None = None) -> np.ndarray:
+                    graph: Graph, neighbor_q: np.ndarray | None = None,
+                    targets: SlotTargets | np.ndarray | None = None) -> np.ndarray:
     """e_i of the corrected eq. (23) for every robot.
 
     ``e_i = [R(theta_i)^T eps_i ; wrap(theta_r - theta_i) ; v_r - v_i]`` with
@@ -77,16 +125,29 @@ def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, 
         graph: the communication graph.
         neighbor_q: optional (E, 4) in-neighbour poses as received over each edge (``graph.edge_src`` ->
             ``graph.edge_dst``); default: the true ``q[edge_src]``.
+        targets: optional per-robot heading and speed targets, a :class:`SlotTargets` or an (M, 2) array
+            (theta*_i, v*_i); they replace theta_r, v_r in e_theta and e_v (``formation.reference = "slot"``).
+            The position part always uses the leader's frame R(theta_r).
 
     Returns:
         (M, 4) errors, e_theta wrapped to [-pi, pi).
     """
-    return _formation_error(q, p_r, theta_r, v_r, _rotate(theta_r, offsets), graph, neighbor_q)
+    return _formation_error(q, p_r, theta_r, v_r, _rotate(theta_r, offsets), graph, neighbor_q,
+                            targets=_target_pair(targets))
+
+
+def _target_pair(targets) -> tuple[np.ndarray, np.ndarray] | None:
+    if targets is None:
+        return None
+    if isinstance(targets, SlotTargets):
+        return targets.heading, targets.speed
+    t = np.asarray(targets, float)
+    return t[:, 0], t[:, 1]
 
 
 def _formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, dr: np.ndarray, graph: Graph,
-                     neighbor_q: np.ndarray | None = None, cos_sin: tuple[np.ndarray, np.ndarray] | None = None
-                     ) -> np.ndarray:
+                     neighbor_q: np.ndarray | None = None, cos_sin: tuple[np.ndarray, np.ndarray] | None = None,
+                     targets: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """:func:`formation_error` given the rotated offsets ``dr = R(theta_r) d`` (M, 2) and optionally
     ``(cos theta_i, sin theta_i)``, so that the env computes them once per step."""
     y = q[:, :2] - dr                                  # robot position minus its rotated slot offset
@@ -100,8 +161,12 @@ def _formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float,
     out = np.empty((q.shape[0], 4), np.result_type(eps, c))   # cheaper than np.stack for small M
     out[:, 0] = c * e0 + s * e1
     out[:, 1] = c * e1 - s * e0                        # == -s e0 + c e1, bitwise
-    out[:, 2] = wrap_angle(theta_r - q[:, 2])
-    out[:, 3] = v_r - q[:, 3]
+    if targets is None:
+        out[:, 2] = wrap_angle(theta_r - q[:, 2])
+        out[:, 3] = v_r - q[:, 3]
+    else:
+        out[:, 2] = wrap_angle(targets[0] - q[:, 2])
+        out[:, 3] = targets[1] - q[:, 3]
     return out
 
 
@@ -140,6 +205,86 @@ def error_model(e: np.ndarray, graph: Graph, dt: float, v_r: float, omega_r: flo
     g[:, 2, 1] = -dt
     g[:, 3, 0] = -dt
     return f, g
+
+
+def _input_map(e: np.ndarray, dt: float) -> np.ndarray:
+    g = np.zeros(e.shape[:1] + (4, 2))
+    g[:, 0, 1] = dt * e[:, 1]
+    g[:, 1, 1] = -dt * e[:, 0]
+    g[:, 2, 1] = -dt
+    g[:, 3, 0] = -dt
+    return g
+
+
+def _slot_terms(e: np.ndarray, graph: Graph, targets: SlotTargets):
+    """Per-edge angles of the slot error model: alpha = (theta*_j - theta*_i) + e_theta_i, beta = alpha -
+    e_theta_j, and the in-neighbours' speeds v_j = v*_j - e_v_j (j = edge_src, i = edge_dst)."""
+    src, dst = graph.edge_src, graph.edge_dst
+    h = np.asarray(targets.heading, float)
+    alpha = wrap_angle(h[src] - h[dst]) + e[dst, 2]
+    beta = alpha - e[src, 2]
+    v_j = targets.speed[src] - e[src, 3]
+    return alpha, beta, v_j
+
+
+def slot_error_model(e: np.ndarray, graph: Graph, dt: float, targets: SlotTargets
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The error model of ``formation.reference = "slot"``: ``e(k+1) = f(e_N(k)) + g(e(k)) u(k)``.
+
+    With z_i = v*_i t(theta*_i) - v_i t(theta_i) (slot velocity minus robot velocity) the position part
+    obeys ``d eps_i / dt = eta_i z_i - sum_j c_ij z_j`` exactly (the slot velocity already holds the rotation
+    of the leader frame that eq. (25) drops), so in robot i's frame
+
+    ``f_xy = e_xy + dt [eta_i v*_i t(e_theta_i) - eta_i v_i (1, 0) - sum_j c_ij (v*_j t(alpha_ij) - v_j t(beta_ij))]``
+
+    with ``alpha_ij = theta*_j - theta*_i + e_theta_i``, ``beta_ij = alpha_ij - e_theta_j``, ``t(a) = (cos a, sin a)``;
+    ``f_theta = e_theta + dt omega*_i``, ``f_v = e_v + dt a*_i``; g as in eq. (25). Under the leader reference
+    (theta*_i = theta_r, v*_i = v_r) this is eq. (25) itself.
+
+    Args:
+        e: (M, 4) errors. targets: the robots' :class:`SlotTargets` at this step.
+
+    Returns:
+        f (M, 4) and g (M, 4, 2).
+    """
+    alpha, beta, v_j = _slot_terms(e, graph, targets)
+    vs = np.asarray(targets.speed, float)
+    eta = graph.eta
+    th = e[:, 2]
+    sx = graph.edge_sum(np.stack((v_j * np.cos(beta) - vs[graph.edge_src] * np.cos(alpha),
+                                  v_j * np.sin(beta) - vs[graph.edge_src] * np.sin(alpha)), -1))
+    fx = sx[:, 0] + eta * vs * np.cos(th) - eta * (vs - e[:, 3])
+    fy = sx[:, 1] + eta * vs * np.sin(th)
+    f = e + dt * np.stack((fx, fy, np.asarray(targets.yaw_rate, float) + 0 * fx,
+                           np.asarray(targets.accel, float) + 0 * fx), -1)
+    return f, _input_map(e, dt)
+
+
+def slot_error_jacobians(e: np.ndarray, u: np.ndarray, graph: Graph, dt: float, targets: SlotTargets
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Jacobians of :func:`slot_error_model` ``f + g u``, laid out as :func:`error_jacobians`."""
+    alpha, beta, v_j = _slot_terms(e, graph, targets)
+    src = graph.edge_src
+    vs = np.asarray(targets.speed, float)
+    eta = graph.eta
+    th = e[:, 2]
+    ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
+    # d/d e_theta_i of the edge sum: -v*_j t'(alpha) + v_j t'(beta), t'(a) = (-sin a, cos a)
+    dx = graph.edge_sum(vs[src] * sa - v_j * sb)
+    dy = graph.edge_sum(-vs[src] * ca + v_j * cb)
+    m = e.shape[0]
+    a_self = np.tile(np.eye(4), (m, 1, 1))
+    a_self[:, 0, 2] += dt * (dx - eta * vs * np.sin(th))
+    a_self[:, 1, 2] += dt * (dy + eta * vs * np.cos(th))
+    a_self[:, 0, 3] += dt * eta
+    a_self[:, 0, 1] += dt * u[:, 1]
+    a_self[:, 1, 0] -= dt * u[:, 1]
+    a_edge = np.zeros((len(src), 4, 4))
+    a_edge[:, 0, 2] = dt * v_j * sb
+    a_edge[:, 1, 2] = -dt * v_j * cb
+    a_edge[:, 0, 3] = -dt * cb
+    a_edge[:, 1, 3] = -dt * sb
+    return a_self, a_edge, _input_map(e, dt)
 
 
 def error_jacobians(e: np.ndarray, u: np.ndarray, graph: Graph, dt: float, v_r: float
@@ -183,19 +328,24 @@ def context(q_neighbors_sum: np.ndarray, p_r: np.ndarray, theta_r: float, offset
 
 
 def pose_from_error(e: np.ndarray, neighbor_positions: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float,
-                    offsets: np.ndarray, graph: Graph) -> np.ndarray:
+                    offsets: np.ndarray, graph: Graph, targets: SlotTargets | np.ndarray | None = None
+                    ) -> np.ndarray:
     """Inverse of eq. (23) with the neighbours and leader held fixed (spec §3.3).
 
     Args:
         e: (M, 4) errors.
         neighbor_positions: (M, 2) positions used for the in-neighbours' terms (row j is robot j's position).
         p_r, theta_r, v_r: leader position (2,) or (M, 2), heading, speed.
+        targets: per-robot (theta*_i, v*_i) as in :func:`formation_error` (``formation.reference = "slot"``).
 
     Returns:
-        (M, 4) poses with ``formation_error(pose, ...) == e``.
+        (M, 4) poses with ``formation_error(pose, ..., targets=targets) == e``.
     """
     dr = _rotate(theta_r, offsets)
     kappa = context(graph.neighbor_sum(neighbor_positions - dr), p_r, theta_r, offsets, graph)
+    tp = _target_pair(targets)
+    if tp is not None:
+        theta_r, v_r = tp
     th = wrap_angle(theta_r - e[:, 2])
     c, s = np.cos(th), np.sin(th)
     eps = np.stack((c * e[:, 0] - s * e[:, 1], s * e[:, 0] + c * e[:, 1]), -1)

@@ -157,6 +157,9 @@ class FormationModel:
         reference_states: (num_steps + horizon + 1, 4) leader plan (px, py, theta, v) per step.
         reference_inputs: (num_steps + horizon, 2) leader inputs (a_r, omega_r) per step.
         observation: the observation layout.
+        reference_mode: ``"leader"`` (eq. 23: every robot tracks theta_r, v_r) or ``"slot"`` (robot i tracks
+            the heading and speed of its own slot path; :meth:`targets`). Every error, error-model, Jacobian
+            and inverse-map method below follows it, so a controller that uses them gets it for free.
     """
 
     scenario_name: str
@@ -176,6 +179,7 @@ class FormationModel:
     reference_states: np.ndarray
     reference_inputs: np.ndarray
     observation: ObservationLayout
+    reference_mode: str = "leader"
     _lqr_cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -204,7 +208,8 @@ class FormationModel:
             u_max=np.array([scn.limits.accel_max, scn.limits.yaw_rate_max]),
             speed_limits=(scn.limits.speed_min, scn.limits.speed_max),
             prediction_integrator="semi_implicit" if scn.integrator == "semi_implicit" else "euler",
-            constraints=cons, reference_states=q_ref, reference_inputs=u_ref, observation=layout)
+            constraints=cons, reference_states=q_ref, reference_inputs=u_ref, observation=layout,
+            reference_mode=scn.reference_mode)
 
     # ------------------------------------------------------------------ sizes, weights
     @property
@@ -248,18 +253,58 @@ class FormationModel:
         uidx = np.clip(np.arange(k, k + n), 0, len(self.reference_inputs) - 1)
         return self.reference_states[idx], self.reference_inputs[uidx]
 
+    def _target_table(self, k: np.ndarray) -> np.ndarray:
+        """(theta*, v*) of every robot at plan steps k (n,) -> (n, M, 2)."""
+        ks = np.clip(k, 0, len(self.reference_states) - 1)
+        q_r = self.reference_states[ks]
+        if self.reference_mode != "slot":
+            return np.repeat(q_r[:, None, 2:4], self.num_robots, axis=1)
+        om = self.reference_inputs[np.minimum(ks, len(self.reference_inputs) - 1), 1]
+        return _fm.slot_targets(q_r, om, self.offsets)
+
+    def targets(self, k: int) -> _fm.SlotTargets:
+        """Per-robot heading/speed targets and their rates at step k (:class:`formation.SlotTargets`, each (M,)).
+
+        ``"leader"``: theta_r, v_r, a_r, omega_r for every robot. ``"slot"``: those of robot i's slot path
+        (:func:`formation_env.formation.slot_targets`); the rates are the finite differences to step k + 1, so
+        the error model is exact along a rigid formation's motion.
+        """
+        if self.reference_mode != "slot":
+            q_r = self.reference(k)
+            a_r, om_r = self.reference_inputs[min(max(k, 0), len(self.reference_inputs) - 1)]
+            m = self.num_robots
+            return _fm.SlotTargets(np.full(m, q_r[2]), np.full(m, q_r[3]), np.full(m, a_r), np.full(m, om_r))
+        t = self._target_table(np.array([k, k + 1]))
+        rate = (_fm.wrap_angle(t[1, :, 0] - t[0, :, 0]), t[1, :, 1] - t[0, :, 1])
+        if k + 1 > len(self.reference_states) - 1:      # beyond the plan the targets are held
+            rate = (np.zeros(self.num_robots), np.zeros(self.num_robots))
+        return _fm.SlotTargets(t[0, :, 0], t[0, :, 1], rate[1] / self.dt, rate[0] / self.dt)
+
+    def target_window(self, k: int, n: int | None = None) -> np.ndarray:
+        """(theta*_i, v*_i) from step k to k + n (n defaults to the horizon), shape (n + 1, M, 2)."""
+        n = self.horizon if n is None else n
+        return self._target_table(np.arange(k, k + n + 1))
+
     # ------------------------------------------------------------------ dynamics
     def predict(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the prediction model: poses (..., 4), saturated inputs (..., 2) -> next poses."""
         return integrate(q, u, self.dt, self.prediction_integrator, speed_limits=self.speed_limits)
 
+    def _check_targets(self, targets, what: str):
+        if targets is None and self.reference_mode == "slot":
+            raise ValueError(f"{what}: this scenario uses formation.reference = 'slot'; pass targets="
+                             "model.targets(k) (or model.target_window(k)[l]) for the step of q_r")
+        return targets
+
     def formation_error(self, q: np.ndarray, q_r: np.ndarray, neighbor_q: np.ndarray | None = None,
-                        p_r: np.ndarray | None = None) -> np.ndarray:
+                        p_r: np.ndarray | None = None, targets=None) -> np.ndarray:
         """e_i (corrected eq. 23) for poses q (M, 4) and leader state q_r (4,); see
-        :func:`formation_env.formation.formation_error` for ``neighbor_q`` (per-edge received poses)
-        and ``p_r`` (per-robot received leader positions, (M, 2))."""
+        :func:`formation_env.formation.formation_error` for ``neighbor_q`` (per-edge received poses),
+        ``p_r`` (per-robot received leader positions, (M, 2)) and ``targets`` (the per-robot (theta*, v*) of
+        the same step, required under ``reference_mode == "slot"``)."""
+        targets = self._check_targets(targets, "formation_error")
         return _fm.formation_error(q, q_r[:2] if p_r is None else p_r, q_r[2], q_r[3], self.offsets,
-                                   self.graph, neighbor_q)
+                                   self.graph, neighbor_q, targets)
 
     def slot_errors(self, q: np.ndarray, q_r: np.ndarray) -> np.ndarray:
         """World-frame slot errors delta_i (M, 2) (spec §6)."""
@@ -272,6 +317,8 @@ class FormationModel:
 
     def error_model(self, e: np.ndarray, k: int, frame_rotation: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """f (M, 4) and g (M, 4, 2) of ``e(k+1) = f(e_N(k)) + g(e(k)) u(k)`` (eq. 25) at step k."""
+        if self.reference_mode == "slot":   # (exact along the slots: no frame-rotation term to add)
+            return _fm.slot_error_model(e, self.graph, self.dt, self.targets(k))
         q_r = self.reference(k)
         a_r, om_r = self.reference_inputs[min(k, len(self.reference_inputs) - 1)]
         return _fm.error_model(e, self.graph, self.dt, q_r[3], om_r, a_r,
@@ -279,22 +326,32 @@ class FormationModel:
 
     def error_jacobians(self, e: np.ndarray, u: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A_self (M,4,4), A_edge (E,4,4), B (M,4,2)): d(f+gu)/dx_i, df_i/dx_j per edge, g_i."""
+        if self.reference_mode == "slot":
+            return _fm.slot_error_jacobians(e, u, self.graph, self.dt, self.targets(k))
         return _fm.error_jacobians(e, u, self.graph, self.dt, self.reference(k)[3])
 
-    def pose_from_error(self, e: np.ndarray, neighbor_positions: np.ndarray, q_r: np.ndarray) -> np.ndarray:
+    def pose_from_error(self, e: np.ndarray, neighbor_positions: np.ndarray, q_r: np.ndarray,
+                        targets=None) -> np.ndarray:
         """Inverse map (spec §3.3): poses (M, 4) whose error is e, given the positions (M, 2) used for
-        the in-neighbour terms and the leader state q_r (4,)."""
-        return _fm.pose_from_error(e, neighbor_positions, q_r[:2], q_r[2], q_r[3], self.offsets, self.graph)
+        the in-neighbour terms, the leader state q_r (4,) and (``"slot"``) the targets of the same step."""
+        targets = self._check_targets(targets, "pose_from_error")
+        return _fm.pose_from_error(e, neighbor_positions, q_r[:2], q_r[2], q_r[3], self.offsets, self.graph,
+                                   targets)
 
-    def pose_jacobian(self, e: np.ndarray, q_r: np.ndarray) -> np.ndarray:
+    def pose_jacobian(self, e: np.ndarray, q_r: np.ndarray, targets=None) -> np.ndarray:
         """G_i = d q_i / d x_i (M, 4, 4) of the inverse map."""
-        return _fm.pose_jacobian(e, q_r[2] - e[:, 2], self.graph.eta)
+        targets = self._check_targets(targets, "pose_jacobian")
+        heading = q_r[2] if targets is None else _fm._target_pair(targets)[0]
+        return _fm.pose_jacobian(e, heading - e[:, 2], self.graph.eta)
 
     # ------------------------------------------------------------------ linear-quadratic data
     def linearization(self, v_r: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A_self, A_edge, B) of the error model at e = 0, u = 0 (spec §1.6)."""
-        v = self.reference(0)[3] if v_r is None else v_r
         m = self.num_robots
+        if self.reference_mode == "slot" and v_r is None:
+            return _fm.slot_error_jacobians(np.zeros((m, 4)), np.zeros((m, 2)), self.graph, self.dt,
+                                            self.targets(0))
+        v = self.reference(0)[3] if v_r is None else v_r
         return _fm.error_jacobians(np.zeros((m, 4)), np.zeros((m, 2)), self.graph, self.dt, v)
 
     def lqr(self, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -31,6 +31,7 @@ else:  # pragma: no cover
 
 __all__ = [
     "Cost",
+    "Delay",
     "Formation",
     "Imperfections",
     "InitialCondition",
@@ -288,8 +289,17 @@ class Formation:
     """c_ij in {0, 1}: ``adjacency[i][j] = 1`` iff robot i+1 receives robot j+1's state (M x M, zero diagonal)."""
     pinning: tuple[int, ...]
     """s_i in {0, 1}: 1 iff robot i+1 receives the leader's position."""
+    reference: Literal["slot", "leader"] | None = None
+    """Whose heading and speed each robot's error e_theta, e_v asks it to track: ``"leader"`` (eq. 23 of the
+    paper: theta_r, v_r for every robot) or ``"slot"`` (those of robot i's own slot path p_r + R(theta_r) d_i,
+    which on a curve differ from the leader's: a rigid formation can only turn with slot targets). None (the
+    default) resolves to ``"slot"`` on curved references (``arc`` with yaw_rate != 0, ``waypoints``) and to
+    ``"leader"`` on straight ones; see :attr:`Scenario.reference_mode`."""
 
     def __post_init__(self) -> None:
+        if self.reference is not None and (not isinstance(self.reference, str)
+                                           or self.reference not in ("slot", "leader")):
+            _fail("reference", f"must be 'slot' or 'leader', got {_show(self.reference)}")
         _items("offsets", self.offsets, MAX_ROBOTS)
         m = len(self.offsets)
         if m < 1:
@@ -474,29 +484,75 @@ class Safety:
 
 
 @dataclass(frozen=True)
+class Delay:
+    """How old each received neighbour/leader message is, in steps (drawn per message and step).
+
+    ``kind = "fixed"``: exactly ``steps`` (a radio with a constant latency); ``"uniform"``: ``U{0..steps}``;
+    ``"none"``: 0. Early in an episode a message cannot be older than the episode (the age is min(d, k)).
+    """
+
+    kind: Literal["none", "fixed", "uniform"] = "uniform"
+    """Delay distribution."""
+    steps: int = 0
+    """The fixed delay, or the largest uniform one [steps], in [0, 100]."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, str) or self.kind not in ("none", "fixed", "uniform"):
+            _fail("kind", f"must be 'none', 'fixed' or 'uniform', got {_show(self.kind)}")
+        _integer("steps", self.steps, 0, MAX_DELAY, "steps")
+
+    @property
+    def max_steps(self) -> int:
+        return 0 if self.kind == "none" else self.steps
+
+
+@dataclass(frozen=True)
 class Imperfections:
     """Opt-in real-world effects (spec §2.2). All off by default."""
 
     delay_max: int = 0
-    """Each received neighbour/leader message is ``U{0..delay_max}`` steps old; in [0, 100]."""
+    """Shorthand for ``delay = {kind = "uniform", steps = delay_max}``: each received neighbour/leader message is
+    ``U{0..delay_max}`` steps old; in [0, 100]. Give either this or ``delay``."""
+    delay: Delay | None = None
+    """Message delay (fixed, uniform or none); see :class:`Delay`. None: ``delay_max`` decides."""
     drop_prob: float = 0.0
-    """Probability that a neighbour message is lost in a step (the receiver keeps the last one it got); in [0, 1)."""
+    """Probability per step that a link which is up starts losing messages (the receiver keeps the last one
+    it got); in [0, 1)."""
+    drop_burst: int = 1
+    """Consecutive steps a link stays down once it starts losing messages (1: independent drops; a burst of
+    b steps models an occlusion or interference), in [1, 1000]."""
     noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Gaussian measurement noise (sigma_p [m], sigma_theta [rad], sigma_v [m/s]) on every measured pose;
     each in [0, 1e3]."""
 
     def __post_init__(self) -> None:
         _integer("delay_max", self.delay_max, 0, MAX_DELAY, "steps")
+        if self.delay is not None:
+            if not isinstance(self.delay, Delay):
+                _fail("delay", f"must be a table {{kind, steps}}, got {type(self.delay).__name__} {_show(self.delay)}")
+            if self.delay_max:
+                _fail("delay", "give either 'delay' or 'delay_max', not both")
         _real("drop_prob", self.drop_prob, 0.0, 1.0)
         if not self.drop_prob < 1.0:
             _fail("drop_prob", f"must be in [0, 1), got {self.drop_prob}")
+        _integer("drop_burst", self.drop_burst, 1, 1000, "steps")
         _point("noise_std", self.noise_std, "(sigma_p, sigma_theta, sigma_v)", ((MAX_RATE, ""),) * 3)
         for v in self.noise_std:
             _nonneg("noise_std", v, MAX_RATE, "")
 
     @property
+    def delay_model(self) -> Delay:
+        """The effective :class:`Delay` (``delay``, or the uniform one of ``delay_max``)."""
+        return self.delay if self.delay is not None else Delay("uniform", self.delay_max)
+
+    @property
+    def max_delay(self) -> int:
+        """Largest message age a delay can produce [steps] (the env keeps this many past measurements)."""
+        return self.delay_model.max_steps
+
+    @property
     def active(self) -> bool:
-        return self.delay_max > 0 or self.drop_prob > 0 or any(v > 0 for v in self.noise_std)
+        return self.max_delay > 0 or self.drop_prob > 0 or any(v > 0 for v in self.noise_std)
 
 
 @dataclass(frozen=True)
@@ -597,6 +653,16 @@ class Scenario:
     def num_robots(self) -> int:
         """Number of followers M."""
         return self.formation.num_robots
+
+    @property
+    def reference_mode(self) -> str:
+        """``formation.reference`` resolved: as given, else ``"slot"`` on a curved reference (``arc`` with a
+        non-zero yaw rate, ``waypoints``) and ``"leader"`` on a straight one."""
+        if self.formation.reference is not None:
+            return self.formation.reference
+        ref = self.reference
+        curved = ref.kind == "waypoints" or (ref.kind == "arc" and ref.yaw_rate != 0.0)
+        return "slot" if curved else "leader"
 
     @property
     def num_steps(self) -> int:

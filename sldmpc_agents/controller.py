@@ -98,7 +98,10 @@ class SLDMPC:
         error, leader_pos = ob.error, ob.reference[:, :2]
         if self.config.delay_compensation and (ob.leader_age.any() or ob.neighbor_age.any()):
             error, leader_pos = self._compensate(ob)
-        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan)
+        targets = None
+        if self.model.reference_mode == "slot":   # each robot tracks its own slot's heading and speed
+            targets = self.model.target_window(self._k, len(plan) - 1)
+        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":
             self.learner.train_step(ctx)
@@ -127,7 +130,7 @@ class SLDMPC:
         nbc[..., 1] += ahead * np.sin(nb[..., 2])
         g = m.graph
         error = m.formation_error(ob.pose, m.reference(k), neighbor_q=nbc[g.edge_dst, self.network.edge_slot],
-                                  p_r=leader)
+                                  p_r=leader, targets=m.targets(k) if m.reference_mode == "slot" else None)
         return error, leader
 
     def stats(self) -> dict:
@@ -209,7 +212,7 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     rng = np.random.default_rng(seed)
-    overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "drop_prob": 0.0,
+    overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "delay": None, "drop_prob": 0.0,
                                                                   "noise_std": [0.0, 0.0, 0.0]},
                  "integrator": "euler" if base.integrator == "rk4" else base.integrator}
     overrides.update(training_overrides or {})

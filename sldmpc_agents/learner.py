@@ -79,6 +79,8 @@ class StepContext:
         k: step index. pose: (M, 4) own measured poses. error: (M, 4) own errors e_i(k).
         leader_pos: (M, 2) leader position as received by each pinned robot (rows of unpinned robots unused).
         plan: (N + 1, 4) leader plan from k (heading and speed known to all).
+        targets: (N + 1, M, 2) each robot's heading and speed targets per stage (``model.target_window``),
+            or None for the leader's (``plan[:, 2:4]``, the paper's eq. 23).
     """
 
     k: int
@@ -86,6 +88,7 @@ class StepContext:
     error: np.ndarray
     leader_pos: np.ndarray
     plan: np.ndarray
+    targets: np.ndarray | None = None
 
 
 class TeamLearner:
@@ -236,7 +239,8 @@ class TeamLearner:
             q1 = self.model.predict(q, u)
             qr1 = ctx.plan[l + 1]
             pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
-            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1)
+            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1,
+                                            targets=None if ctx.targets is None else ctx.targets[l + 1])
             return q1, x1
         dr, spr = self._stage_offsets(ctx)
         dt = self.model.dt
@@ -254,8 +258,12 @@ class TeamLearner:
         x1 = np.empty_like(q)
         x1[:, 0] = c1 * eps[:, 0] + s1 * eps[:, 1]
         x1[:, 1] = c1 * eps[:, 1] - s1 * eps[:, 0]
-        x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
-        x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
+        if ctx.targets is None:
+            x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
+            x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
+        else:
+            x1[:, 2] = (ctx.targets[l + 1, :, 0] - th1 + np.pi) % (2.0 * np.pi) - np.pi
+            x1[:, 3] = ctx.targets[l + 1, :, 1] - q1[:, 3]
         return q1, x1
 
     def _stage_offsets(self, ctx: StepContext) -> tuple[np.ndarray, np.ndarray]:
