@@ -297,7 +297,7 @@ class CBFController:
         if missing:
             raise ValueError(f"no observation for agent {missing[0]!r}")
         obs = self.model.observation.unpack(np.stack([observations[a] for a in self.agents]))
-        u_nom = self.nominal(obs.error)
+        u_nom = self.nominal(obs.error, obs.reference[:, 5:3:-1] if self.model.reference_mode == "slot" else None)
         pos, ok = obs.robot_world_positions(), obs.robot_valid > 0.5
         vel = self.estimate_robot_velocities(pos, ok)
         u, _ = self.filter(obs.pose, u_nom, pos, ok, vel)
@@ -349,9 +349,11 @@ class CBFController:
         self._prev_robots = (pos.copy(), ok.copy())
         return vel
 
-    def nominal(self, e: np.ndarray) -> np.ndarray:
-        """u_nom = sat(K_i e_i): (M, 4) errors -> (M, 2) inputs (same as :class:`LQRController`)."""
-        return self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))
+    def nominal(self, e: np.ndarray, feedforward: np.ndarray | None = None) -> np.ndarray:
+        """u_nom = sat(K_i e_i [+ u*_i]): (M, 4) errors -> (M, 2) inputs (same as :class:`LQRController`;
+        ``feedforward`` (M, 2) is the slot input u*_i under ``formation.reference = "slot"``)."""
+        u = np.einsum("mij,mj->mi", self.gains, e)
+        return self.model.saturate(u if feedforward is None else u + feedforward)
 
     def constraint_rows(self, q: np.ndarray, u_lin: np.ndarray, robot_positions: np.ndarray | None = None,
                         robot_valid: np.ndarray | None = None, robot_velocities: np.ndarray | None = None

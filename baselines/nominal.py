@@ -1,6 +1,7 @@
 """The nominal distributed formation controller: each robot applies its local LQR gain to its own error.
 
-``u_i = sat(K_i e_i)`` with ``K_i`` from ``env.model.lqr()`` (spec §2.1). It has no obstacle avoidance; it
+``u_i = sat(K_i e_i)`` with ``K_i`` from ``env.model.lqr()`` (spec §2.1); under ``formation.reference = "slot"``
+``u_i = sat(K_i e_i + u*_i)`` with the slot's own input u*_i = (a*_i, omega*_i) from the observation. It has no obstacle avoidance; it
 is the u⁰ of SL-DMPC without the barrier term, the nominal input of the CBF filter, and a sanity baseline.
 """
 
@@ -30,6 +31,9 @@ class LQRController:
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         obs = np.stack([observations[a] for a in self.agents])
-        e = self.model.observation.unpack(obs).error
-        u = self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))
+        b = self.model.observation.unpack(obs)
+        u = np.einsum("mij,mj->mi", self.gains, b.error)
+        if self.model.reference_mode == "slot":
+            u += b.reference[:, 5:3:-1]            # + (a*_i, omega*_i): the input that keeps i in its slot
+        u = self.model.saturate(u)
         return dict(zip(self.agents, u))

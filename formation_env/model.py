@@ -280,6 +280,16 @@ class FormationModel:
             rate = (np.zeros(self.num_robots), np.zeros(self.num_robots))
         return _fm.SlotTargets(t[0, :, 0], t[0, :, 1], rate[1] / self.dt, rate[0] / self.dt)
 
+    def target_inputs_window(self, k: int, n: int | None = None) -> np.ndarray:
+        """(a*_i, omega*_i) of steps k .. k + n - 1, shape (n, M, 2): the inputs that keep a robot in its slot
+        (the feedforward of a tracking controller under the slot reference)."""
+        n = self.horizon if n is None else n
+        t = self._target_table(np.arange(k, k + n + 1))
+        out = np.empty((n, self.num_robots, 2))
+        out[..., 0] = np.diff(t[..., 1], axis=0) / self.dt
+        out[..., 1] = _fm.wrap_angle(np.diff(t[..., 0], axis=0)) / self.dt
+        return out
+
     def target_window(self, k: int, n: int | None = None) -> np.ndarray:
         """(theta*_i, v*_i) from step k to k + n (n defaults to the horizon), shape (n + 1, M, 2)."""
         n = self.horizon if n is None else n

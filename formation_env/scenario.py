@@ -799,7 +799,58 @@ def from_dict(data: dict) -> Scenario:
     if "obstacles" in data and isinstance(data["obstacles"], list):
         _items("obstacles", data["obstacles"], MAX_OBSTACLES)
         data["obstacles"] = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(data["obstacles"])]
+        if any(isinstance(o, dict) and "along" in o for o in data["obstacles"]):
+            data["obstacles"] = _place_on_path(data)
     return _build(Scenario, data, "")
+
+
+MAX_ALONG_STEPS = 2_000_000
+"""Plan steps integrated to place a path-relative obstacle (arc length / (v_r dt)); larger needs a coarser dt."""
+
+
+def _place_on_path(data: dict) -> list:
+    """Resolve ``{along, lateral, radius}`` obstacles into centres on the scenario's reference path.
+
+    ``along`` is the arc length [m] travelled by the leader from its start, ``lateral`` the offset [m] to
+    the left of the path's heading there (negative: right). The path is the scenario's own plan (its dt, so
+    a waypoint path is the one the env follows), interpolated linearly between steps.
+    """
+    ref = data.get("reference", {})
+    ref = _convert(Reference, to_dict(ref) if dataclasses.is_dataclass(ref) else ref, "reference")
+    dt = _real("dt", data.get("dt", 0.05), *DT_RANGE, "s")
+    out, wanted = [], []
+    for i, o in enumerate(data["obstacles"]):
+        if not (isinstance(o, dict) and "along" in o):
+            out.append(o)
+            continue
+        path = f"obstacles[{i}]"
+        extra = set(o) - {"along", "lateral", "radius"}
+        if extra:
+            _fail(f"{path}.{sorted(extra)[0]}", "unknown key of a path-relative obstacle "
+                                                "(expected along, lateral, radius; 'center' is the alternative)")
+        along = _real(f"{path}.along", o["along"], 0.0, MAX_COORD, "m")
+        lateral = _real(f"{path}.lateral", o.get("lateral", 0.0), -MAX_COORD, MAX_COORD, "m")
+        if "radius" not in o:
+            _fail(f"{path}.radius", "missing (required)")
+        wanted.append((len(out), along, lateral))
+        out.append({"center": None, "radius": o["radius"]})
+    if ref.speed <= 0:
+        _fail("reference.speed", "must be > 0 to place obstacles by arc length ('along')")
+    s_max = max(a for _, a, _ in wanted)
+    steps = int(math.ceil(s_max / (ref.speed * dt))) + 1
+    if steps > MAX_ALONG_STEPS:
+        _fail("obstacles", f"'along' = {s_max:g} m needs {steps:,} plan steps of dt = {dt:g} s "
+                           f"(at most {MAX_ALONG_STEPS:,}); use a larger dt or a shorter distance")
+    q, _ = ref.plan(dt, steps)
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(q[:, :2], axis=0).T))))
+    for idx, along, lateral in wanted:
+        k = min(int(np.searchsorted(arc, along, side="right")) - 1, len(arc) - 2)
+        seg = arc[k + 1] - arc[k]
+        t = 0.0 if seg <= 0 else (along - arc[k]) / seg
+        p = q[k, :2] + t * (q[k + 1, :2] - q[k, :2])
+        th = q[k, 2] + t * _wrap(q[k + 1, 2] - q[k, 2])
+        out[idx]["center"] = [float(p[0] - lateral * math.sin(th)), float(p[1] + lateral * math.cos(th))]
+    return out
 
 
 def _expand_formation(f: dict) -> dict:
@@ -872,8 +923,10 @@ def make_scenario(
     lateral_spacing: float = 2.0,
     longitudinal_spacing: float = 1.0,
     obstacles: Sequence[tuple[float, float, float]] = (),
+    path_obstacles: Sequence[tuple[float, float, float]] = (),
     reference: Reference | dict | None = None,
     initial: InitialCondition | dict | None = None,
+    formation_reference: str | None = None,
     **overrides: Any,
 ) -> Scenario:
     """A formation of any size: ``columns`` files x ceil(M / columns) rows (spec §2.3).
@@ -884,6 +937,9 @@ def make_scenario(
         columns: files in the formation.
         lateral_spacing, longitudinal_spacing: slot spacing [m].
         obstacles: (x, y, radius) triples [m].
+        path_obstacles: (along, lateral, radius) triples [m], placed relative to the reference path: ``along``
+            its arc length from the leader's start, ``lateral`` to the left of it (any reference kind).
+        formation_reference: ``formation.reference`` (``"slot"``, ``"leader"``; None: by curvature).
         reference: a :class:`Reference` or a dict of its fields (default: straight line from (-8, 1)).
         initial: an :class:`InitialCondition` or dict (default: seeded random start).
         **overrides: any other :class:`Scenario` field (``dt``, ``duration``, ``imperfections``...).
@@ -893,13 +949,21 @@ def make_scenario(
     _positive("lateral_spacing", lateral_spacing)
     _positive("longitudinal_spacing", longitudinal_spacing)
     _items("obstacles", obstacles, MAX_OBSTACLES)
+    _items("path_obstacles", path_obstacles, MAX_OBSTACLES)
     offsets = column_offsets(num_robots, lateral_spacing, longitudinal_spacing, columns)
     adj, pin = column_graph(num_robots, graph, columns)
+    obst = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)]
+    for i, o in enumerate(path_obstacles):
+        if not isinstance(o, (tuple, list, np.ndarray)) or len(o) != 3:
+            _fail(f"path_obstacles[{i}]", f"expected (along, lateral, radius), got {_show(o)}")
+        obst.append({"along": o[0], "lateral": o[1], "radius": o[2]})
     data: dict[str, Any] = {
         "name": name or f"formation_{num_robots}",
         "formation": {"offsets": [list(o) for o in offsets], "adjacency": adj, "pinning": pin},
-        "obstacles": [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)],
+        "obstacles": obst,
     }
+    if formation_reference is not None:
+        data["formation"]["reference"] = formation_reference
     if reference is not None:
         data["reference"] = to_dict(reference) if dataclasses.is_dataclass(reference) else dict(reference)
     if initial is not None:

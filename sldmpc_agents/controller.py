@@ -98,10 +98,11 @@ class SLDMPC:
         error, leader_pos = ob.error, ob.reference[:, :2]
         if self.config.delay_compensation and (ob.leader_age.any() or ob.neighbor_age.any()):
             error, leader_pos = self._compensate(ob)
-        targets = None
+        targets = ff = None
         if self.model.reference_mode == "slot":   # each robot tracks its own slot's heading and speed
             targets = self.model.target_window(self._k, len(plan) - 1)
-        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets)
+            ff = self.model.target_inputs_window(self._k, max(len(plan) - 1, 1))
+        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":
             self.learner.train_step(ctx)

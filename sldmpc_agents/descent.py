@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .learner import StepContext, TeamLearner, Weights
+from .learner import StepContext, TeamLearner, Weights, _ff
 
 __all__ = ["DescentLearner", "Rollout"]
 
@@ -107,7 +107,8 @@ class DescentLearner(TeamLearner):
                 u = pre = sequence[l]
                 sig = None
             else:
-                u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True)
+                u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True,
+                                          ff=_ff(ctx, l))
             if perturb is not None:
                 pre = pre + perturb[l]
                 u = self.model.saturate(pre)

@@ -81,6 +81,8 @@ class StepContext:
         plan: (N + 1, 4) leader plan from k (heading and speed known to all).
         targets: (N + 1, M, 2) each robot's heading and speed targets per stage (``model.target_window``),
             or None for the leader's (``plan[:, 2:4]``, the paper's eq. 23).
+        feedforward: (N, M, 2) the slot inputs (a*, omega*) per stage added to the policy's output under the slot
+            reference (``model.target_inputs_window``), or None (the paper's policy, no feedforward).
     """
 
     k: int
@@ -89,6 +91,12 @@ class StepContext:
     leader_pos: np.ndarray
     plan: np.ndarray
     targets: np.ndarray | None = None
+    feedforward: np.ndarray | None = None
+
+
+def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
+    """The feedforward of stage l (None without one)."""
+    return None if ctx.feedforward is None else ctx.feedforward[min(l, len(ctx.feedforward) - 1)]
 
 
 class TeamLearner:
@@ -204,7 +212,8 @@ class TeamLearner:
 
     def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
                backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None,
-               features: np.ndarray | None = None, raw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               features: np.ndarray | None = None, raw: bool = False, ff: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """u = sat(W_aᵀ σ_a + L̂ ∇B + W_oᵀ φ) (eq. 19 plus the relative features) and σ_a. ``backup = (alpha
         (M,), brake (M,) bool)`` scales the formation term of some robots and makes others brake (the guard's
         last resorts; needs the poses q). ``raw`` also returns the unsaturated ũ: (u, σ_a, ũ)."""
@@ -216,6 +225,8 @@ class TeamLearner:
         pre = learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
         if features is not None:
             pre += np.matmul(features[:, None, :], w.obstacle)[:, 0, :]
+        if ff is not None:       # slot reference: the input that keeps the robot in its slot, a constant
+            pre = pre + ff
         u = self.model.saturate(pre)
         if backup is not None and backup[1].any():
             brake = backup[1]
@@ -294,7 +305,8 @@ class TeamLearner:
         xn, bar = self._stage0(ctx)
         worst = np.full(self.m, np.inf)
         for l in range(self.horizon):
-            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features)
+            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features,
+                               ff=_ff(ctx, l))
             q, x = self._predict(q, u, ctx, l)
             xn = self._neigh(x)
             bar = self._barrier(q, x, ctx.plan[l + 1])
@@ -360,7 +372,7 @@ class TeamLearner:
         ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
-            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features)
+            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features, ff=_ff(ctx, l))
             q1, x1 = self._predict(q, u, ctx, l)
             xn1 = self._neigh(x1)
             bar1 = self._barrier(q1, x1, ctx.plan[l + 1])
@@ -496,5 +508,5 @@ class TeamLearner:
         if self._plan_u is not None:          # the guard's conflict plan for this step
             return self._plan_u.copy()
         w = self.w if self._step_weights is None else self._step_weights
-        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features)
+        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features, ff=_ff(ctx, 0))
         return u
