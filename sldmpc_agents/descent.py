@@ -112,7 +112,8 @@ class DescentLearner(TeamLearner):
             if perturb is not None:
                 pre = pre + perturb[l]
                 u = self.model.saturate(pre)
-            cost += (u * u) @ r
+            du = u if ctx.feedforward is None else u - _ff(ctx, l)   # slot reference: ||u - u*||_R
+            cost += (du * du) @ r
             if l:
                 cost += (x * x * self.state_weight).sum(1) + mu * bar.value
             if record:
@@ -140,7 +141,8 @@ class DescentLearner(TeamLearner):
         bar = None
         for l in range(nhor):
             u = u_seq[l]
-            total += float(((u * u) @ r).sum())
+            du = u if ctx.feedforward is None else u - _ff(ctx, l)
+            total += float(((du * du) @ r).sum())
             if l:
                 total += float((x * x * self.state_weight).sum() + mu * bar.value.sum())
             q, x = self._predict(q, u, ctx, l)
@@ -196,8 +198,9 @@ class DescentLearner(TeamLearner):
         umax = self.model.u_max
         n = self.n
         for l in range(nhor - 1, -1, -1):
-            grad[l, :, 0] = two_r[0] * ro.u[l][:, 0] + dt * lam[:, 3]
-            grad[l, :, 1] = two_r[1] * ro.u[l][:, 1] + dt * lam[:, 2]
+            du = ro.u[l] if ctx.feedforward is None else ro.u[l] - _ff(ctx, l)
+            grad[l, :, 0] = two_r[0] * du[:, 0] + dt * lam[:, 3]
+            grad[l, :, 1] = two_r[1] * du[:, 1] + dt * lam[:, 2]
             if closed_loop:
                 grad[l] *= np.abs(ro.pre[l]) < umax
             if l == 0:

@@ -394,7 +394,8 @@ class TeamLearner:
                 grad[:, 0] = 2.0 * px1 + (mu * bar1.grad_x if cfg.barrier_policy else 0.0)
             # costates λ_{j->i}: own block plus the blocks sent back by the robots that listen to i
             lam = grad[:, 0] + self.net.scatter_sum(grad[:, 1:]) if self.nb > 1 else grad[:, 0]
-            r_bar = xn * xn @ self.q_pad + u * u @ self.r + c_bar * bar.value
+            du = u if ctx.feedforward is None else u - _ff(ctx, l)        # slot reference: ||u - u*||_R
+            r_bar = xn * xn @ self.q_pad + du * du @ self.r + c_bar * bar.value
             eps_c = r_bar + j_next - j_now
             # desired control (20): g_iᵀ λ with g_i = Δt [[0, e_y], [0, −e_x], [0, −1], [−1, 0]]
             ud[:, 0] = -dt * lam[:, 3]
