@@ -216,12 +216,64 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if "ppo" in names and ppo_model is None:
         print(f"{PROG}: note: no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps",
               file=sys.stderr)
+    backend = _backend(args)
     result = run_comparison(scn, names, seeds, out, start=args.start, steps=args.steps, workers=args.workers,
-                            options=options, ppo_timesteps=args.ppo_timesteps, progress=True)
+                            options=options, ppo_timesteps=args.ppo_timesteps, progress=True, backend=backend)
     for line in result.markdown.splitlines():
         if line.startswith(("* collisions", "* deployed", "* online")):
             print(line)
     print(f"wrote {out}/{{{', '.join(result.files)}}} and {len(result.metrics)} run directories")
+    return 0
+
+
+def _backend(args: argparse.Namespace):
+    """The run backend of ``--backend`` / ``--address`` / ``--workers`` (None: the command's own default)."""
+    from baselines.backends import make_backend
+    if args.backend == "local" and args.address is None:
+        return None if not getattr(args, "_sweep", False) else make_backend("local", workers=args.workers)
+    try:
+        return make_backend(args.backend, workers=args.workers, address=args.address)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _add_backend_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="where runs execute: a local process pool (default; --workers processes) or Ray")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="with --backend ray: join this cluster (e.g. ray://head:10001 or auto) instead of starting a "
+                        "local Ray instance of --workers CPUs")
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import os
+
+    if "numpy" not in sys.modules:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[var] = "1"
+    from baselines.compare import parse_controllers, parse_seeds
+    from baselines.sweep import run_sweep
+
+    try:
+        names = parse_controllers(args.controllers)
+    except ValueError as err:
+        raise UsageError(f"--controllers: {err}") from None
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds: {err}") from None
+    args._sweep = True
+    backend = _backend(args)
+    try:
+        result = run_sweep(args.family, seeds, names, args.out, backend=backend, steps=args.steps, progress=True)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    for line in result.markdown.splitlines():       # the per-controller table
+        if line.startswith("## "):
+            break
+        if line.startswith("|"):
+            print(line)
+    print(f"wrote {args.out}/{{{', '.join(result.files)}}}")
     return 0
 
 
@@ -305,6 +357,22 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K",
                       help="penalty weight of shaped-ac and of PPO trained here (default 100)")
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    _add_backend_options(cmp_)
+
+    from formation_env.families import FAMILIES
+    swp = sub.add_parser("sweep", help="run controllers on the seeded scenarios of a scenario family",
+                         description="Run controllers on the scenarios of a family (formation_env.families): "
+                                     "results.csv, results.md (per controller and family feature), a plot.")
+    swp.add_argument("--family", required=True, choices=FAMILIES, help="scenario family")
+    swp.add_argument("--seeds", default="0-19", metavar="SPEC", help="scenario seeds, e.g. 0-199 (default 0-19)")
+    swp.add_argument("--controllers", default="sldmpc,dmpc,cbf,lqr", metavar="LIST",
+                     help="comma-separated registered controllers (default sldmpc,dmpc,cbf,lqr)")
+    swp.add_argument("--steps", type=_positive_int, default=None, metavar="K", help="stop every run after K steps")
+    swp.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                     help="local processes, or the CPUs of a local Ray instance (default 1)")
+    swp.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    _add_backend_options(swp)
+    swp.set_defaults(func=_cmd_sweep)
     cmp_.set_defaults(func=_cmd_compare)
 
     rep = sub.add_parser("reproduce", help="run the paper's acceptance checks and the ablations",

@@ -538,7 +538,7 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
                    seeds: str | Sequence[int] = "0-9", out: str | os.PathLike = "runs/compare", *,
                    start: Literal["random", "fixed", "both"] = "random", steps: int | None = None, workers: int = 1,
                    options: CompareOptions = CompareOptions(), ppo_timesteps: int = 50_000,
-                   progress: bool = True) -> ComparisonResult:
+                   progress: bool = True, backend=None) -> ComparisonResult:
     """Run every controller on the same runs and write the comparison files (see the module docstring).
 
     Args:
@@ -554,6 +554,8 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
         ppo_timesteps: training budget [robot-steps] of PPO when ``ppo`` is requested without
             ``options.ppo_model``; the model is saved as ``out/ppo_model.zip``.
         progress: tqdm bars (runs, and PPO training).
+        backend: where the runs execute (:mod:`baselines.backends`: a local pool or Ray); None: ``workers``
+            local processes.
 
     Returns:
         The :class:`ComparisonResult`.
@@ -588,11 +590,11 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
     out = report.prepare_out_dir(out, "out")
     _torch_single_thread()
     with report.RunStatus(out, command="compare", controllers=", ".join(names)):
-        return _compare(scn, names, runs, out, start, steps, workers, options, ppo_timesteps, progress)
+        return _compare(scn, names, runs, out, start, steps, workers, options, ppo_timesteps, progress, backend)
 
 
 def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, steps: int | None, workers: int,
-             options: CompareOptions, ppo_timesteps: int, progress: bool) -> ComparisonResult:
+             options: CompareOptions, ppo_timesteps: int, progress: bool, backend=None) -> ComparisonResult:
     """The body of :func:`run_comparison` after validation: PPO training if needed, the runs, the files."""
 
     info: dict[str, Any] = {}
@@ -617,7 +619,12 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
         from tqdm.auto import tqdm
         bar = tqdm(total=len(tasks), desc="compare", unit="run")
     t_start = time.perf_counter()
-    if workers == 1:
+    if backend is not None:
+        for i, res in backend.map(_run_task, tasks):
+            results[i] = res
+            if bar is not None:
+                bar.update(1)
+    elif workers == 1:
         for i, t in enumerate(tasks):
             if bar is not None:
                 bar.set_postfix_str(f"{t[1]} seed {t[2].label}")
@@ -660,7 +667,8 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
         "runs": ", ".join(r.label for r in runs) + _START_TEXT[start],
         "episode": f"{k_run} of {model.num_steps} steps of Δt = {model.dt:g} s ({k_run * model.dt:g} s), "
                    f"M = {model.num_robots}, N = {model.horizon}, same env for every controller",
-        "execution": ("serial, single-threaded (timings comparable)" if workers == 1 else
+        "execution": (backend.describe() if backend is not None else
+                      "serial, single-threaded (timings comparable)" if workers == 1 else
                       f"PARALLEL: {workers} worker processes on {os.cpu_count()} cores — timings noisier "
                       "(runs compete for the CPU)"),
         "shaped-ac": f"SL-DMPC learner, barrier structure removed, {options.shaping} penalty, κ = {options.kappa:g}",

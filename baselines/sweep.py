@@ -1,0 +1,171 @@
+"""``sldmpc sweep``: every controller on the seeded scenarios of a family (:mod:`formation_env.families`).
+
+One run per (scenario, controller): the family's scenario number ``seed`` with its seeded random start,
+through the one episode runner. Outputs in ``out``:
+
+* ``results.csv``: one row per run with the columns of ``sldmpc compare``'s results.csv (``controller``,
+  ``success``, ``collisions``, ...) plus the scenario's parameters (``family``, ``robots``, ``reference``,
+  ``obstacles``, ``delay_kind``, ...) and ``halted`` (final eps_p > 1 m with no collision: the formation
+  stopped far from its slots). Rewritten (atomically) as runs finish, so a stopped sweep keeps what it did;
+  rows are in task order, so the file does not depend on the backend or the order runs finished in.
+* ``results.md``: success rate, collisions, violations and halts per controller, and the success rate per
+  controller and family feature (reference kind, formation size, obstacle count, imperfections).
+* ``sweep_success.png``: success rate per controller and reference kind.
+* ``<controller>/<family>_<seed>/metrics.json``: each run's metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from formation_env import families, report
+from formation_env.runner import run_episode
+
+from .backends import LocalBackend
+from .compare import CompareOptions, _csv_row, _write_csv, controller_options
+
+__all__ = ["HALT_THRESHOLD_M", "SweepResult", "TIMING_COLUMNS", "run_sweep"]
+
+HALT_THRESHOLD_M = 1.0
+"""A run with final eps_p above this and no collision counts as a halt."""
+
+
+def is_timing_column(name: str) -> bool:
+    """Columns that measure compute time (differ between runs of the same seed); the rest is reproducible."""
+    return "compute_ms" in name or "wall" in name
+
+
+TIMING_COLUMNS = is_timing_column
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    rows: list[dict]
+    markdown: str
+    files: dict[str, Path]
+
+
+def _sweep_task(task) -> dict:
+    family, seed, name, steps, out_dir, options = task
+    draw = families.generate(family, seed)
+    ep = run_episode(draw.scenario, name, controller_options(name, seed=seed, options=options), seed=seed,
+                     random_start=True, steps=steps, out=Path(out_dir) / name / f"{family}_{seed}",
+                     files=("metrics",), run_info={"family": family})
+    row = _csv_row(ep.metrics)
+    row.update({f"scenario_{k}" if k in row else k: v for k, v in draw.params.items()})
+    fe = row.get("final_formation_error_m")
+    row["halted"] = bool(fe is not None and fe > HALT_THRESHOLD_M and not row.get("collisions"))
+    return row
+
+
+def _bucket(row: dict) -> dict[str, str]:
+    m = int(row["robots"])
+    size = "2-5" if m <= 5 else "6-11" if m <= 11 else "12-16" if m <= 16 else "17+"
+    k = int(row["obstacles"])
+    return {"reference": str(row["reference"]), "robots": size,
+            "obstacles": "0" if k == 0 else "1-2" if k <= 2 else "3+",
+            "imperfect": "yes" if (row["delay_steps"] or row["drop_prob"] or row["noise"]
+                                   or row["integrator"] == "rk4") else "no"}
+
+
+def _pct(xs: list[bool]) -> str:
+    return f"{100.0 * sum(xs) / len(xs):.0f}% ({sum(xs)}/{len(xs)})" if xs else "-"
+
+
+def _markdown(family: str, seeds: Sequence[int], names: list[str], rows: list[dict], info: dict) -> str:
+    lines = [f"# sldmpc sweep: family `{family}`, seeds {min(seeds)}-{max(seeds)} ({len(seeds)} scenarios)", ""]
+    lines += [f"* {k}: {v}" for k, v in info.items()] + [""]
+    lines += ["| controller | runs | success | runs with collisions | collisions | violations | halts "
+              "| median final eps_p [m] |", "|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        rs = [r for r in rows if r["controller"] == n]
+        fe = [r["final_formation_error_m"] for r in rs if r.get("final_formation_error_m") is not None]
+        lines.append(f"| {n} | {len(rs)} | {_pct([bool(r['success']) for r in rs])} | "
+                     f"{sum(1 for r in rs if r['collisions'])} | {sum(int(r['collisions']) for r in rs)} | "
+                     f"{sum(int(r.get('constraint_violations') or 0) for r in rs)} | "
+                     f"{sum(1 for r in rs if r['halted'])} | {np.median(fe) if fe else math.nan:.3f} |")
+    lines += ["", "Success = no collision and final eps_p <= the success tolerance (0.10 m); a halt = final "
+              f"eps_p > {HALT_THRESHOLD_M:g} m with no collision.", ""]
+    for feat in ("reference", "robots", "obstacles", "imperfect"):
+        values = sorted({_bucket(r)[feat] for r in rows})
+        lines += [f"## success by {feat}", "", f"| {feat} | " + " | ".join(names) + " |",
+                  "|---|" + "---|" * len(names)]
+        for v in values:
+            cells = [_pct([bool(r["success"]) for r in rows if r["controller"] == n and _bucket(r)[feat] == v])
+                     for n in names]
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _plot(rows: list[dict], names: list[str], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    kinds = sorted({str(r["reference"]) for r in rows})
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(kinds) * max(len(names), 1) / 3, 3.2))
+    width = 0.8 / max(len(names), 1)
+    for j, n in enumerate(names):
+        vals = []
+        for kd in kinds:
+            rs = [r for r in rows if r["controller"] == n and str(r["reference"]) == kd]
+            vals.append(100.0 * sum(bool(r["success"]) for r in rs) / len(rs) if rs else 0.0)
+        ax.bar(np.arange(len(kinds)) + j * width, vals, width, label=n)
+    ax.set_xticks(np.arange(len(kinds)) + 0.4 - width / 2, kinds)
+    ax.set_ylabel("success [%]")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    report.atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    plt.close(fig)
+
+
+def run_sweep(family: str, seeds: Sequence[int], controllers: Sequence[str], out: str | Path, *,
+              backend=None, steps: int | None = None, options: CompareOptions = CompareOptions(),
+              progress: bool = False) -> SweepResult:
+    """Run ``controllers`` on the scenarios ``seeds`` of ``family`` and write the files of the module docstring.
+
+    Raises:
+        ValueError: unknown family, empty seeds or controllers.
+    """
+    if family not in families.FAMILIES:
+        raise ValueError(f"unknown family {family!r}; families are {', '.join(families.FAMILIES)}")
+    seeds, names = [int(s) for s in seeds], list(controllers)
+    if not seeds or not names:
+        raise ValueError("a sweep needs at least one seed and one controller")
+    for s in seeds[:1]:
+        families.generate(family, s)          # a generator error before any worker starts
+    out = report.prepare_out_dir(out)
+    backend = backend or LocalBackend(1)
+    tasks = [(family, s, n, steps, str(out), options) for s in seeds for n in names]
+    rows: list[dict | None] = [None] * len(tasks)
+    csv_path = out / "results.csv"
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(tasks), desc=f"sweep {family}", unit="run")
+    t0 = time.perf_counter()
+    for i, row in backend.map(_sweep_task, tasks):
+        rows[i] = row
+        _write_csv(csv_path, [r for r in rows if r is not None])       # partial results, in task order
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{row['controller']} {family}_{row['seed']}")
+    if bar is not None:
+        bar.close()
+    done = [r for r in rows if r is not None]
+    info = {"controllers": ", ".join(names), "backend": backend.describe(),
+            "wall time": f"{time.perf_counter() - t0:.0f} s for {len(tasks)} runs",
+            "generator": f"`formation_env.families.generate({family!r}, seed)`"}
+    md = _markdown(family, seeds, names, done, info)
+    files = {"results.csv": csv_path, "results.md": out / "results.md", "sweep_success.png": out / "sweep_success.png"}
+    report.write_text(files["results.md"], md + "\n")
+    _plot(done, names, files["sweep_success.png"], f"sweep {family}: {len(seeds)} scenarios")
+    return SweepResult(done, md, files)
