@@ -9,7 +9,8 @@ Public API (controllers may use these names and nothing else of this package):
   :class:`ObservationLayout`, :class:`ObservationBatch`, :func:`integrate`, :func:`wrap_angle`, the shaped
   constraint penalties :func:`ipf_penalty`, :func:`apf_penalty`
 * evaluation helpers shared by every controller: :mod:`formation_env.evaluation`, :mod:`formation_env.metrics`,
-  :mod:`formation_env.plotting`, :func:`save_video`, :mod:`formation_env.randomization`
+  :mod:`formation_env.plotting`, :func:`save_video`, :mod:`formation_env.randomization`,
+  :mod:`formation_env.families` (seeded scenario families for sweeps)
 * the application layer every controller package may use: :mod:`formation_env.registry` (controllers by
   name, entry points), :mod:`formation_env.runner` (one episode), :mod:`formation_env.report` (its files)
 
@@ -28,12 +29,12 @@ from .env import FormationEnv, WorldState
 from .graph import Graph
 from .kinematics import integrate, wrap_angle
 from .model import FormationModel, ObservationBatch, ObservationLayout
-from .scenario import (Cost, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
+from .scenario import (Cost, Delay, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
                        Scenario, ScenarioError, builtin_scenarios, load_scenario, make_scenario)
 from .video import save_video
 
 __all__ = [
-    "ENV_ID", "ConstraintSet", "Cost", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
+    "ENV_ID", "ConstraintSet", "Cost", "Delay", "Formation", "FormationEnv", "FormationModel", "Graph", "Imperfections",
     "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle", "Reference", "Safety",
     "Scenario", "ScenarioError", "WorldState", "apf_penalty", "builtin_scenarios", "env", "integrate",
     "ipf_penalty", "load_scenario", "make_scenario", "parallel_env", "save_video", "wrap_angle",

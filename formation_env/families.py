@@ -136,6 +136,8 @@ def generate(family: str, seed: int) -> FamilyDraw:
     if fam == "dense":
         cluster = min(int(rng.integers(2, 4)), len(lanes))
         count = int(rng.integers(2, 4))
+        if family == "mixed":                          # at most 4 obstacles in a mixed draw
+            cluster, count = min(2, len(lanes)), int(rng.integers(1, 3))
         obst, on = _obstacles(rng, count, lanes, length, (0.25, 0.4), cluster=cluster)
     else:
         k_range = {"large": (0, 2), "imperfect": (0, 2)}.get(fam, (0, 3))

@@ -35,7 +35,7 @@ import formation_env
 ROOT = Path(formation_env.__file__).resolve().parent.parent
 CONTROLLER_PACKAGES = ("sldmpc_agents", "baselines")
 LAYERS = ("formation_env", "sldmpc_agents", "baselines")          # lowest first
-PUBLIC_MODULES = {"evaluation", "metrics", "plotting", "formation", "registry", "runner", "report",
+PUBLIC_MODULES = {"evaluation", "families", "metrics", "plotting", "formation", "registry", "runner", "report",
                   "randomization"}
 PUBLIC_NAMES = set(formation_env.__all__)
 
