@@ -388,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="deployment runs of each offline-trained policy (default 10)")
     rep.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
     rep.add_argument("--skip-ablations", action="store_true", help="acceptance checks only")
+    _add_backend_options(rep)
     rep.set_defaults(func=_cmd_reproduce)
     return parser
 
@@ -397,7 +398,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     out = report.prepare_out_dir(args.out)
     reproduce(out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
-              deploy_seeds=args.deploy_seeds, workers=args.workers, skip_ablations=args.skip_ablations)
+              deploy_seeds=args.deploy_seeds, workers=args.workers, skip_ablations=args.skip_ablations,
+              backend=_backend(args))
     return 0
 
 

@@ -229,6 +229,7 @@ class _AgentProblem:
         q0 = par.add("q0", 4, 1)
         ref = par.add("ref", 2, n + 1)                       # own targets theta*_i, v*_i (heading unwrapped)
         ref_out = [par.add(f"ref_out{j}", 2, n + 1) for j in self.out]    # out-neighbour j's targets
+        uff = par.add("uff", 2, n)                           # slot input u*_i (0 under the leader reference)
         kappa = par.add("kappa", 2, n + 1)                   # own context of eq. (23)
         nbr_q = [par.add(f"q_out{j}", 4, n + 1) for j in self.out]
         nbr_b = [par.add(f"b_out{j}", 2, n + 1) for j in self.out]    # eps_j - p_i at the last iterate
@@ -257,7 +258,8 @@ class _AgentProblem:
                 else:
                     cost += ca.mtimes([e.T, ca.DM(p_mats[l]), e])
             if t < n:
-                cost += ca.dot(rw * u[:, t], u[:, t])
+                du = u[:, t] - uff[:, t]                     # ||u - u*||_R: no price on staying in the slot
+                cost += ca.dot(rw * du, du)
                 dyn.append(x[:, t + 1] - _step_casadi(x[:, t], u[:, t], model.dt, model.prediction_integrator))
             if t >= 1:
                 p = x[:2, t]
@@ -452,6 +454,8 @@ class DMPCController:
         # per-robot heading/speed targets (N+1, M, 2), headings unwrapped along the horizon
         tgt = model.target_window(self._k, n)
         tgt[..., 0] = np.unwrap(tgt[..., 0], axis=0)
+        uff = (model.target_inputs_window(self._k, n) if model.reference_mode == "slot"
+               else np.zeros((n, m, 2)))
         c, s = np.cos(th_r), np.sin(th_r)
         d = model.offsets
         rd = np.stack((c[:, None] * d[None, :, 0] - s[:, None] * d[None, :, 1],
@@ -492,7 +496,7 @@ class DMPCController:
                 t0 = time.perf_counter()
                 inbox = {j: (traj[j], eps[j]) for j in (*self._in[i], *self._out[i], *partners[i])}
                 prob = self._problems[i]
-                values = {"q0": q0[i], "ref": tgt[:, i], "kappa": kappa[i]}
+                values = {"q0": q0[i], "ref": tgt[:, i], "kappa": kappa[i], "uff": uff[:, i]}
                 for j in self._out[i]:
                     qj, epsj = inbox[j]
                     values[f"ref_out{j}"] = tgt[:, j]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import contextlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
@@ -164,14 +165,19 @@ def main(argv=None) -> int:
 
 
 def reproduce(out, *, seeds: int = 20, ablation_seeds: int = 2, episodes: int = 20, deploy_seeds: int = 10,
-              workers: int = 2, skip_ablations: bool = False) -> dict:
+              workers: int = 2, skip_ablations: bool = False, backend=None) -> dict:
     """Run S1, S2 (+ references), AC14 and the ablations; write ``results.md``, ``results.json`` into ``out``.
+
+    ``backend``: an object with ``map(fn, tasks) -> iterator of (index, result)`` and ``describe()`` (e.g. a
+    :mod:`baselines.backends` backend, a local pool or Ray) that runs the episodes; default a local pool of
+    ``workers`` processes.
 
     Returns:
         The results dict (also ``results.json``).
     """
     args = SimpleNamespace(out=str(out), seeds=seeds, ablation_seeds=ablation_seeds, episodes=episodes,
-                           deploy_seeds=deploy_seeds, workers=workers, skip_ablations=skip_ablations)
+                           deploy_seeds=deploy_seeds, workers=workers, skip_ablations=skip_ablations,
+                           backend=backend)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -196,13 +202,21 @@ def _unseen_obstacles(model, rng, n: int) -> list[list[tuple]]:
 
 def _pool_map(pool, jobs, desc):
     from tqdm.auto import tqdm
+    if hasattr(pool, "describe"):      # a run backend (baselines.backends): (index, result) as runs finish
+        out = [None] * len(jobs)
+        with tqdm(total=len(jobs), desc=desc) as bar:
+            for i, res in pool.map(_run, jobs):
+                out[i] = res
+                bar.update(1)
+        return out
     return list(tqdm(pool.map(_run, jobs), total=len(jobs), desc=desc))
 
 
 def _reproduce(out: Path, args) -> dict:
     seeds = [None] + list(range(args.seeds))
     results: dict = {}
-    with ProcessPoolExecutor(args.workers) as pool:
+    backend = getattr(args, "backend", None)
+    with (contextlib.nullcontext(backend) if backend is not None else ProcessPoolExecutor(args.workers)) as pool:
         # S1: online SL-DMPC, its no-learning reference u⁰ (same guard) and DMPC on the same starts
         s1_jobs = [("paper_sim", s, {}, "online", None, None, c) for c in ("sldmpc", "sldmpc-u0", "dmpc")
                    for s in seeds]
