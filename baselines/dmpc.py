@@ -533,7 +533,8 @@ class DMPCController:
         if cfg.terminal_lqr_warm_start:
             e_n = np.stack([formation_error_np(traj[i, -1], kappa[i, -1], eta[i], tgt[-1, i, 0], tgt[-1, i, 1])
                             for i in range(m)])
-            shifted[:, -1] = model.saturate(np.einsum("mij,mj->mi", self._gains, e_n))
+            # (+ the slot input under the slot reference: the warm start must not pull the plan off the curve)
+            shifted[:, -1] = model.saturate(np.einsum("mij,mj->mi", self._gains, e_n) + uff[-1])
         else:
             shifted[:, -1] = plan[:, -1]
         self._plan = shifted
