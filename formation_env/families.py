@@ -19,7 +19,7 @@ on a robot's lane or between/outside lanes; v_ref the leader speed):
               reference, imperfections in 30 % of draws
 ============  ========================================================================================
 
-Every episode runs the path (~30-40 m of arc length) plus 8 s; obstacles sit between 10 m of path and 6 m
+Every episode runs the path (~30-40 m of arc length) plus ``SETTLE_S`` = 20 s; obstacles sit between 10 m of path and 6 m
 before its end, 5 m apart along the path, so a random start is never inside one and each one is met.
 """
 
@@ -35,6 +35,8 @@ from .scenario import Scenario, ScenarioError, make_scenario
 __all__ = ["FAMILIES", "FamilyDraw", "generate"]
 
 FAMILIES = ("line", "arc", "waypoints", "dense", "large", "imperfect", "mixed")
+SETTLE_S = 20.0
+"""Seconds every episode runs beyond the path's end (time to settle into the slots after the last obstacle)."""
 
 
 @dataclass(frozen=True)
@@ -147,7 +149,7 @@ def generate(family: str, seed: int) -> FamilyDraw:
     if fam == "imperfect" or (family == "mixed" and rng.random() < 0.3):
         imp = _imperfections(rng)
         integrator = "rk4" if rng.random() < 0.5 else "euler"
-    duration = round(length / v + 8.0, 1)
+    duration = round(length / v + SETTLE_S, 1)
     extra: dict[str, Any] = {"imperfections": imp} if imp else {}
     name = f"{family}_{seed}"
     try:
