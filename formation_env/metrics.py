@@ -83,17 +83,26 @@ def slot_error_series(traj, model) -> np.ndarray:
     return np.sqrt(np.mean(np.sum(delta * delta, axis=-1), axis=-1))
 
 
-def heading_error_series(traj) -> np.ndarray:
-    """``eps_theta(t) = RMS_i |wrap(theta_r - theta_i)|``, shape (K + 1,) [rad]."""
+def _targets(traj, model) -> np.ndarray:
+    """(K + 1, M, 2) heading/speed targets: the leader's, or each slot's under ``formation.reference = "slot"``."""
     poses, ref = np.asarray(traj.poses, float), np.asarray(traj.reference, float)
-    err = wrap_angle(ref[:, None, 2] - poses[..., 2])
+    if model is None or getattr(model, "reference_mode", "leader") != "slot":
+        return np.broadcast_to(ref[:, None, 2:4], poses.shape[:-1] + (2,))
+    return model.target_window(0, len(ref) - 1)
+
+
+def heading_error_series(traj, model=None) -> np.ndarray:
+    """``eps_theta(t) = RMS_i |wrap(theta*_i - theta_i)|``, shape (K + 1,) [rad]; theta*_i = theta_r unless
+    ``model`` uses slot references (then robot i's slot heading)."""
+    poses = np.asarray(traj.poses, float)
+    err = wrap_angle(_targets(traj, model)[..., 0] - poses[..., 2])
     return np.sqrt(np.mean(err * err, axis=-1))
 
 
-def speed_error_series(traj) -> np.ndarray:
-    """``eps_v(t) = RMS_i |v_r - v_i|``, shape (K + 1,) [m/s]."""
-    poses, ref = np.asarray(traj.poses, float), np.asarray(traj.reference, float)
-    err = ref[:, None, 3] - poses[..., 3]
+def speed_error_series(traj, model=None) -> np.ndarray:
+    """``eps_v(t) = RMS_i |v*_i - v_i|``, shape (K + 1,) [m/s] (v*_i = v_r unless slot references)."""
+    poses = np.asarray(traj.poses, float)
+    err = _targets(traj, model)[..., 1] - poses[..., 3]
     return np.sqrt(np.mean(err * err, axis=-1))
 
 
@@ -267,8 +276,8 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
     t_end = float(times[-1])
 
     eps_p = slot_error_series(traj, model)
-    eps_th = heading_error_series(traj)
-    eps_v = speed_error_series(traj)
+    eps_th = heading_error_series(traj, model)
+    eps_v = speed_error_series(traj, model)
     final_mask = times >= t_end - final_window - 1e-9
 
     # Safety, per robot-step over the K + 1 snapshots.
