@@ -255,8 +255,8 @@ def slot_error_model(e: np.ndarray, graph: Graph, dt: float, targets: SlotTarget
                                   v_j * np.sin(beta) - vs[graph.edge_src] * np.sin(alpha)), -1))
     fx = sx[:, 0] + eta * vs * np.cos(th) - eta * (vs - e[:, 3])
     fy = sx[:, 1] + eta * vs * np.sin(th)
-    f = e + dt * np.stack((fx, fy, np.asarray(targets.yaw_rate, float) + 0 * fx,
-                           np.asarray(targets.accel, float) + 0 * fx), -1)
+    f = e + dt * np.stack((fx, fy, np.broadcast_to(targets.yaw_rate, fx.shape),
+                           np.broadcast_to(targets.accel, fx.shape)), -1)
     return f, _input_map(e, dt)
 
 
