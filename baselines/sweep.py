@@ -30,7 +30,7 @@ from formation_env.runner import run_episode
 from .backends import LocalBackend
 from .compare import CompareOptions, _csv_row, _write_csv, controller_options
 
-__all__ = ["HALT_THRESHOLD_M", "SweepResult", "TIMING_COLUMNS", "run_sweep"]
+__all__ = ["HALT_THRESHOLD_M", "SweepResult", "is_timing_column", "run_sweep"]
 
 HALT_THRESHOLD_M = 1.0
 """A run with final eps_p above this and no collision counts as a halt."""
@@ -41,11 +41,11 @@ def is_timing_column(name: str) -> bool:
     return "compute_ms" in name or "wall" in name
 
 
-TIMING_COLUMNS = is_timing_column
-
 
 @dataclass(frozen=True)
 class SweepResult:
+    """The rows of results.csv (task order), the text of results.md and the files written."""
+
     rows: list[dict]
     markdown: str
     files: dict[str, Path]
@@ -162,6 +162,7 @@ def run_sweep(family: str, seeds: Sequence[int], controllers: Sequence[str], out
         bar.close()
     done = [r for r in rows if r is not None]
     info = {"controllers": ", ".join(names), "backend": backend.describe(),
+            "episodes": "whole" if steps is None else f"cut at {steps} steps (halts then mean little)",
             "wall time": f"{time.perf_counter() - t0:.0f} s for {len(tasks)} runs",
             "generator": f"`formation_env.families.generate({family!r}, seed)`"}
     md = _markdown(family, seeds, names, done, info)
