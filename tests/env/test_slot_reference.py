@@ -197,3 +197,22 @@ def test_slot_mode_requires_targets():
     q_r = model.reference(0)
     with pytest.raises(ValueError, match="targets"):
         model.formation_error(np.zeros((6, 4)), q_r)
+
+
+@pytest.mark.parametrize("controller", ["lqr", "cbf", "sldmpc-u0"])
+def test_controllers_hold_a_rigid_formation_on_an_arc(controller):
+    """Started in their slots, the controllers that read the published model keep the formation on a curve
+    (under eq. 23's leader targets they leave it: the check has teeth)."""
+    from formation_env.metrics import slot_error_series
+    from formation_env.runner import run_episode
+
+    worst = {}
+    for mode in ("slot", "leader"):
+        base = _arc(m=6, yaw=0.15, graph="paper").replace(formation={"reference": mode}, duration=12.0)
+        model = _model(base)
+        q_r, t = model.reference(0), model.targets(0) if mode == "slot" else _model(_arc(m=6, yaw=0.15)).targets(0)
+        poses = np.column_stack((fm.slot_positions(q_r[:2], q_r[2], model.offsets), t.heading, t.speed))
+        scn = base.replace(initial={"kind": "fixed", "poses": poses.tolist()})
+        ep = run_episode(scn, controller, {}, seed=0)
+        worst[mode] = float(slot_error_series(ep.trajectory, model).max())
+    assert worst["slot"] < 0.05 < worst["leader"]
