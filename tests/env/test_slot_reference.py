@@ -210,7 +210,7 @@ def test_controllers_hold_a_rigid_formation_on_an_arc(controller):
     for mode in ("slot", "leader"):
         base = _arc(m=6, yaw=0.15, graph="paper").replace(formation={"reference": mode}, duration=12.0)
         model = _model(base)
-        q_r, t = model.reference(0), model.targets(0) if mode == "slot" else _model(_arc(m=6, yaw=0.15)).targets(0)
+        q_r, t = model.reference(0), _model(_arc(m=6, yaw=0.15)).targets(0)      # the same start: in the slots
         poses = np.column_stack((fm.slot_positions(q_r[:2], q_r[2], model.offsets), t.heading, t.speed))
         scn = base.replace(initial={"kind": "fixed", "poses": poses.tolist()})
         ep = run_episode(scn, controller, {}, seed=0)
