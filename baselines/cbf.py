@@ -300,7 +300,7 @@ class CBFController:
     def act_arrays(self, observations: np.ndarray) -> np.ndarray:
         """(M, D) observations -> (M, 2) filtered inputs (the batched form of :meth:`act`)."""
         obs = self.model.observation.unpack(observation_array(observations, self.model))
-        u_nom = self.nominal(obs.error)
+        u_nom = self.nominal(obs.error, obs.reference[:, 5:3:-1] if self.model.reference_mode == "slot" else None)
         pos, ok = obs.robot_world_positions(), obs.robot_valid > 0.5
         vel = self.estimate_robot_velocities(pos, ok)
         u, _ = self.filter(obs.pose, u_nom, pos, ok, vel)
@@ -352,9 +352,11 @@ class CBFController:
         self._prev_robots = (pos.copy(), ok.copy())
         return vel
 
-    def nominal(self, e: np.ndarray) -> np.ndarray:
-        """u_nom = sat(K_i e_i): (M, 4) errors -> (M, 2) inputs (same as :class:`LQRController`)."""
-        return self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))
+    def nominal(self, e: np.ndarray, feedforward: np.ndarray | None = None) -> np.ndarray:
+        """u_nom = sat(K_i e_i [+ u*_i]): (M, 4) errors -> (M, 2) inputs (same as :class:`LQRController`;
+        ``feedforward`` (M, 2) is the slot input u*_i under ``formation.reference = "slot"``)."""
+        u = np.einsum("mij,mj->mi", self.gains, e)
+        return self.model.saturate(u if feedforward is None else u + feedforward)
 
     def constraint_rows(self, q: np.ndarray, u_lin: np.ndarray, robot_positions: np.ndarray | None = None,
                         robot_valid: np.ndarray | None = None, robot_velocities: np.ndarray | None = None

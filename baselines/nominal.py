@@ -1,6 +1,7 @@
 """The nominal distributed formation controller: each robot applies its local LQR gain to its own error.
 
-``u_i = sat(K_i e_i)`` with ``K_i`` from ``env.model.lqr()`` (spec §2.1). It has no obstacle avoidance; it
+``u_i = sat(K_i e_i)`` with ``K_i`` from ``env.model.lqr()`` (spec §2.1); under ``formation.reference = "slot"``
+``u_i = sat(K_i e_i + u*_i)`` with the slot's own input u*_i = (a*_i, omega*_i) from the observation. It has no obstacle avoidance; it
 is the u⁰ of SL-DMPC without the barrier term, the nominal input of the CBF filter, and a sanity baseline.
 """
 
@@ -36,5 +37,8 @@ class LQRController:
     def act_arrays(self, observations: np.ndarray) -> np.ndarray:
         """(M, D) observations -> (M, 2) inputs (the batched form of :meth:`act`)."""
         obs = observation_array(observations, self.model)
-        e = self.model.observation.unpack(obs).error
-        return self.model.saturate(np.einsum("mij,mj->mi", self.gains, e))
+        b = self.model.observation.unpack(obs)
+        u = np.einsum("mij,mj->mi", self.gains, b.error)
+        if self.model.reference_mode == "slot":
+            u += b.reference[:, 5:3:-1]            # + (a*_i, omega*_i): the input that keeps i in its slot
+        return self.model.saturate(u)

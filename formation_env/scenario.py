@@ -31,6 +31,7 @@ else:  # pragma: no cover
 
 __all__ = [
     "Cost",
+    "Delay",
     "Formation",
     "Imperfections",
     "InitialCondition",
@@ -349,8 +350,17 @@ class Formation:
     edges: EdgeList | None = None
     """Edges ``[j, i]``: robot i+1 receives robot j+1's state (0-based indices, no self-loops, no duplicates,
     at most 1,000,000). Exactly one of ``adjacency`` and ``edges``."""
+    reference: Literal["slot", "leader"] | None = None
+    """Whose heading and speed each robot's error e_theta, e_v asks it to track: ``"leader"`` (eq. 23 of the
+    paper: theta_r, v_r for every robot) or ``"slot"`` (those of robot i's own slot path p_r + R(theta_r) d_i,
+    which on a curve differ from the leader's: a rigid formation can only turn with slot targets). None (the
+    default) resolves to ``"slot"`` on curved references (``arc`` with yaw_rate != 0, ``waypoints``) and to
+    ``"leader"`` on straight ones; see :attr:`Scenario.reference_mode`."""
 
     def __post_init__(self) -> None:
+        if self.reference is not None and (not isinstance(self.reference, str)
+                                           or self.reference not in ("slot", "leader")):
+            _fail("reference", f"must be 'slot' or 'leader', got {_show(self.reference)}")
         _items("offsets", self.offsets, MAX_ROBOTS)
         m = len(self.offsets)
         if m < 1:
@@ -585,29 +595,75 @@ class Safety:
 
 
 @dataclass(frozen=True)
+class Delay:
+    """How old each received neighbour/leader message is, in steps (drawn per message and step).
+
+    ``kind = "fixed"``: exactly ``steps`` (a radio with a constant latency); ``"uniform"``: ``U{0..steps}``;
+    ``"none"``: 0. Early in an episode a message cannot be older than the episode (the age is min(d, k)).
+    """
+
+    kind: Literal["none", "fixed", "uniform"] = "uniform"
+    """Delay distribution."""
+    steps: int = 0
+    """The fixed delay, or the largest uniform one [steps], in [0, 100]."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, str) or self.kind not in ("none", "fixed", "uniform"):
+            _fail("kind", f"must be 'none', 'fixed' or 'uniform', got {_show(self.kind)}")
+        _integer("steps", self.steps, 0, MAX_DELAY, "steps")
+
+    @property
+    def max_steps(self) -> int:
+        return 0 if self.kind == "none" else self.steps
+
+
+@dataclass(frozen=True)
 class Imperfections:
     """Opt-in real-world effects (spec §2.2). All off by default."""
 
     delay_max: int = 0
-    """Each received neighbour/leader message is ``U{0..delay_max}`` steps old; in [0, 100]."""
+    """Shorthand for ``delay = {kind = "uniform", steps = delay_max}``: each received neighbour/leader message is
+    ``U{0..delay_max}`` steps old; in [0, 100]. Give either this or ``delay``."""
+    delay: Delay | None = None
+    """Message delay (fixed, uniform or none); see :class:`Delay`. None: ``delay_max`` decides."""
     drop_prob: float = 0.0
-    """Probability that a neighbour message is lost in a step (the receiver keeps the last one it got); in [0, 1)."""
+    """Probability per step that a link which is up starts losing messages (the receiver keeps the last one
+    it got); in [0, 1)."""
+    drop_burst: int = 1
+    """Consecutive steps a link stays down once it starts losing messages (1: independent drops; a burst of
+    b steps models an occlusion or interference), in [1, 1000]."""
     noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Gaussian measurement noise (sigma_p [m], sigma_theta [rad], sigma_v [m/s]) on every measured pose;
     each in [0, 1e3]."""
 
     def __post_init__(self) -> None:
         _integer("delay_max", self.delay_max, 0, MAX_DELAY, "steps")
+        if self.delay is not None:
+            if not isinstance(self.delay, Delay):
+                _fail("delay", f"must be a table {{kind, steps}}, got {type(self.delay).__name__} {_show(self.delay)}")
+            if self.delay_max:
+                _fail("delay", "give either 'delay' or 'delay_max', not both")
         _real("drop_prob", self.drop_prob, 0.0, 1.0)
         if not self.drop_prob < 1.0:
             _fail("drop_prob", f"must be in [0, 1), got {self.drop_prob}")
+        _integer("drop_burst", self.drop_burst, 1, 1000, "steps")
         _point("noise_std", self.noise_std, "(sigma_p, sigma_theta, sigma_v)", ((MAX_RATE, ""),) * 3)
         for v in self.noise_std:
             _nonneg("noise_std", v, MAX_RATE, "")
 
     @property
+    def delay_model(self) -> Delay:
+        """The effective :class:`Delay` (``delay``, or the uniform one of ``delay_max``)."""
+        return self.delay if self.delay is not None else Delay("uniform", self.delay_max)
+
+    @property
+    def max_delay(self) -> int:
+        """Largest message age a delay can produce [steps] (the env keeps this many past measurements)."""
+        return self.delay_model.max_steps
+
+    @property
     def active(self) -> bool:
-        return self.delay_max > 0 or self.drop_prob > 0 or any(v > 0 for v in self.noise_std)
+        return self.max_delay > 0 or self.drop_prob > 0 or any(v > 0 for v in self.noise_std)
 
 
 @dataclass(frozen=True)
@@ -711,6 +767,16 @@ class Scenario:
     def num_robots(self) -> int:
         """Number of followers M."""
         return self.formation.num_robots
+
+    @property
+    def reference_mode(self) -> str:
+        """``formation.reference`` resolved: as given, else ``"slot"`` on a curved reference (``arc`` with a
+        non-zero yaw rate, ``waypoints``) and ``"leader"`` on a straight one."""
+        if self.formation.reference is not None:
+            return self.formation.reference
+        ref = self.reference
+        curved = ref.kind == "waypoints" or (ref.kind == "arc" and ref.yaw_rate != 0.0)
+        return "slot" if curved else "leader"
 
     @property
     def num_steps(self) -> int:
@@ -849,10 +915,61 @@ def from_dict(data: dict) -> Scenario:
     if "obstacles" in data and isinstance(data["obstacles"], list):
         _items("obstacles", data["obstacles"], MAX_OBSTACLES)
         data["obstacles"] = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(data["obstacles"])]
+        if any(isinstance(o, dict) and "along" in o for o in data["obstacles"]):
+            data["obstacles"] = _place_on_path(data)
     return _build(Scenario, data, "")
 
 
 GRAPH_KINDS = ("paper", "chain", "star", "knn")
+
+
+MAX_ALONG_STEPS = 2_000_000
+"""Plan steps integrated to place a path-relative obstacle (arc length / (v_r dt)); larger needs a coarser dt."""
+
+
+def _place_on_path(data: dict) -> list:
+    """Resolve ``{along, lateral, radius}`` obstacles into centres on the scenario's reference path.
+
+    ``along`` is the arc length [m] travelled by the leader from its start, ``lateral`` the offset [m] to
+    the left of the path's heading there (negative: right). The path is the scenario's own plan (its dt, so
+    a waypoint path is the one the env follows), interpolated linearly between steps.
+    """
+    ref = data.get("reference", {})
+    ref = _convert(Reference, to_dict(ref) if dataclasses.is_dataclass(ref) else ref, "reference")
+    dt = _real("dt", data.get("dt", 0.05), *DT_RANGE, "s")
+    out, wanted = [], []
+    for i, o in enumerate(data["obstacles"]):
+        if not (isinstance(o, dict) and "along" in o):
+            out.append(o)
+            continue
+        path = f"obstacles[{i}]"
+        extra = set(o) - {"along", "lateral", "radius"}
+        if extra:
+            _fail(f"{path}.{sorted(extra)[0]}", "unknown key of a path-relative obstacle "
+                                                "(expected along, lateral, radius; 'center' is the alternative)")
+        along = _real(f"{path}.along", o["along"], 0.0, MAX_COORD, "m")
+        lateral = _real(f"{path}.lateral", o.get("lateral", 0.0), -MAX_COORD, MAX_COORD, "m")
+        if "radius" not in o:
+            _fail(f"{path}.radius", "missing (required)")
+        wanted.append((len(out), along, lateral))
+        out.append({"center": None, "radius": o["radius"]})
+    if ref.speed <= 0:
+        _fail("reference.speed", "must be > 0 to place obstacles by arc length ('along')")
+    s_max = max(a for _, a, _ in wanted)
+    steps = int(math.ceil(s_max / (ref.speed * dt))) + 1
+    if steps > MAX_ALONG_STEPS:
+        _fail("obstacles", f"'along' = {s_max:g} m needs {steps:,} plan steps of dt = {dt:g} s "
+                           f"(at most {MAX_ALONG_STEPS:,}); use a larger dt or a shorter distance")
+    q, _ = ref.plan(dt, steps)
+    arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(q[:, :2], axis=0).T))))
+    for idx, along, lateral in wanted:
+        k = min(int(np.searchsorted(arc, along, side="right")) - 1, len(arc) - 2)
+        seg = arc[k + 1] - arc[k]
+        t = 0.0 if seg <= 0 else (along - arc[k]) / seg
+        p = q[k, :2] + t * (q[k + 1, :2] - q[k, :2])
+        th = q[k, 2] + t * _wrap(q[k + 1, 2] - q[k, 2])
+        out[idx]["center"] = [float(p[0] - lateral * math.sin(th)), float(p[1] + lateral * math.cos(th))]
+    return out
 
 
 def _expand_formation(f: dict) -> dict:
@@ -1026,8 +1143,10 @@ def make_scenario(
     lateral_spacing: float = 2.0,
     longitudinal_spacing: float = 1.0,
     obstacles: Sequence[tuple[float, float, float]] = (),
+    path_obstacles: Sequence[tuple[float, float, float]] = (),
     reference: Reference | dict | None = None,
     initial: InitialCondition | dict | None = None,
+    formation_reference: str | None = None,
     **overrides: Any,
 ) -> Scenario:
     """A formation of any size: ``columns`` files x ceil(M / columns) rows (spec §2.3).
@@ -1039,6 +1158,9 @@ def make_scenario(
         columns: files in the formation.
         lateral_spacing, longitudinal_spacing: slot spacing [m].
         obstacles: (x, y, radius) triples [m].
+        path_obstacles: (along, lateral, radius) triples [m], placed relative to the reference path: ``along``
+            its arc length from the leader's start, ``lateral`` to the left of it (any reference kind).
+        formation_reference: ``formation.reference`` (``"slot"``, ``"leader"``; None: by curvature).
         reference: a :class:`Reference` or a dict of its fields (default: straight line from (-8, 1)).
         initial: an :class:`InitialCondition` or dict (default: seeded random start).
         **overrides: any other :class:`Scenario` field (``dt``, ``duration``, ``imperfections``...).
@@ -1051,17 +1173,25 @@ def make_scenario(
     _positive("lateral_spacing", lateral_spacing)
     _positive("longitudinal_spacing", longitudinal_spacing)
     _items("obstacles", obstacles, MAX_OBSTACLES)
+    _items("path_obstacles", path_obstacles, MAX_OBSTACLES)
     offsets = column_offsets(num_robots, lateral_spacing, longitudinal_spacing, columns)
     if graph == "knn":
         edges, pin = knn_edges(np.asarray(offsets, dtype=float), k)
     else:
         edges, pin = column_edges(num_robots, graph, columns, path="graph")
+    obst = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)]
+    for i, o in enumerate(path_obstacles):
+        if not isinstance(o, (tuple, list, np.ndarray)) or len(o) != 3:
+            _fail(f"path_obstacles[{i}]", f"expected (along, lateral, radius), got {_show(o)}")
+        obst.append({"along": o[0], "lateral": o[1], "radius": o[2]})
     data: dict[str, Any] = {
         "name": name or f"formation_{num_robots}",
         "formation": {"offsets": offsets, "edges": EdgeList.parse(edges, "formation.edges"),
                       "pinning": tuple(pin.tolist())},
-        "obstacles": [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)],
+        "obstacles": obst,
     }
+    if formation_reference is not None:
+        data["formation"]["reference"] = formation_reference
     if reference is not None:
         data["reference"] = to_dict(reference) if dataclasses.is_dataclass(reference) else dict(reference)
     if initial is not None:

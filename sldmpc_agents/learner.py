@@ -79,6 +79,10 @@ class StepContext:
         k: step index. pose: (M, 4) own measured poses. error: (M, 4) own errors e_i(k).
         leader_pos: (M, 2) leader position as received by each pinned robot (rows of unpinned robots unused).
         plan: (N + 1, 4) leader plan from k (heading and speed known to all).
+        targets: (N + 1, M, 2) each robot's heading and speed targets per stage (``model.target_window``),
+            or None for the leader's (``plan[:, 2:4]``, the paper's eq. 23).
+        feedforward: (N, M, 2) the slot inputs (a*, omega*) per stage added to the policy's output under the slot
+            reference (``model.target_inputs_window``), or None (the paper's policy, no feedforward).
     """
 
     k: int
@@ -86,6 +90,13 @@ class StepContext:
     error: np.ndarray
     leader_pos: np.ndarray
     plan: np.ndarray
+    targets: np.ndarray | None = None
+    feedforward: np.ndarray | None = None
+
+
+def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
+    """The feedforward of stage l (None without one)."""
+    return None if ctx.feedforward is None else ctx.feedforward[min(l, len(ctx.feedforward) - 1)]
 
 
 class TeamLearner:
@@ -201,7 +212,8 @@ class TeamLearner:
 
     def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
                backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None,
-               features: np.ndarray | None = None, raw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               features: np.ndarray | None = None, raw: bool = False, ff: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """u = sat(W_aᵀ σ_a + L̂ ∇B + W_oᵀ φ) (eq. 19 plus the relative features) and σ_a. ``backup = (alpha
         (M,), brake (M,) bool)`` scales the formation term of some robots and makes others brake (the guard's
         last resorts; needs the poses q). ``raw`` also returns the unsaturated ũ: (u, σ_a, ũ)."""
@@ -213,6 +225,8 @@ class TeamLearner:
         pre = learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
         if features is not None:
             pre += np.matmul(features[:, None, :], w.obstacle)[:, 0, :]
+        if ff is not None:       # slot reference: the input that keeps the robot in its slot, a constant
+            pre = pre + ff
         u = self.model.saturate(pre)
         if backup is not None and backup[1].any():
             brake = backup[1]
@@ -236,7 +250,8 @@ class TeamLearner:
             q1 = self.model.predict(q, u)
             qr1 = ctx.plan[l + 1]
             pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
-            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1)
+            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1,
+                                            targets=None if ctx.targets is None else ctx.targets[l + 1])
             return q1, x1
         dr, spr = self._stage_offsets(ctx)
         dt = self.model.dt
@@ -254,8 +269,12 @@ class TeamLearner:
         x1 = np.empty_like(q)
         x1[:, 0] = c1 * eps[:, 0] + s1 * eps[:, 1]
         x1[:, 1] = c1 * eps[:, 1] - s1 * eps[:, 0]
-        x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
-        x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
+        if ctx.targets is None:
+            x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
+            x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
+        else:
+            x1[:, 2] = (ctx.targets[l + 1, :, 0] - th1 + np.pi) % (2.0 * np.pi) - np.pi
+            x1[:, 3] = ctx.targets[l + 1, :, 1] - q1[:, 3]
         return q1, x1
 
     def _stage_offsets(self, ctx: StepContext) -> tuple[np.ndarray, np.ndarray]:
@@ -286,7 +305,8 @@ class TeamLearner:
         xn, bar = self._stage0(ctx)
         worst = np.full(self.m, np.inf)
         for l in range(self.horizon):
-            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features)
+            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features,
+                               ff=_ff(ctx, l))
             q, x = self._predict(q, u, ctx, l)
             xn = self._neigh(x)
             bar = self._barrier(q, x, ctx.plan[l + 1])
@@ -352,7 +372,7 @@ class TeamLearner:
         ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
-            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features)
+            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features, ff=_ff(ctx, l))
             q1, x1 = self._predict(q, u, ctx, l)
             xn1 = self._neigh(x1)
             bar1 = self._barrier(q1, x1, ctx.plan[l + 1])
@@ -374,7 +394,8 @@ class TeamLearner:
                 grad[:, 0] = 2.0 * px1 + (mu * bar1.grad_x if cfg.barrier_policy else 0.0)
             # costates λ_{j->i}: own block plus the blocks sent back by the robots that listen to i
             lam = grad[:, 0] + self.net.scatter_sum(grad[:, 1:]) if self.nb > 1 else grad[:, 0]
-            r_bar = xn * xn @ self.q_pad + u * u @ self.r + c_bar * bar.value
+            du = u if ctx.feedforward is None else u - _ff(ctx, l)        # slot reference: ||u - u*||_R
+            r_bar = xn * xn @ self.q_pad + du * du @ self.r + c_bar * bar.value
             eps_c = r_bar + j_next - j_now
             # desired control (20): g_iᵀ λ with g_i = Δt [[0, e_y], [0, −e_x], [0, −1], [−1, 0]]
             ud[:, 0] = -dt * lam[:, 3]
@@ -488,5 +509,5 @@ class TeamLearner:
         if self._plan_u is not None:          # the guard's conflict plan for this step
             return self._plan_u.copy()
         w = self.w if self._step_weights is None else self._step_weights
-        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features)
+        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features, ff=_ff(ctx, 0))
         return u
