@@ -103,6 +103,12 @@ class FormationVectorEnv(VectorEnv):
         if scn.imperfections.active:
             raise ScenarioError("scenario field 'imperfections': FormationVectorEnv simulates perfect sensing "
                                 "only; turn imperfections off or use FormationEnv")
+        if self.model.reference_mode != "leader":
+            # the batched error below is eq. 23's (every robot tracks theta_r, v_r); the slot targets of a curved
+            # reference are not batched yet, and a silent leader-mode error would train on wrong targets
+            raise ScenarioError("scenario field 'formation.reference': FormationVectorEnv implements the "
+                                f"'leader' reference only, this scenario resolves to {self.model.reference_mode!r}; "
+                                "set formation.reference = 'leader' or use FormationEnv")
         if m > _DENSE_MAX:
             raise ScenarioError(f"scenario field 'formation.offsets': FormationVectorEnv handles at most "
                                 f"{_DENSE_MAX} robots, got {m}; use FormationEnv")

@@ -16,6 +16,8 @@ SCENARIOS = [
     (fe.make_scenario(5, obstacles=[(-4.0, 0.5, 0.3), (3.0, -1.0, 0.4)], terminate_on_collision=True), {}),
     (fe.make_scenario(3, lateral_spacing=0.45, longitudinal_spacing=0.45,
                       initial={"min_robot_distance": 0.3, "lateral_spread": 0.3, "lag_spread": 0.3}), {}),
+    # a curve under the paper's (leader) reference: the reference plan varies per step
+    (fe.make_scenario(4, reference={"kind": "arc", "yaw_rate": 0.1}, formation_reference="leader"), {}),
 ]
 
 
@@ -97,6 +99,8 @@ def test_same_seed_same_result_and_sync_mode_still_available():
 def test_bad_input_is_refused_with_a_clear_error():
     with pytest.raises(fe.ScenarioError, match="imperfections"):
         FormationVectorEnv(2, imperfections={"delay_max": 2})
+    with pytest.raises(fe.ScenarioError, match="formation.reference"):    # a curve resolves to slot targets
+        FormationVectorEnv(2, scenario=fe.make_scenario(4, reference={"kind": "arc", "yaw_rate": 0.1}))
     with pytest.raises(ValueError, match="num_envs"):
         FormationVectorEnv(0)
     with pytest.raises(ValueError, match="autoreset_mode"):
