@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml
 	  echo "torch: the pin resolves to a CUDA build; installing $(TORCH)+cpu from $(TORCH_CPU_INDEX)"; \
 	  $(BIN)/pip install --quiet "$(TORCH)+cpu" --extra-index-url $(TORCH_CPU_INDEX); \
 	fi
-	$(BIN)/pip install --quiet -e ".[baselines,dev]"
+	$(BIN)/pip install --quiet -e ".[baselines,dev,cluster]"
 	touch $(STAMP)
 
 setup: $(STAMP)
