@@ -114,6 +114,10 @@ class SLDMPCConfig:
     """Guard: barrier weight μ of the conflict plan's cost (large: the plan is about getting apart first)."""
     yield_yaw_rate: float = 1.0
     """Yaw rate [rad/s] of a robot that yields to a robot in front of it (it brakes and steps aside to pass)."""
+    learn_near_constraints: bool = False
+    """Descent learner: only robots with an obstacle or robot within feature range somewhere on their predicted
+    horizon learn; the others run u⁰ (their actor rows are restored). Trades closed-loop cost for settling into
+    the slots (README, "Scenario families"); needs ``obstacle_features`` and ``barrier_policy``."""
     reset_to_initial: bool = True
     """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
     (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""
@@ -141,6 +145,9 @@ class SLDMPCConfig:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not self.gain_step_scale >= 0 or not self.descent_tolerance >= 0:
             raise ValueError("SLDMPCConfig.gain_step_scale and descent_tolerance must be >= 0")
+        if self.learn_near_constraints and not (self.obstacle_features and self.barrier_policy):
+            raise ValueError("SLDMPCConfig.learn_near_constraints needs obstacle_features=True and "
+                             "barrier_policy=True (it decides from the relative features)")
         if self.quiet_steps < 0:
             raise ValueError(f"SLDMPCConfig.quiet_steps must be >= 0, got {self.quiet_steps!r}")
         if self.descent_iterations < 1:

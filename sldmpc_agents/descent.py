@@ -75,6 +75,7 @@ class DescentLearner(TeamLearner):
         self._last_plan: tuple[int, np.ndarray] | None = None
         self._adam: list | None = None
         self._converged, self._converged_count, self._quiet, self._last_total = False, 0, 0, np.inf
+        self._frozen_rows: np.ndarray | None = None     # robots held at u⁰ this step (learn_near_constraints)
         self.valid_actor = np.concatenate((self.valid, self.valid), axis=1)     # real rows of W_a (M, 2n)
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every control step that learned (after = before when no update was
@@ -250,6 +251,8 @@ class DescentLearner(TeamLearner):
         scale = np.where(den > 0, np.maximum(num, 0.0) / np.where(den > 0, den, 1.0), 0.0)
         peak = np.abs(pred).max(axis=(0, 2)) * scale
         scale *= np.minimum(1.0, self.trust / np.maximum(peak, 1e-12))
+        if self._frozen_rows is not None:
+            scale = np.where(self._frozen_rows, 0.0, scale)
         step = Weights(d_actor * scale[:, None, None], d_gain * scale[:, None, None], np.zeros(0), np.zeros(0),
                        np.zeros(0), d_obs * scale[:, None, None])
         pred *= scale[None, :, None]
@@ -297,6 +300,25 @@ class DescentLearner(TeamLearner):
             self.log.append((ctx.k, ro.total, ro.total))
             return
         self._quiet = 0
+        self._frozen_rows = None
+        if learning and cfg.learn_near_constraints and self._features:
+            # Away from constraints the learned correction buys little and biases the formation's slow mode (a
+            # chain settles slowly into its slots); robots with nothing in feature range over the horizon run u⁰.
+            near = np.zeros(len(ro.cost), dtype=bool)
+            for b in ro.bars:
+                if b.features is not None:
+                    near |= b.features.any(axis=1)
+            far = ~near
+            self._frozen_rows = far
+            w0 = self.initial
+            if far.any() and not (np.array_equal(self.w.actor[far], w0.actor[far])
+                                  and np.array_equal(self.w.gain[far], w0.gain[far])
+                                  and not self.w.obstacle[far].any()):
+                self.w.restore_rows(w0, far, actor_only=True)
+                ro = self.rollout(ctx, record=True)
+                base_safe = self._safe(ro.margins, now)
+            if far.all():
+                learning = False
         if learning and cfg.reset_to_initial and not self._at_initial():
             # u⁰ is a policy too: when it predicts a cheaper safe horizon than the learned one, start from it
             w0 = self._u0_weights()
