@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 from formation_env.registry import ControllerError, ControllerSpec
 
-__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_PAPER", "SLDMPC_SHIELDED", "SLDMPC_SPEC", "SLDMPC_U0"]
+__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_NEAR", "SLDMPC_PAPER", "SLDMPC_SHIELDED", "SLDMPC_SPEC", "SLDMPC_U0"]
 
 
 def _controller_module():
@@ -90,6 +90,13 @@ def build_u0(env, options: Mapping[str, Any]):
     return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learner="none"), mode="online", **seed)
 
 
+def build_near(env, options: Mapping[str, Any]):
+    """SL-DMPC online whose robots learn only near constraints and run u⁰ elsewhere (``learn_near_constraints``)."""
+    mod = _controller_module()
+    seed = {"seed": options["seed"]} if "seed" in options else {}
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learn_near_constraints=True), mode="online", **seed)
+
+
 def build_paper(env, options: Mapping[str, Any]):
     """SL-DMPC with the paper-literal learner (value critic, actor regressed on eq. 20's desired control)."""
     mod = _controller_module()
@@ -100,6 +107,11 @@ def build_paper(env, options: Mapping[str, Any]):
 SLDMPC_U0 = ControllerSpec(
     "sldmpc-u0", build_u0, help="SL-DMPC's initial policy u⁰ with the same guard and no learning (what learning "
     "adds)", modes=("online",), learner=True, label=lambda ctrl, options: "u⁰ + guard")
+
+SLDMPC_NEAR = ControllerSpec(
+    "sldmpc-near", build_near, help="SL-DMPC online learning only near obstacles and robots, u⁰ elsewhere "
+    "(settles into the slots; higher closed-loop cost than sldmpc)", modes=("online",), learner=True,
+    label=lambda ctrl, options: "learns near constraints")
 
 SLDMPC_PAPER = ControllerSpec(
     "sldmpc-paper", build_paper, help="SL-DMPC with the paper-literal actor-critic update (eqs. 14-21), for "

@@ -200,6 +200,7 @@ def test_registry_has_the_reference_controllers():
     u0 = registry.build("sldmpc-u0", env, {}).controller
     paper = registry.build("sldmpc-paper", env, {}).controller
     assert u0.config.learner == "none" and paper.config.learner == "paper"
+    assert registry.build("sldmpc-near", env, {}).controller.config.learn_near_constraints
     assert "shielded" in registry.get("sldmpc").modes and registry.get("sldmpc-shielded").policy == "required"
 
 
