@@ -32,7 +32,8 @@ seeded ones (spec §7's "deterministic start and seeds 0-9"). Controllers that d
 Files written into ``out``:
 
 * ``results.csv``: one row per run (controller, seed, mode, every scalar metric, compute statistics,
-  divergence, and the scalar entries of the controller's ``stats()`` as ``stats_*``);
+  divergence, and the scalar entries of the controller's ``stats()`` as ``stats_*``), rewritten (atomically)
+  as runs finish, so a stopped comparison keeps what it did;
 * ``results.md``: the settings, per-controller tables (mean ± std over runs, worst case in brackets for
   the safety columns), the learners' divergence table and the AC10 / AC13 checks of spec §7;
 * ``compare_trajectories.png`` (:func:`formation_env.plotting.plot_compare_trajectories` of the first run),
@@ -619,18 +620,23 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
         from tqdm.auto import tqdm
         bar = tqdm(total=len(tasks), desc="compare", unit="run")
     t_start = time.perf_counter()
+    csv_path = out / "results.csv"
+
+    def finished(i: int, res) -> None:
+        results[i] = res
+        # partial results (finished runs, task order) so a stopped comparison keeps what it did
+        _write_csv(csv_path, [_csv_row(r[0]) for r in results if r is not None])
+        if bar is not None:
+            bar.update(1)
+
     if backend is not None:
         for i, res in backend.map(_run_task, tasks):
-            results[i] = res
-            if bar is not None:
-                bar.update(1)
+            finished(i, res)
     elif workers == 1:
         for i, t in enumerate(tasks):
             if bar is not None:
                 bar.set_postfix_str(f"{t[1]} seed {t[2].label}")
-            results[i] = _run_task(t)
-            if bar is not None:
-                bar.update(1)
+            finished(i, _run_task(t))
     else:
         # Workers inherit the environment at spawn, before they import numpy: one BLAS/OpenMP thread each.
         saved = {v: os.environ.get(v) for v in SINGLE_THREAD_VARS}
@@ -640,9 +646,7 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
                 futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
                 for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    if bar is not None:
-                        bar.update(1)
+                    finished(futures[fut], fut.result())
         finally:
             for v, val in saved.items():
                 if val is None:

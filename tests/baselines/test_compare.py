@@ -288,3 +288,22 @@ def test_parallel_workers_give_the_serial_trajectories(comparison, tmp_path):
         for label in ("0", "1"):
             np.testing.assert_array_equal(par.trajectories[name][label].poses, serial.trajectories[name][label].poses)
     assert "PARALLEL: 2 worker processes" in par.markdown
+
+
+def test_a_stopped_comparison_keeps_the_runs_it_finished(tmp_path, monkeypatch):
+    """results.csv is rewritten as runs finish: when the third run fails, the first two are on disk."""
+    import baselines.compare as cmp
+    real, calls = cmp._run_task, []
+
+    def failing(task):
+        calls.append(task)
+        if len(calls) == 3:
+            raise RuntimeError("worker lost")
+        return real(task)
+
+    monkeypatch.setattr(cmp, "_run_task", failing)
+    with pytest.raises(RuntimeError, match="worker lost"):
+        run_comparison(tiny_scenario(), "lqr", [0, 1, 2], tmp_path, steps=5, progress=False)
+    with open(tmp_path / "results.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["controller"], r["seed"]) for r in rows] == [("lqr", "0"), ("lqr", "1")]
