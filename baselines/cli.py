@@ -197,15 +197,18 @@ def _cmd_train_ppo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_compare(args: argparse.Namespace) -> int:
+def _controllers_and_seeds(args: argparse.Namespace) -> tuple[list[str], list[int]]:
+    """``--controllers`` and ``--seeds`` of compare / sweep, parsed (a usage error names the flag).
+
+    Fair timings are single-threaded, and the BLAS/OpenMP thread count is read when numpy is first imported:
+    so this sets it first.
+    """
     import os
 
-    # Fair timings are single-threaded; the BLAS/OpenMP thread count is read when numpy is first imported.
     if "numpy" not in sys.modules:
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             os.environ[var] = "1"
-    import formation_env
-    from baselines.compare import CompareOptions, parse_controllers, parse_seeds, run_comparison
+    from baselines.compare import parse_controllers, parse_seeds
 
     try:
         names = parse_controllers(args.controllers)
@@ -215,6 +218,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         seeds = parse_seeds(args.seeds)
     except ValueError as err:
         raise UsageError(f"--seeds: {err}") from None
+    return names, seeds
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    names, seeds = _controllers_and_seeds(args)
+    import formation_env
+    from baselines.compare import CompareOptions, run_comparison
+
     ppo_model = _existing_file(args.ppo_model, "--ppo-model file")
     policy = _existing_file(args.sldmpc_policy, "--sldmpc-policy file")
     if "sldmpc-deployed" in names and policy is None:
@@ -273,22 +284,9 @@ def _add_backend_options(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    import os
-
-    if "numpy" not in sys.modules:
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            os.environ[var] = "1"
-    from baselines.compare import parse_controllers, parse_seeds
+    names, seeds = _controllers_and_seeds(args)
     from baselines.sweep import run_sweep
 
-    try:
-        names = parse_controllers(args.controllers)
-    except ValueError as err:
-        raise UsageError(f"--controllers: {err}") from None
-    try:
-        seeds = parse_seeds(args.seeds)
-    except ValueError as err:
-        raise UsageError(f"--seeds: {err}") from None
     args._sweep = True
     backend = _backend(args)
     try:

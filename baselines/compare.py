@@ -56,12 +56,10 @@ from __future__ import annotations
 import csv
 import io
 import math
-import multiprocessing
 import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
@@ -72,6 +70,8 @@ import formation_env
 from formation_env import registry, report
 from formation_env.evaluation import Trajectory
 from formation_env.runner import make_env, run_episode
+
+from .backends import LocalBackend
 
 __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
            "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
@@ -84,8 +84,6 @@ def controller_names() -> tuple[str, ...]:
     """The registered controller names (:func:`formation_env.registry.controllers`)."""
     return tuple(registry.controllers())
 
-
-SINGLE_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 _START_TEXT = {"random": " (seeded random starts)", "fixed": " (the scenario's own start)",
                "both": " (the scenario's own start, then seeded random starts)"}
@@ -267,14 +265,6 @@ def _run_one(scenario, name: str, run: RunSpec, steps: int | None, options: Comp
 
 def _run_task(args) -> tuple[dict, Trajectory]:
     return _run_one(*args)
-
-
-def _worker_init() -> None:
-    try:
-        import torch
-        torch.set_num_threads(1)
-    except ImportError:  # PPO is optional
-        pass
 
 
 # ---------------------------------------------------------------------------------------------- tables
@@ -629,30 +619,9 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
         if bar is not None:
             bar.update(1)
 
-    if backend is not None:
-        for i, res in backend.map(_run_task, tasks):
-            finished(i, res)
-    elif workers == 1:
-        for i, t in enumerate(tasks):
-            if bar is not None:
-                bar.set_postfix_str(f"{t[1]} seed {t[2].label}")
-            finished(i, _run_task(t))
-    else:
-        # Workers inherit the environment at spawn, before they import numpy: one BLAS/OpenMP thread each.
-        saved = {v: os.environ.get(v) for v in SINGLE_THREAD_VARS}
-        os.environ.update({v: "1" for v in SINGLE_THREAD_VARS})
-        ctx = multiprocessing.get_context("spawn")  # fork after torch/OpenMP initialisation can deadlock
-        try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-                futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
-                for fut in as_completed(futures):
-                    finished(futures[fut], fut.result())
-        finally:
-            for v, val in saved.items():
-                if val is None:
-                    os.environ.pop(v, None)
-                else:
-                    os.environ[v] = val
+    # the local default is the same process pool as --backend local (single-threaded workers, retried runs)
+    for i, res in (backend or LocalBackend(workers)).map(_run_task, tasks):
+        finished(i, res)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t_start

@@ -75,7 +75,6 @@ class DescentLearner(TeamLearner):
         self._last_plan: tuple[int, np.ndarray] | None = None
         self._adam: list | None = None
         self._converged, self._converged_count, self._quiet, self._last_total = False, 0, 0, np.inf
-        self._frozen_rows: np.ndarray | None = None     # robots held at u⁰ this step (learn_near_constraints)
         self.valid_actor = np.concatenate((self.valid, self.valid), axis=1)     # real rows of W_a (M, 2n)
         self.log: list[tuple[int, float, float]] = []
         """(k, J̄_N before, J̄_N after) of every control step that learned (after = before when no update was
@@ -225,9 +224,10 @@ class DescentLearner(TeamLearner):
         return grad
 
     # ------------------------------------------------------------------ the update
-    def _direction(self, ro: Rollout, grad: np.ndarray) -> tuple[Weights, np.ndarray, float]:
+    def _direction(self, ro: Rollout, grad: np.ndarray, frozen: np.ndarray | None = None
+                   ) -> tuple[Weights, np.ndarray, float]:
         """Weight step (as a Weights of increments), its first-order input change (N, M, 2) and the predicted
-        change of J̄_N."""
+        change of J̄_N; ``frozen`` (M,) robots do not move."""
         umax = self.model.u_max
         pre = np.array(ro.pre)                                              # (N, M, 2)
         free = np.abs(pre) < umax                                           # saturated inputs do not move
@@ -251,8 +251,8 @@ class DescentLearner(TeamLearner):
         scale = np.where(den > 0, np.maximum(num, 0.0) / np.where(den > 0, den, 1.0), 0.0)
         peak = np.abs(pred).max(axis=(0, 2)) * scale
         scale *= np.minimum(1.0, self.trust / np.maximum(peak, 1e-12))
-        if self._frozen_rows is not None:
-            scale = np.where(self._frozen_rows, 0.0, scale)
+        if frozen is not None:
+            scale = np.where(frozen, 0.0, scale)
         step = Weights(d_actor * scale[:, None, None], d_gain * scale[:, None, None], np.zeros(0), np.zeros(0),
                        np.zeros(0), d_obs * scale[:, None, None])
         pred *= scale[None, :, None]
@@ -300,7 +300,7 @@ class DescentLearner(TeamLearner):
             self.log.append((ctx.k, ro.total, ro.total))
             return
         self._quiet = 0
-        self._frozen_rows = None
+        far = None
         if learning and cfg.learn_near_constraints and self._features:
             # Away from constraints the learned correction buys little and biases the formation's slow mode (a
             # chain settles slowly into its slots); robots with nothing in feature range over the horizon run u⁰.
@@ -309,12 +309,8 @@ class DescentLearner(TeamLearner):
                 if b.features is not None:
                     near |= b.features.any(axis=1)
             far = ~near
-            self._frozen_rows = far
-            w0 = self.initial
-            if far.any() and not (np.array_equal(self.w.actor[far], w0.actor[far])
-                                  and np.array_equal(self.w.gain[far], w0.gain[far])
-                                  and not self.w.obstacle[far].any()):
-                self.w.restore_rows(w0, far, actor_only=True)
+            if far.any() and not self._at_initial(far):
+                self.w.restore_rows(self.initial, far, actor_only=True)
                 ro = self.rollout(ctx, record=True)
                 base_safe = self._safe(ro.margins, now)
             if far.all():
@@ -331,7 +327,7 @@ class DescentLearner(TeamLearner):
             accepted = None
             before = ro.total
             for _ in range(cfg.descent_iterations):
-                nxt = self._descend(ctx, ro, base_safe, now)
+                nxt = self._descend(ctx, ro, base_safe, now, frozen=far)
                 if nxt is None:
                     break
                 accepted, ro, base_safe = nxt, nxt, True
@@ -450,21 +446,23 @@ class DescentLearner(TeamLearner):
         w0.restore_rows(self.initial, actor_only=True)
         return w0
 
-    def _at_initial(self) -> bool:
-        """Whether the actor is u⁰'s (then u⁰'s prediction is the one just made: no need to repeat it)."""
+    def _at_initial(self, rows: np.ndarray | slice = slice(None)) -> bool:
+        """Whether the actor (of ``rows``) is u⁰'s (then u⁰'s prediction is the one just made: no need to
+        repeat it)."""
         w, w0 = self.w, self.initial
-        return (np.array_equal(w.actor, w0.actor) and np.array_equal(w.gain, w0.gain)
-                and not w.obstacle.any())
+        return (np.array_equal(w.actor[rows], w0.actor[rows]) and np.array_equal(w.gain[rows], w0.gain[rows])
+                and not w.obstacle[rows].any())
 
-    def _descend(self, ctx: StepContext, ro: Rollout, base_safe: bool, now: np.ndarray) -> Rollout | None:
-        """Try a descent step from the weights that produced ``ro``; the accepted candidate's (recorded)
-        rollout, or None (the weights are then unchanged)."""
+    def _descend(self, ctx: StepContext, ro: Rollout, base_safe: bool, now: np.ndarray,
+                 frozen: np.ndarray | None = None) -> Rollout | None:
+        """Try a descent step from the weights that produced ``ro`` (``frozen`` robots keep theirs); the
+        accepted candidate's (recorded) rollout, or None (the weights are then unchanged)."""
         cfg = self.cfg
         if not np.isfinite(ro.total):
             self.stats["nonfinite_events"] += 1
             return None
         grad = self.gradient(ctx, ro, closed_loop=cfg.closed_loop_gradient)
-        step, pred, dj = self._direction(ro, grad)
+        step, pred, dj = self._direction(ro, grad, frozen)
         before = ro.total
         if base_safe and -dj <= cfg.descent_tolerance * (1.0 + before):
             self.stats["descent_converged"] += 1
