@@ -114,10 +114,28 @@ class SLDMPCConfig:
     """Guard: barrier weight μ of the conflict plan's cost (large: the plan is about getting apart first)."""
     yield_yaw_rate: float = 1.0
     """Yaw rate [rad/s] of a robot that yields to a robot in front of it (it brakes and steps aside to pass)."""
-    learn_near_constraints: bool = False
-    """Descent learner: only robots with an obstacle or robot within feature range somewhere on their predicted
-    horizon learn; the others run u⁰ (their actor rows are restored). Trades closed-loop cost for settling into
-    the slots (README, "Scenario families"); needs ``obstacle_features`` and ``barrier_policy``."""
+    detour: bool = True
+    """A robot stalled behind an obstacle shifts its own slot sideways until it has passed it
+    (:mod:`sldmpc_agents.detour`): the policy's attractive and barrier terms otherwise balance there for good."""
+    stall_speed: float = 0.1
+    """Detour: a robot has stalled when its speed along its reference heading stays below this [m/s] for
+    ``stall_time`` with an obstacle between it and its slot within the activation radius and its slot further
+    away than ``stall_error``."""
+    stall_time: float = 1.0
+    """Detour: how long [s] a robot must stand before it is considered stalled."""
+    stall_error: float = 0.3
+    """Detour: the slot distance [m] (estimated from the robot's own error) below which standing is not a stall."""
+    detour_clearance: float = 0.5
+    """Detour: where the shifted lane passes the obstacle, as a fraction of the way from its constraint circle
+    (0) to its activation circle (1)."""
+    detour_timeout: float = 15.0
+    """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
+    learn_near_constraints: bool = True
+    """Descent learner: only robots with an obstacle or robot within feature range (without features: an
+    active barrier) somewhere on their predicted horizon learn; the others run u⁰ (their actor rows are
+    restored). False (``sldmpc-everywhere``) learns everywhere: a lower closed-loop cost on the paper's
+    scenario, but the learned correction slows a chain's settling into its slots (README, "Scenario
+    families")."""
     reset_to_initial: bool = True
     """Descent learner: predict the horizon with u⁰ too at every step and restart from u⁰ when it is cheaper
     (one more rollout per step; keeps weights learned for earlier states from dragging the policy)."""
@@ -138,6 +156,11 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.delta must be in (0, 1), got {self.delta!r}")
         if self.learner not in ("descent", "paper", "none"):
             raise ValueError(f"SLDMPCConfig.learner must be 'descent', 'paper' or 'none', got {self.learner!r}")
+        for name in ("stall_speed", "stall_time", "stall_error", "detour_timeout"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
+                raise ValueError(f"SLDMPCConfig.{name} must be a positive number, got {getattr(self, name)!r}")
+        if not 0 <= self.detour_clearance <= 1:
+            raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
         if not 0 <= self.guard_robot_buffer < 1:
             raise ValueError(f"SLDMPCConfig.guard_robot_buffer must be in [0, 1), got {self.guard_robot_buffer!r}")
         for name in ("feature_range_obstacle", "feature_range_robot", "trust_radius", "trust_radius_max"):
@@ -145,9 +168,6 @@ class SLDMPCConfig:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if not self.gain_step_scale >= 0 or not self.descent_tolerance >= 0:
             raise ValueError("SLDMPCConfig.gain_step_scale and descent_tolerance must be >= 0")
-        if self.learn_near_constraints and not (self.obstacle_features and self.barrier_policy):
-            raise ValueError("SLDMPCConfig.learn_near_constraints needs obstacle_features=True and "
-                             "barrier_policy=True (it decides from the relative features)")
         if self.quiet_steps < 0:
             raise ValueError(f"SLDMPCConfig.quiet_steps must be >= 0, got {self.quiet_steps!r}")
         if self.descent_iterations < 1:

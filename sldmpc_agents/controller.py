@@ -24,6 +24,7 @@ from formation_env.report import atomic_paths
 
 from .config import SLDMPCConfig
 from .descent import DescentLearner
+from .detour import Detour
 from .learner import StepContext, Weights
 from .network import Network
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
@@ -60,6 +61,7 @@ class SLDMPC:
         self.network = Network(model.graph, model.observation.max_robots)
         self.network.set_sensing_radius(model.constraints.sensing_radius)
         self.learner = DescentLearner(model, self.config, self.network, weights, np.random.default_rng(seed))
+        self.detour = Detour(model, self.config)
         self._k = 0
         self.weight_history: list[dict[str, float]] = []
 
@@ -72,6 +74,7 @@ class SLDMPC:
         """Use another scenario's model with the same graph (a new training episode: other obstacles)."""
         self.model = model
         self.learner.set_model(model)
+        self.detour.set_model(model)
 
     @property
     def weights(self) -> Weights:
@@ -83,6 +86,7 @@ class SLDMPC:
         self._k = 0
         self.learner._terminal = None
         self.network.reset_counts()
+        self.detour.reset()
         self.weight_history = []
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -103,7 +107,22 @@ class SLDMPC:
         if self.model.reference_mode == "slot":   # each robot tracks its own slot's heading and speed
             targets = self.model.target_window(self._k, len(plan) - 1)
             ff = self.model.target_inputs_window(self._k, max(len(plan) - 1, 1))
-        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff)
+        ref_heading = np.broadcast_to(plan[:, None, 2], (len(plan), len(error))) if targets is None \
+            else targets[..., 0]
+        shift = self.detour.shifts(ob.pose, error, ref_heading[0])
+        slot_shift = None
+        if shift is not None:
+            # own error term η_i(p*_i − p_i) with the slot moved by the shift (turning with the reference)
+            eta = self.model.graph.eta[:, None]
+            rot = ref_heading - ref_heading[0]
+            c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
+            slot_shift = eta * np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
+                                              axis=-1)
+            th = ob.pose[:, 2]
+            error = error.copy()
+            error[:, 0] += np.cos(th) * slot_shift[0, :, 0] + np.sin(th) * slot_shift[0, :, 1]
+            error[:, 1] += np.cos(th) * slot_shift[0, :, 1] - np.sin(th) * slot_shift[0, :, 0]
+        ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff, slot_shift)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":
             self.learner.train_step(ctx)
@@ -137,6 +156,7 @@ class SLDMPC:
 
     def stats(self) -> dict:
         s = dict(self.learner.stats)
+        s.update(self.detour.stats)
         s.update({f"max_abs_{k}": v for k, v in self.learner.w.max_abs().items()})
         s["weights_finite"] = self.learner.w.finite()
         steps = max(self._k, 1)

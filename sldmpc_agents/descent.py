@@ -301,13 +301,13 @@ class DescentLearner(TeamLearner):
             return
         self._quiet = 0
         far = None
-        if learning and cfg.learn_near_constraints and self._features:
+        if learning and cfg.learn_near_constraints:
             # Away from constraints the learned correction buys little and biases the formation's slow mode (a
-            # chain settles slowly into its slots); robots with nothing in feature range over the horizon run u⁰.
+            # chain settles slowly into its slots); robots with nothing in feature range (without features:
+            # no active barrier) over the horizon run u⁰.
             near = np.zeros(len(ro.cost), dtype=bool)
             for b in ro.bars:
-                if b.features is not None:
-                    near |= b.features.any(axis=1)
+                near |= b.features.any(axis=1) if b.features is not None else b.value > 0
             far = ~near
             if far.any() and not self._at_initial(far):
                 self.w.restore_rows(self.initial, far, actor_only=True)

@@ -83,6 +83,8 @@ class StepContext:
             or None for the leader's (``plan[:, 2:4]``, the paper's eq. 23).
         feedforward: (N, M, 2) the slot inputs (a*, omega*) per stage added to the policy's output under the slot
             reference (``model.target_inputs_window``), or None (the paper's policy, no feedforward).
+        slot_shift: (N + 1, M, 2) world-frame offsets added to each robot's own error term η_i(p*_i − p_i)
+            per stage — a detour's lateral shift of its slot (:mod:`sldmpc_agents.detour`) — or None.
     """
 
     k: int
@@ -92,6 +94,7 @@ class StepContext:
     plan: np.ndarray
     targets: np.ndarray | None = None
     feedforward: np.ndarray | None = None
+    slot_shift: np.ndarray | None = None
 
 
 def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
@@ -252,6 +255,11 @@ class TeamLearner:
             pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
             x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1,
                                             targets=None if ctx.targets is None else ctx.targets[l + 1])
+            if ctx.slot_shift is not None:
+                sh = ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)]
+                c1, s1 = np.cos(q1[:, 2]), np.sin(q1[:, 2])
+                x1[:, 0] += c1 * sh[:, 0] + s1 * sh[:, 1]
+                x1[:, 1] += c1 * sh[:, 1] - s1 * sh[:, 0]
             return q1, x1
         dr, spr = self._stage_offsets(ctx)
         dt = self.model.dt
@@ -265,6 +273,8 @@ class TeamLearner:
         q1[:, 3] = q[:, 3] + dt * u[:, 0]
         y = q1[:, :2] - dr[l + 1]                                   # position minus rotated slot offset
         eps = self.net.neighbor_sum(y) - self._eta_col * y + spr[l + 1]
+        if ctx.slot_shift is not None:
+            eps += ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)]
         c1, s1 = np.cos(th1), np.sin(th1)
         x1 = np.empty_like(q)
         x1[:, 0] = c1 * eps[:, 0] + s1 * eps[:, 1]

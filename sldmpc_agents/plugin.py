@@ -90,11 +90,11 @@ def build_u0(env, options: Mapping[str, Any]):
     return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learner="none"), mode="online", **seed)
 
 
-def build_near(env, options: Mapping[str, Any]):
-    """SL-DMPC online whose robots learn only near constraints and run u⁰ elsewhere (``learn_near_constraints``)."""
+def build_everywhere(env, options: Mapping[str, Any]):
+    """SL-DMPC online whose robots learn at every step, also far from constraints (``learn_near_constraints=False``)."""
     mod = _controller_module()
     seed = {"seed": options["seed"]} if "seed" in options else {}
-    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learn_near_constraints=True), mode="online", **seed)
+    return mod.SLDMPC.from_env(env, config=mod.SLDMPCConfig(learn_near_constraints=False), mode="online", **seed)
 
 
 def build_paper(env, options: Mapping[str, Any]):
@@ -108,10 +108,10 @@ SLDMPC_U0 = ControllerSpec(
     "sldmpc-u0", build_u0, help="SL-DMPC's initial policy u⁰ with the same guard and no learning (what learning "
     "adds)", modes=("online",), learner=True, label=lambda ctrl, options: "u⁰ + guard")
 
-SLDMPC_NEAR = ControllerSpec(
-    "sldmpc-near", build_near, help="SL-DMPC online learning only near obstacles and robots, u⁰ elsewhere "
-    "(settles into the slots; higher closed-loop cost than sldmpc)", modes=("online",), learner=True,
-    label=lambda ctrl, options: "learns near constraints")
+SLDMPC_EVERYWHERE = ControllerSpec(
+    "sldmpc-everywhere", build_everywhere, help="SL-DMPC online learning at every step, also away from obstacles "
+    "and robots (lower closed-loop cost on paper_sim; chains settle slowly into their slots)", modes=("online",),
+    learner=True, label=lambda ctrl, options: "learns everywhere")
 
 SLDMPC_PAPER = ControllerSpec(
     "sldmpc-paper", build_paper, help="SL-DMPC with the paper-literal actor-critic update (eqs. 14-21), for "

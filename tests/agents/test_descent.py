@@ -200,24 +200,26 @@ def test_registry_has_the_reference_controllers():
     u0 = registry.build("sldmpc-u0", env, {}).controller
     paper = registry.build("sldmpc-paper", env, {}).controller
     assert u0.config.learner == "none" and paper.config.learner == "paper"
-    assert registry.build("sldmpc-near", env, {}).controller.config.learn_near_constraints
+    assert registry.build("sldmpc", env, {}).controller.config.learn_near_constraints
+    assert not registry.build("sldmpc-everywhere", env, {}).controller.config.learn_near_constraints
     assert "shielded" in registry.get("sldmpc").modes and registry.get("sldmpc-shielded").policy == "required"
 
 
 def test_learning_near_constraints_only_runs_u0_in_free_space_and_learns_near_obstacles():
-    """``learn_near_constraints``: with nothing in feature range the policy is u⁰'s exactly (the same
-    trajectory as the no-learning controller); near obstacles it still learns, safely."""
+    """``learn_near_constraints`` (the default): with nothing in feature range the policy is u⁰'s exactly (the
+    same trajectory as the no-learning controller), with or without the relative features; near obstacles it
+    still learns, safely."""
     free = formation_env.make_scenario(4, duration=8.0)
     poses = {}
-    for cfg in (SLDMPCConfig(learn_near_constraints=True), SLDMPCConfig(learner="none")):
+    for name, cfg in (("near", SLDMPCConfig()), ("no features", SLDMPCConfig(obstacle_features=False)),
+                      ("u0", SLDMPCConfig(learner="none"))):
         env = formation_env.parallel_env(free)
-        poses[cfg.learner] = rollout(env, SLDMPC.from_env(env, cfg), seed=0).poses
-    np.testing.assert_array_equal(poses["descent"], poses["none"])
+        poses[name] = rollout(env, SLDMPC.from_env(env, cfg), seed=0).poses
+    np.testing.assert_array_equal(poses["near"], poses["u0"])
+    np.testing.assert_array_equal(poses["no features"], poses["u0"])
     env = formation_env.parallel_env("paper_sim", duration=20.0)
-    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learn_near_constraints=True))
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig())
     traj = rollout(env, ctrl, seed=0)
     met = episode_metrics(traj, env.model, scenario="paper_sim", controller="sldmpc", mode="online", seed=0)
     assert ctrl.stats()["descent_accepted"] > 0
     assert met["collisions"] == 0 and met["constraint_violations"] == 0
-    with pytest.raises(ValueError, match="learn_near_constraints"):
-        SLDMPCConfig(learn_near_constraints=True, obstacle_features=False)

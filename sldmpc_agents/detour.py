@@ -1,0 +1,127 @@
+"""Detours: a lateral shift of one robot's slot that takes it around an obstacle it has stalled behind.
+
+The policy u = W_aᵀσ + L̂∇B (eq. 19) is an attractive formation term plus a repulsive barrier term; like every
+potential-field controller it has equilibria where the two cancel — a robot whose slot lies straight behind an
+obstacle on its lane drives up to the barrier and stops there, and, through the neighbour errors of eq. (23),
+the robots that follow it slow down and the formation halts. Learning does not remove such equilibria (the
+horizon, 1 s, is too short to see round the obstacle) and neither does the guard (nothing is predicted to
+violate a constraint: the robot simply stands still).
+
+A robot that has not advanced along its reference (speed along it below ``stall_speed``: standing, creeping,
+turned round) for ``stall_time``, with its slot further than ``stall_error`` away and an obstacle within its
+activation radius between it and its slot, moves its own slot sideways, so that its lane passes that obstacle
+at a clearance between the constraint and activation circles, on the side its slot already lies (else the
+side the robot is on, else its turn preference). Everything downstream then works as usual: the error the policy,
+learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
+dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
+
+Each robot uses only what it knows: its pose, its own error, its slot offset's reference heading and the
+obstacles the env publishes; the shift changes its own error term only (not what its neighbours see).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["Detour"]
+
+
+class Detour:
+    """Per-robot stall detection and lateral slot shifts (see the module docstring).
+
+    Args:
+        model: the env's published :class:`formation_env.FormationModel`.
+        config: the :class:`sldmpc_agents.SLDMPCConfig` (``detour_*`` and ``stall_*`` fields).
+    """
+
+    def __init__(self, model, config) -> None:
+        self.cfg = config
+        self.set_model(model)
+
+    def set_model(self, model) -> None:
+        self.model = model
+        self.reset()
+
+    def reset(self) -> None:
+        m = self.model.num_robots
+        self.count = np.zeros(m, dtype=int)       # consecutive stalled steps
+        self.obstacle = np.full(m, -1)            # the obstacle a robot is going round (-1: none)
+        self.side = np.zeros(m)                   # +1: pass on the left of the reference direction, -1: right
+        self.age = np.zeros(m, dtype=int)         # steps since the detour began
+        self.flipped = np.zeros(m, dtype=bool)
+        self.stats = {"detours": 0, "detour_flips": 0}
+
+    def shifts(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray) -> np.ndarray | None:
+        """Update the stall counters and detours from this step's poses (M, 4), errors (M, 4) and each robot's
+        reference heading (M,); the world-frame shift of each robot's slot (M, 2), or None when no robot is
+        on a detour."""
+        cfg, cons = self.cfg, self.model.constraints
+        if not cfg.detour or cons.num_obstacles == 0:
+            return None
+        eta = self.model.graph.eta
+        p, th, v = pose[:, :2], pose[:, 2], pose[:, 3]
+        c, s = np.cos(th), np.sin(th)
+        exy = error[:, :2] / eta[:, None]
+        # where the robot's slot is, from its own error (exact when its neighbours sit in their slots)
+        slot = p + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1)
+        # not advancing along the reference: standing, creeping, turned round or circling
+        progress = v * np.cos(th - ref_heading)
+        slow = (progress < cfg.stall_speed) & ((np.hypot(exy[:, 0], exy[:, 1]) > cfg.stall_error)
+                                               | (self.obstacle >= 0))
+        rows = np.flatnonzero(slow)
+        stalled = np.zeros(len(p), dtype=bool)
+        blocker = np.full(len(p), -1)
+        if len(rows):
+            # an obstacle within its activation radius on the robot's side towards its slot
+            d = cons.obstacle_centers[None] - p[rows, None]                        # (R, K, 2)
+            dist = np.hypot(d[..., 0], d[..., 1])
+            to_slot = slot[rows] - p[rows]
+            front = (d * to_slot[:, None, :]).sum(-1) > 0.0
+            near = front & (dist < cons.obstacle_activation_radii[None])
+            gap = np.where(near, dist - cons.obstacle_constraint_radii[None], np.inf)
+            k = gap.argmin(axis=1)
+            has = np.isfinite(gap[np.arange(len(rows)), k])
+            stalled[rows[has]] = True
+            blocker[rows[has]] = k[has]
+        self.count = np.where(stalled, self.count + 1, 0)
+        steps = max(int(round(cfg.stall_time / self.model.dt)), 1)
+        trig = self.count >= steps
+        if trig.any():
+            start = trig & (self.obstacle < 0)
+            again = trig & (self.obstacle >= 0)
+            if start.any():
+                idx = np.flatnonzero(start)
+                k = blocker[idx]
+                o = cons.obstacle_centers[k]
+                n = np.stack((-np.sin(ref_heading[idx]), np.cos(ref_heading[idx])), axis=1)
+                lane = ((slot[idx] - o) * n).sum(1)
+                own = ((p[idx] - o) * n).sum(1)
+                pref = np.asarray(self.model.turn_preference, float)[idx]
+                side = np.where(np.abs(lane) > 0.05, np.sign(lane), np.where(np.abs(own) > 0.05, np.sign(own), pref))
+                self.obstacle[idx], self.side[idx], self.age[idx], self.flipped[idx] = k, side, 0, False
+                self.stats["detours"] += len(idx)
+            if again.any():
+                flip = again & ~self.flipped
+                self.side = np.where(flip, -self.side, self.side)
+                self.flipped |= flip
+                self.stats["detour_flips"] += int(flip.sum())
+                self.obstacle[again & ~flip] = -1             # both sides tried: start afresh at the next stall
+            self.count[trig] = 0
+        on = self.obstacle >= 0
+        if not on.any():
+            return None
+        idx = np.flatnonzero(on)
+        k = self.obstacle[idx]
+        o = cons.obstacle_centers[k]
+        t = np.stack((np.cos(ref_heading[idx]), np.sin(ref_heading[idx])), axis=1)
+        n = np.stack((-t[:, 1], t[:, 0]), axis=1)
+        self.age[idx] += 1
+        passed = ((o - p[idx]) * t).sum(1) < -cons.obstacle_constraint_radii[k]
+        done = passed | (self.age[idx] > int(round(cfg.detour_timeout / self.model.dt)))
+        self.obstacle[idx[done]] = -1
+        r_c, r_a = cons.obstacle_constraint_radii[k], cons.obstacle_activation_radii[k]
+        target = self.side[idx] * (r_c + cfg.detour_clearance * (r_a - r_c))   # the lane's offset from o
+        lateral = np.where(done, 0.0, ((o - slot[idx]) * n).sum(1) + target)
+        out = np.zeros_like(p)
+        out[idx] = lateral[:, None] * n
+        return out if out.any() else None

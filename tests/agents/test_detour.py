@@ -1,0 +1,113 @@
+"""Detours (sldmpc_agents/detour.py): a robot stalled behind an obstacle shifts its own slot sideways, passes,
+and drops the shift; moving robots and robots with nothing in the way are left alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env import families
+from formation_env.runner import run_episode
+from sldmpc_agents.controller import SLDMPCConfig
+from sldmpc_agents.detour import Detour
+
+
+def _model(obstacles):
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=2, columns=2, obstacles=obstacles))
+    env.reset(seed=0)
+    return env.model
+
+
+def _error(model, pose, slot):
+    """The error e_i a robot at ``pose`` with its slot at ``slot`` (neighbours in theirs) observes."""
+    d = model.graph.eta[:, None] * (slot - pose[:, :2])
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    e = np.zeros((len(pose), 4))
+    e[:, 0] = c * d[:, 0] + s * d[:, 1]
+    e[:, 1] = c * d[:, 1] - s * d[:, 0]
+    return e
+
+
+def test_a_robot_standing_behind_an_obstacle_shifts_its_lane_past_it_and_drops_the_shift_once_past():
+    model = _model([(3.0, 1.1, 0.4)])
+    cfg = SLDMPCConfig()
+    det = Detour(model, cfg)
+    pose = np.array([[2.0, 1.0, 0.0, 0.0], [2.0, -1.0, 0.0, 0.0]])    # robot 2: nothing in its way
+    slot = np.array([[20.0, 1.0], [20.0, -1.0]])
+    heading = np.zeros(2)
+    steps = int(round(cfg.stall_time / model.dt))
+    for _ in range(steps - 1):
+        assert det.shifts(pose, _error(model, pose, slot), heading) is None
+    shift = det.shifts(pose, _error(model, pose, slot), heading)
+    assert shift is not None and det.stats["detours"] == 1
+    assert not shift[1].any()                                          # only the stalled robot moves its slot
+    # its lane passes the obstacle on the side its slot lies (right of the centre: slot y 1.0 < 1.1), between
+    # the constraint and activation circles, and purely sideways
+    cons = model.constraints
+    lane = slot[0, 1] + shift[0, 1]
+    gap = 1.1 - lane
+    assert shift[0, 0] == 0.0 and gap > 0
+    assert cons.obstacle_constraint_radii[0] < gap < cons.obstacle_activation_radii[0]
+    # the robot moves on: the shift stays while the obstacle is ahead ...
+    pose[0, 3] = 1.0
+    assert det.shifts(pose, _error(model, pose, slot), heading) is not None
+    # ... and is dropped once it is behind
+    pose[0, 0] = 4.0
+    assert det.shifts(pose, _error(model, pose, slot), heading) is None
+    assert det.stats == {"detours": 1, "detour_flips": 0}
+
+
+def test_moving_robots_near_slots_and_free_space_never_detour():
+    model = _model([(3.0, 1.1, 0.4)])
+    cfg = SLDMPCConfig()
+    det = Detour(model, cfg)
+    heading = np.zeros(2)
+    cases = [
+        (np.array([[2.0, 1.0, 0.0, 0.8], [2.0, -1.0, 0.0, 0.8]]), np.array([[20.0, 1.0], [20.0, -1.0]])),  # moving
+        (np.array([[2.0, 1.0, 0.0, 0.0], [2.0, -1.0, 0.0, 0.0]]), np.array([[2.1, 1.0], [2.1, -1.0]])),    # in slot
+        (np.array([[4.0, 1.0, 0.0, 0.0], [4.0, -1.0, 0.0, 0.0]]), np.array([[20.0, 1.0], [20.0, -1.0]])),  # passed
+    ]
+    for pose, slot in cases:
+        det.reset()
+        for _ in range(3 * int(round(cfg.stall_time / model.dt))):
+            assert det.shifts(pose, _error(model, pose, slot), heading) is None
+    assert det.stats["detours"] == 0
+    assert Detour(model, SLDMPCConfig(detour=False)).shifts(pose, _error(model, pose, slot), heading) is None
+
+
+def test_a_robot_that_stalls_again_on_its_detour_tries_the_other_side():
+    model = _model([(3.0, 1.1, 0.4)])
+    cfg = SLDMPCConfig()
+    det = Detour(model, cfg)
+    pose = np.array([[2.0, 1.0, 0.0, 0.0], [2.0, -1.0, 0.0, 0.0]])
+    slot = np.array([[20.0, 1.0], [20.0, -1.0]])
+    steps = int(round(cfg.stall_time / model.dt))
+    first = [det.shifts(pose, _error(model, pose, slot), np.zeros(2)) for _ in range(steps)][-1]
+    again = [det.shifts(pose, _error(model, pose, slot), np.zeros(2)) for _ in range(steps)][-1]
+    assert det.stats == {"detours": 1, "detour_flips": 1}
+    assert first[0, 1] < 0 < again[0, 1]            # right of the obstacle first, then left
+    assert slot[0, 1] + again[0, 1] - 1.1 > model.constraints.obstacle_constraint_radii[0]
+
+
+@pytest.mark.parametrize("name, value", [("stall_time", 0.0), ("stall_speed", -1.0), ("detour_clearance", 1.5)])
+def test_detour_settings_are_checked(name, value):
+    with pytest.raises(ValueError, match=name):
+        SLDMPCConfig(**{name: value})
+
+
+def test_the_robot_that_halted_the_dense_formation_now_goes_round():
+    """`mixed` seed 38 (10 robots, two obstacle pairs across both lanes): without detours robot_4 stops for good
+    behind the first pair at t ≈ 13 s and the robots that follow it through the graph slow down; with them it
+    goes round and the formation keeps moving."""
+    d = families.generate("mixed", 38)
+    out = {}
+    for detour in (False, True):
+        ep = run_episode(d.scenario, "sldmpc", {"seed": 38, "config": {"detour": detour}}, seed=38, random_start=True,
+                         steps=560)
+        out[detour] = (np.asarray(ep.trajectory.poses)[-1], ep.metrics)
+    stuck, moved = out[False][0], out[True][0]
+    assert stuck[3, 0] < 14.4 and abs(stuck[3, 3]) < 0.1                # behind the obstacle at x = 14.4, standing
+    assert moved[3, 0] > 20.0
+    assert out[True][1]["collisions"] == 0
+    assert out[True][1]["controller_stats"]["detours"] >= 1
