@@ -14,6 +14,8 @@ deployment, and the ablations.
 * the learning-curve figure (:func:`plot_learning`),
 
 and writes ``results.md`` (tables with pass/fail and the numbers), ``results.json`` and ``learning_curves.png``.
+While it runs, ``results.partial.json`` holds the finished stages and the finished runs of the running one (so an
+interrupted run keeps them); it is removed when ``results.json`` is written.
 """
 
 from __future__ import annotations
@@ -200,27 +202,45 @@ def _unseen_obstacles(model, rng, n: int) -> list[list[tuple]]:
     return out
 
 
-def _pool_map(pool, jobs, desc):
+def _pool_map(pool, jobs, desc, partial=None):
+    """Run ``jobs`` on ``pool`` (a process pool or a run backend); ``partial(rows)`` is called with the rows
+    finished so far (None for the others) after each one, so a long stage can be saved as it goes."""
     from tqdm.auto import tqdm
+    out = [None] * len(jobs)
     if hasattr(pool, "describe"):      # a run backend (baselines.backends): (index, result) as runs finish
-        out = [None] * len(jobs)
-        with tqdm(total=len(jobs), desc=desc) as bar:
-            for i, res in pool.map(_run, jobs):
-                out[i] = res
-                bar.update(1)
-        return out
-    return list(tqdm(pool.map(_run, jobs), total=len(jobs), desc=desc))
+        done = pool.map(_run, jobs)
+    else:
+        done = enumerate(pool.map(_run, jobs))
+    with tqdm(total=len(jobs), desc=desc) as bar:
+        for i, res in done:
+            out[i] = res
+            bar.update(1)
+            if partial is not None:
+                partial(out)
+    return out
+
+
+PARTIAL = "results.partial.json"
+
+
+def _partial_writer(out: Path, results: dict):
+    """``save(stage, rows)``: rewrite ``results.partial.json`` with the finished stages and the finished rows of
+    the running one (an interrupted ``reproduce`` keeps them; removed when results.json is written)."""
+    def save(stage: str, rows: list) -> None:
+        write_json(out / PARTIAL, jsonable({**results, stage: [r for r in rows if r is not None]}), indent=None)
+    return save
 
 
 def _reproduce(out: Path, args) -> dict:
     seeds = [None] + list(range(args.seeds))
     results: dict = {}
+    save = _partial_writer(out, results)
     backend = getattr(args, "backend", None)
     with (contextlib.nullcontext(backend) if backend is not None else ProcessPoolExecutor(args.workers)) as pool:
         # S1: online SL-DMPC, its no-learning reference u⁰ (same guard) and DMPC on the same starts
         s1_jobs = [("paper_sim", s, {}, "online", None, None, c) for c in ("sldmpc", "sldmpc-u0", "dmpc")
                    for s in seeds]
-        s1 = _pool_map(pool, s1_jobs, "S1 paper_sim: sldmpc, sldmpc-u0, dmpc")
+        s1 = _pool_map(pool, s1_jobs, "S1 paper_sim: sldmpc, sldmpc-u0, dmpc", lambda rows: save("S1 (running)", rows))
         n = len(seeds)
         results["S1"], results["S1_u0"], results["S1_dmpc"] = s1[:n], s1[n:2 * n], s1[2 * n:]
         # Offline on paper_sim: train on random starts and lane obstacles, deploy the frozen policy (no learning,
@@ -242,7 +262,7 @@ def _reproduce(out: Path, args) -> dict:
             if imperfect:   # what the message delay costs: the trained policy without it
                 jobs += [(scn, s, {}, "offline", str(policy), {"obstacles": o, "imperfections": {"delay_max": 0}},
                           "sldmpc") for s, o in enumerate(layouts)]
-            res = _pool_map(pool, jobs, f"{scn} deployed")
+            res = _pool_map(pool, jobs, f"{scn} deployed", lambda rows: save(f"{key} (running)", rows))
             k = len(layouts)
             results[key] = {"trained, frozen": res[:k], "trained, shielded": res[k:2 * k], "u0, frozen": res[2 * k:3 * k]}
             if imperfect:
@@ -263,7 +283,7 @@ def _reproduce(out: Path, args) -> dict:
                 for s in [None] + list(range(args.ablation_seeds)):
                     ab_jobs.append(("paper_sim", s, cfg, "online", None, None, "sldmpc"))
                     ab_names.append(name)
-            ab = _pool_map(pool, ab_jobs, "ablations")
+            ab = _pool_map(pool, ab_jobs, "ablations", lambda rows: save("ablations (running)", rows))
             results["ablations"] = [{"variant": n, **r} for n, r in zip(ab_names, ab)]
     # Theorem 1, measured: J̄_N before and after each step's accepted update on the fixed start
     env = formation_env.parallel_env("paper_sim")
@@ -287,6 +307,7 @@ def _reproduce(out: Path, args) -> dict:
     write_json(out / "results.json", jsonable(results), indent=1)
     plot_learning(results, out / "learning_curves.png")
     _write_markdown(out / "results.md", results, args)
+    (out / PARTIAL).unlink(missing_ok=True)
     return results
 
 

@@ -1,7 +1,13 @@
-"""``sldmpc reproduce``'s acceptance checks (spec §7 AC1-AC9), on synthetic per-run metrics."""
+"""``sldmpc reproduce``'s acceptance checks (spec §7 AC1-AC9), on synthetic per-run metrics, and its partial
+results."""
 
 from __future__ import annotations
 
+import json
+
+import pytest
+
+from sldmpc_agents import experiments
 from sldmpc_agents.experiments import acceptance_s1
 
 
@@ -78,3 +84,22 @@ def test_learning_curve_figure_is_written(tmp_path):
                "descent_log": [[k, 10.0 + k, 9.5 + k if k % 2 else 10.0 + k] for k in range(40)]}
     path = plot_learning(results, tmp_path / "lc.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_reproduce_keeps_the_finished_runs_when_a_stage_fails(tmp_path):
+    """A backend that delivers two runs out of order and then loses its worker: results.partial.json holds the
+    finished stage and both finished runs of the failing one, in task order."""
+    class Backend:
+        def describe(self):
+            return "fake"
+
+        def map(self, fn, jobs):
+            yield 1, {"seed": 1}
+            yield 0, {"seed": 0}
+            raise RuntimeError("worker lost")
+
+    save = experiments._partial_writer(tmp_path, {"S1": [{"seed": "done"}]})
+    with pytest.raises(RuntimeError, match="worker lost"):
+        experiments._pool_map(Backend(), [None] * 3, "S2", lambda rows: save("S2 (running)", rows))
+    data = json.loads((tmp_path / experiments.PARTIAL).read_text())
+    assert data == {"S1": [{"seed": "done"}], "S2 (running)": [{"seed": 0}, {"seed": 1}]}
