@@ -99,7 +99,8 @@ def test_online_learning_on_s1_is_finite_and_violates_no_constraint():
     stats = ctrl.stats()
     assert stats["weights_finite"] and ctrl.weights.finite()
     assert max(stats[f"max_abs_{k}"] for k in ("actor", "gain", "critic")) < 1e3          # AC9
-    assert stats["sweeps"] >= 100 and stats["nonfinite_events"] == 0 and stats["guard_unsafe"] == 0
+    # robots learn only near constraints (the default): here at most steps, not all (the start is far from both)
+    assert 0 < stats["sweeps"] < 100 and stats["nonfinite_events"] == 0 and stats["guard_unsafe"] == 0
     assert stats["predicted_violations_accepted"] == 0
     assert not _same_weights(ctrl.weights, w0)                                             # it did learn
     d_obs, d_rr = _clearances(traj.poses, env.model)

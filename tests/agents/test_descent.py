@@ -71,15 +71,17 @@ def test_closed_loop_gradient_matches_finite_differences():
     assert np.abs(g - ln.gradient(ctx, ro)).max() > 1e-3 * np.abs(g).max()
 
 
-def test_accepted_updates_only_lower_the_horizon_cost_and_keep_margins():
+@pytest.mark.parametrize("everywhere", [False, True])
+def test_accepted_updates_only_lower_the_horizon_cost_and_keep_margins(everywhere):
+    """The start transient of S1 (robots close to each other, so they learn under the default too)."""
     env = formation_env.parallel_env("paper_sim", duration=6.0)
-    ctrl = SLDMPC.from_env(env)
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learn_near_constraints=not everywhere))
     rollout(env, ctrl, seed=0)
     log = np.array(ctrl.learner.log)
     st = ctrl.stats()
-    assert st["descent_accepted"] > 50 and st["descent_decrease"] > 0
+    assert st["descent_accepted"] > 20 and st["descent_decrease"] > 0
     assert np.all(log[:, 2] <= log[:, 1])               # Theorem 1's monotone decrease, step by step
-    assert (log[:, 2] < log[:, 1]).sum() > 50
+    assert (log[:, 2] < log[:, 1]).sum() > (50 if everywhere else 15)
     assert st["predicted_violations_accepted"] == 0 and st["weights_finite"]
 
 

@@ -133,9 +133,10 @@ def test_vectorised_deliveries_equal_per_robot_loops():
 def _load(m: int, mode: str) -> tuple[float, float, float]:
     """(messages per agent per step — online: per predicted stage, since the descent learner's line search
     predicts the horizon a varying number of times per step —, mean in-degree, mean sensing-set size) of a short
-    obstacle-free run."""
+    obstacle-free run. Every robot learns at every step (``learn_near_constraints=False``): the worst case, and
+    the same mix of learning and deployed robots at every M."""
     env = formation_env.parallel_env(make_scenario(m, horizon=5, duration=0.25))
-    ctrl = SLDMPC.from_env(env, mode=mode, seed=0)
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learn_near_constraints=False), mode=mode, seed=0)
     traj = rollout(env, ctrl, seed=0)
     stats = ctrl.stats()
     assert stats["guard_rejections"] == 0
