@@ -109,19 +109,7 @@ class SLDMPC:
             ff = self.model.target_inputs_window(self._k, max(len(plan) - 1, 1))
         ref_heading = np.broadcast_to(plan[:, None, 2], (len(plan), len(error))) if targets is None \
             else targets[..., 0]
-        shift = self.detour.shifts(ob.pose, error, ref_heading[0])
-        slot_shift = None
-        if shift is not None:
-            # own error term η_i(p*_i − p_i) with the slot moved by the shift (turning with the reference)
-            eta = self.model.graph.eta[:, None]
-            rot = ref_heading - ref_heading[0]
-            c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
-            slot_shift = eta * np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
-                                              axis=-1)
-            th = ob.pose[:, 2]
-            error = error.copy()
-            error[:, 0] += np.cos(th) * slot_shift[0, :, 0] + np.sin(th) * slot_shift[0, :, 1]
-            error[:, 1] += np.cos(th) * slot_shift[0, :, 1] - np.sin(th) * slot_shift[0, :, 0]
+        error, slot_shift = self.detour.apply(ob.pose, error, ref_heading)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff, slot_shift)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":

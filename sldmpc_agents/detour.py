@@ -40,6 +40,8 @@ class Detour:
 
     def set_model(self, model) -> None:
         self.model = model
+        self._stall_steps = max(int(round(self.cfg.stall_time / model.dt)), 1)
+        self._timeout_steps = int(round(self.cfg.detour_timeout / model.dt))
         self.reset()
 
     def reset(self) -> None:
@@ -50,6 +52,28 @@ class Detour:
         self.age = np.zeros(m, dtype=int)         # steps since the detour began
         self.flipped = np.zeros(m, dtype=bool)
         self.stats = {"detours": 0, "detour_flips": 0}
+
+    def apply(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One control step: update the detours (:meth:`shifts`) and return the errors (M, 4) the robots act on
+        and the :class:`~sldmpc_agents.learner.StepContext` ``slot_shift`` (N + 1, M, 2), or ``(error, None)``.
+
+        ``ref_heading`` is each robot's reference heading per predicted stage, (N + 1, M); the shift turns with
+        it, and enters each robot's own error term η_i(p*_i − p_i) in the world frame.
+        """
+        shift = self.shifts(pose, error, ref_heading[0])
+        if shift is None:
+            return error, None
+        eta = self.model.graph.eta[:, None]
+        rot = ref_heading - ref_heading[0]
+        c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
+        slot_shift = eta * np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
+                                          axis=-1)
+        th = pose[:, 2]
+        error = error.copy()
+        error[:, 0] += np.cos(th) * slot_shift[0, :, 0] + np.sin(th) * slot_shift[0, :, 1]
+        error[:, 1] += np.cos(th) * slot_shift[0, :, 1] - np.sin(th) * slot_shift[0, :, 0]
+        return error, slot_shift
 
     def shifts(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray) -> np.ndarray | None:
         """Update the stall counters and detours from this step's poses (M, 4), errors (M, 4) and each robot's
@@ -84,8 +108,7 @@ class Detour:
             stalled[rows[has]] = True
             blocker[rows[has]] = k[has]
         self.count = np.where(stalled, self.count + 1, 0)
-        steps = max(int(round(cfg.stall_time / self.model.dt)), 1)
-        trig = self.count >= steps
+        trig = self.count >= self._stall_steps
         if trig.any():
             start = trig & (self.obstacle < 0)
             again = trig & (self.obstacle >= 0)
@@ -117,7 +140,7 @@ class Detour:
         n = np.stack((-t[:, 1], t[:, 0]), axis=1)
         self.age[idx] += 1
         passed = ((o - p[idx]) * t).sum(1) < -cons.obstacle_constraint_radii[k]
-        done = passed | (self.age[idx] > int(round(cfg.detour_timeout / self.model.dt)))
+        done = passed | (self.age[idx] > self._timeout_steps)
         self.obstacle[idx[done]] = -1
         r_c, r_a = cons.obstacle_constraint_radii[k], cons.obstacle_activation_radii[k]
         target = self.side[idx] * (r_c + cfg.detour_clearance * (r_a - r_c))   # the lane's offset from o
