@@ -112,6 +112,10 @@ class SLDMPCConfig:
     """Guard: descent iterations of the open-loop conflict plan tried when even u⁰ is predicted unsafe."""
     plan_barrier_weight: float = 50.0
     """Guard: barrier weight μ of the conflict plan's cost (large: the plan is about getting apart first)."""
+    plan_speed_margin: float = 1.0
+    """Guard: the conflict plan keeps each robot's predicted speed within [−margin, v_ref + margin] (v_ref: its
+    slot's reference speed). Descending on J̄_N with a large barrier weight otherwise gets apart by speeding
+    up: a robot accelerated to 4 m/s (v_ref 0.9) to outrun a conflict and then could not stop for an obstacle."""
     yield_yaw_rate: float = 1.0
     """Yaw rate [rad/s] of a robot that yields to a robot in front of it (it brakes and steps aside to pass)."""
     detour: bool = True
@@ -145,7 +149,7 @@ class SLDMPCConfig:
     """Descent learner: relative step size of L̂ against the other actor weights (∇B is large and rare)."""
 
     def __post_init__(self) -> None:
-        for name in ("mu", "scale_x", "delta"):
+        for name in ("mu", "scale_x", "delta", "plan_speed_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("gamma_c", "gamma_a", "gamma_L", "q_c1", "q_c2", "tolerance", "lookahead", "init_noise",

@@ -104,7 +104,7 @@ class DescentLearner(TeamLearner):
         for l in range(nhor):
             rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
             if sequence is not None:
-                u = pre = sequence[l]
+                u = pre = self._speed_band(sequence[l], q, ctx, l)
                 sig = None
             else:
                 u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True,
@@ -131,6 +131,21 @@ class DescentLearner(TeamLearner):
         px = np.matmul(self.P, x[:, :, None])[:, :, 0]
         cost += (x * px).sum(1) + mu * bar.value
         return out
+
+    def _speed_band(self, u: np.ndarray, q: np.ndarray, ctx: StepContext, l: int) -> np.ndarray:
+        """An open-loop plan's inputs at stage ``l`` with the acceleration limited so that the speed stays in
+        [−margin, v_ref + margin] (``plan_speed_margin``); a robot outside the band is brought back into it."""
+        vm = self.cfg.plan_speed_margin
+        if not np.isfinite(vm):
+            return u
+        v_ref = ctx.plan[l, 3] if ctx.targets is None else ctx.targets[l, :, 1]
+        amax, dt = self.model.u_max[0], self.model.dt
+        v = q[:, 3]
+        hi = np.clip((np.abs(v_ref) + vm - v) / dt, -amax, amax)
+        lo = np.clip((-vm - v) / dt, -amax, amax)
+        u = u.copy()
+        u[:, 0] = np.clip(u[:, 0], lo, hi)
+        return u
 
     def sequence_cost(self, ctx: StepContext, u_seq: np.ndarray) -> float:
         """J̄_N of an open-loop input sequence (N, M, 2) (already within the limits): the function whose
@@ -528,7 +543,7 @@ class DescentLearner(TeamLearner):
         self.stats["guard_plans"] = self.stats.get("guard_plans", 0) + 1
         if not self._safe(ro.margins, now):
             return False
-        self._plan_u = seq[0]
+        self._plan_u = ro.u[0]            # the first inputs as predicted (within the speed band)
         self._last_plan = (ctx.k, seq)
         return True
 

@@ -97,6 +97,34 @@ def test_learning_lowers_the_closed_loop_cost_below_u0_on_the_paper_start():
     assert costs["descent"] < 0.95 * costs["none"]
 
 
+@pytest.mark.parametrize("v0", [0.5, 3.5])
+def test_conflict_plans_keep_the_speed_in_its_band(v0):
+    """An open-loop plan of full throttle (or full reverse) is predicted within [−margin, v_ref + margin]; a
+    robot already faster than the band is brought back into it at the deceleration limit."""
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=3, obstacles=[]))
+    env.reset(seed=0)
+    cfg = SLDMPCConfig(plan_speed_margin=0.5)
+    ctrl = SLDMPC.from_env(env, cfg)
+    ln = ctrl.learner
+    pose = env.world.poses.copy()
+    pose[:, 3] = v0
+    ctx = _context(ctrl, env, pose)
+    v_ref, amax, dt = ctx.plan[0, 3], env.model.u_max[0], env.model.dt
+    for sign in (1.0, -1.0):
+        seq = np.zeros((ln.horizon, 3, 2))
+        seq[..., 0] = sign * amax
+        ro = ln.rollout(ctx, record=True, sequence=seq)
+        v = np.array([q[:, 3] for q in ro.q])
+        expect = [v0]
+        for _ in range(ln.horizon):
+            hi, lo = v_ref + 0.5, -0.5
+            a = np.clip(sign * amax, np.clip((lo - expect[-1]) / dt, -amax, amax),
+                        np.clip((hi - expect[-1]) / dt, -amax, amax))
+            expect.append(expect[-1] + dt * a)
+        np.testing.assert_allclose(v, np.tile(np.array(expect)[:, None], (1, 3)), atol=1e-12)
+        assert v[-1].max() <= v_ref + 0.5 + 1e-9 and v[-1].min() >= -0.5 - 1e-9
+
+
 def test_guard_resolves_the_seed_11_conflict_without_halting():
     """The random start of seed 11 puts a fast robot right behind a slow one in its lane: the old guard braked
     everyone for the whole episode (final ε_p 57.6 m). u⁰ with the guard must now finish in formation, with no
