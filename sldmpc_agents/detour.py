@@ -11,9 +11,13 @@ A robot that has not advanced along its reference (speed along it below ``stall_
 turned round) for ``stall_time``, with its slot further than ``stall_error`` away and an obstacle within its
 activation radius between it and its slot, moves its own slot sideways, so that its lane passes that obstacle
 at a clearance between the constraint and activation circles, on the side its slot already lies (else the
-side the robot is on, else its turn preference). Everything downstream then works as usual: the error the policy,
-learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
-dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
+side the robot is on, else its turn preference) unless the way round on the other side is more than 0.5 m
+shorter. A lane that would come closer than that clearance to another obstacle beside the blocking one (the two
+overlap along the reference) is pushed out past it as well: a cluster is gone round as a whole, not through a
+gap where two barriers push back. Everything downstream then works as usual: the error the policy, learner and
+guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is dropped; a robot
+that stalls again during a detour (the lane it picked is blocked too) tries the other side — on a detour a robot
+has stalled when it does not move towards its shifted slot, since the way round starts sideways.
 
 Each robot uses only what it knows: its pose, its own error, its slot offset's reference heading and the
 obstacles the env publishes; the shift changes its own error term only (not what its neighbours see).
