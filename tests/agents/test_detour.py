@@ -160,17 +160,19 @@ def test_detour_settings_are_checked(name, value):
 
 
 def test_the_robot_that_halted_the_dense_formation_now_goes_round():
-    """`mixed` seed 38 (10 robots, two obstacle pairs across both lanes): without detours robot_4 stops for good
-    behind the first pair at t ≈ 13 s and the robots that follow it through the graph slow down; with them it
-    goes round and the formation keeps moving."""
-    d = families.generate("mixed", 38)
-    out = {}
-    for detour in (False, True):
-        ep = run_episode(d.scenario, "sldmpc", {"seed": 38, "config": {"detour": detour}}, seed=38, random_start=True,
-                         steps=560)
-        out[detour] = (np.asarray(ep.trajectory.poses)[-1], ep.metrics)
-    stuck, moved = out[False][0], out[True][0]
-    assert stuck[3, 0] < 14.4 and abs(stuck[3, 3]) < 0.1                # behind the obstacle at x = 14.4, standing
-    assert moved[3, 0] > 20.0
-    assert out[True][1]["collisions"] == 0
-    assert out[True][1]["controller_stats"]["detours"] >= 1
+    """`mixed` seed 178 (11 robots in two columns, an obstacle pair across both lanes at x ≈ 17 and another at
+    x ≈ 22): without detours robot_4 stops for good behind the lower obstacle of the first pair and the robots
+    that follow it through the graph stop too (final ε_p 16 m); detours that only went round the blocking
+    obstacle sent it into the gap of the pair, where it turned back and forth (10 side flips, 15.8 m). Going
+    round the pair as a whole, the formation finishes in its slots."""
+    d = families.generate("mixed", 178)
+    stuck = run_episode(d.scenario, "sldmpc", {"seed": 178, "config": {"detour": False}}, seed=178,
+                        random_start=True, steps=700)
+    pose = np.asarray(stuck.trajectory.poses)
+    # behind the obstacle at x = 17.3, and in the last 10 s it has not got on (it turns back and forth)
+    assert pose[-1, 3, 0] < 17.3 and np.ptp(pose[-200:, 3, 0]) < 1.0
+    ep = run_episode(d.scenario, "sldmpc", {"seed": 178}, seed=178, random_start=True)
+    met = ep.metrics
+    assert met["collisions"] == 0 and met["success"], met["final_formation_error_m"]
+    assert np.asarray(ep.trajectory.poses)[-1, 3, 0] > 40.0
+    assert met["controller_stats"]["detours"] >= 1
