@@ -122,9 +122,9 @@ class SLDMPCConfig:
     """A robot stalled behind an obstacle shifts its own slot sideways until it has passed it
     (:mod:`sldmpc_agents.detour`): the policy's attractive and barrier terms otherwise balance there for good."""
     stall_speed: float = 0.1
-    """Detour: a robot has stalled when its speed along its reference heading (on a detour: towards its shifted
-    slot) stays below this [m/s] for ``stall_time`` with an obstacle between it and its slot within the
-    activation radius and its slot further away than ``stall_error``."""
+    """Detour: a robot has stalled when its speed along its reference heading stays below this [m/s] for
+    ``stall_time`` with an obstacle between it and its slot within the activation radius and its slot further
+    away than ``stall_error``."""
     stall_time: float = 1.0
     """Detour: how long [s] a robot must stand before it is considered stalled."""
     stall_error: float = 0.3

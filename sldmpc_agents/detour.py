@@ -11,13 +11,9 @@ A robot that has not advanced along its reference (speed along it below ``stall_
 turned round) for ``stall_time``, with its slot further than ``stall_error`` away and an obstacle within its
 activation radius between it and its slot, moves its own slot sideways, so that its lane passes that obstacle
 at a clearance between the constraint and activation circles, on the side its slot already lies (else the
-side the robot is on, else its turn preference) unless the way round on the other side is more than 0.5 m
-shorter. A lane that would come closer than that clearance to another obstacle beside the blocking one (the two
-overlap along the reference) is pushed out past it as well: a cluster is gone round as a whole, not through a
-gap where two barriers push back. Everything downstream then works as usual: the error the policy, learner and
-guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is dropped; a robot
-that stalls again during a detour (the lane it picked is blocked too) tries the other side — on a detour a robot
-has stalled when it does not move towards its shifted slot, since the way round starts sideways.
+side the robot is on, else its turn preference). Everything downstream then works as usual: the error the policy,
+learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
+dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
 
 Each robot uses only what it knows: its pose, its own error, its slot offset's reference heading and the
 obstacles the env publishes; the shift changes its own error term only (not what its neighbours see).
@@ -55,7 +51,6 @@ class Detour:
         self.side = np.zeros(m)                   # +1: pass on the left of the reference direction, -1: right
         self.age = np.zeros(m, dtype=int)         # steps since the detour began
         self.flipped = np.zeros(m, dtype=bool)
-        self._shift: np.ndarray | None = None     # the last step's slot shifts (M, 2)
         self.stats = {"detours": 0, "detour_flips": 0}
 
     def apply(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray
@@ -93,14 +88,8 @@ class Detour:
         exy = error[:, :2] / eta[:, None]
         # where the robot's slot is, from its own error (exact when its neighbours sit in their slots)
         slot = p + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1)
-        # not advancing along the reference: standing, creeping, turned round or circling; on a detour, not
-        # advancing towards the shifted slot (the way round starts sideways)
+        # not advancing along the reference: standing, creeping, turned round or circling
         progress = v * np.cos(th - ref_heading)
-        if self._shift is not None and (self.obstacle >= 0).any():
-            to = slot + self._shift - p
-            norm = np.maximum(np.hypot(to[:, 0], to[:, 1]), 1e-9)
-            toward = v * (c * to[:, 0] + s * to[:, 1]) / norm
-            progress = np.where(self.obstacle >= 0, np.maximum(progress, toward), progress)
         slow = (progress < cfg.stall_speed) & ((np.hypot(exy[:, 0], exy[:, 1]) > cfg.stall_error)
                                                | (self.obstacle >= 0))
         rows = np.flatnonzero(slow)
@@ -132,12 +121,6 @@ class Detour:
                 own = ((p[idx] - o) * n).sum(1)
                 pref = np.asarray(self.model.turn_preference, float)[idx]
                 side = np.where(np.abs(lane) > 0.05, np.sign(lane), np.where(np.abs(own) > 0.05, np.sign(own), pref))
-                # ... unless the way round on the other side of the obstacles next to this one is much shorter
-                # (a lane between two obstacles closer than their clearances is no way round)
-                ways = {sd: self._lane(k, np.full(len(idx), sd), ref_heading[idx]) for sd in (1.0, -1.0)}
-                cost = {sd: np.abs(ways[sd] - lane) for sd in ways}
-                other = np.where(side > 0, cost[-1.0], cost[1.0]) + 0.5 < np.where(side > 0, cost[1.0], cost[-1.0])
-                side = np.where(other, -side, side)
                 self.obstacle[idx], self.side[idx], self.age[idx], self.flipped[idx] = k, side, 0, False
                 self.stats["detours"] += len(idx)
             if again.any():
@@ -159,33 +142,9 @@ class Detour:
         passed = ((o - p[idx]) * t).sum(1) < -cons.obstacle_constraint_radii[k]
         done = passed | (self.age[idx] > self._timeout_steps)
         self.obstacle[idx[done]] = -1
-        target = self._lane(k, self.side[idx], ref_heading[idx])          # the lane's offset from o
+        r_c, r_a = cons.obstacle_constraint_radii[k], cons.obstacle_activation_radii[k]
+        target = self.side[idx] * (r_c + cfg.detour_clearance * (r_a - r_c))   # the lane's offset from o
         lateral = np.where(done, 0.0, ((o - slot[idx]) * n).sum(1) + target)
         out = np.zeros_like(p)
         out[idx] = lateral[:, None] * n
-        self._shift = out if out.any() else None
-        return self._shift
-
-    def _lane(self, k: np.ndarray, side: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """The lateral offset, from obstacle ``k`` across the reference direction ``heading``, of a lane that
-        passes it on ``side`` between its constraint and activation circles — pushed further out past every
-        obstacle beside it (overlapping it along the reference) that such a lane would come too close to, so
-        that a cluster is gone round as a whole."""
-        cons, clr = self.model.constraints, self.cfg.detour_clearance
-        r_c, r_a = cons.obstacle_constraint_radii, cons.obstacle_activation_radii
-        need = r_c + clr * (r_a - r_c)                                         # (K,)
-        t = np.stack((np.cos(heading), np.sin(heading)), axis=1)
-        n = np.stack((-t[:, 1], t[:, 0]), axis=1)
-        rel = cons.obstacle_centers[None] - cons.obstacle_centers[k][:, None]  # (R, K, 2)
-        along = np.abs((rel * t[:, None]).sum(-1))
-        across = (rel * n[:, None]).sum(-1)
-        beside = along < r_a[None] + r_a[k][:, None]
-        y = side * need[k]
-        for _ in range(cons.num_obstacles):
-            close = beside & (np.abs(y[:, None] - across) < need[None] - 1e-9)
-            if not close.any():
-                break
-            out = across + side[:, None] * need[None]
-            y = np.where(side > 0, np.maximum(y, np.where(close, out, -np.inf).max(axis=1)),
-                         np.minimum(y, np.where(close, out, np.inf).min(axis=1)))
-        return y
+        return out if out.any() else None
