@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env import families
 from formation_env.runner import run_episode
 from sldmpc_agents.controller import SLDMPCConfig
 from sldmpc_agents.detour import Detour
@@ -96,18 +95,14 @@ def test_detour_settings_are_checked(name, value):
         SLDMPCConfig(**{name: value})
 
 
-def test_the_robot_that_halted_the_dense_formation_now_goes_round():
-    """`mixed` seed 38 (10 robots, two obstacle pairs across both lanes): without detours robot_4 stops for good
-    behind the first pair at t ≈ 13 s and the robots that follow it through the graph slow down; with them it
-    goes round and the formation keeps moving."""
-    d = families.generate("mixed", 38)
-    out = {}
-    for detour in (False, True):
-        ep = run_episode(d.scenario, "sldmpc", {"seed": 38, "config": {"detour": detour}}, seed=38, random_start=True,
-                         steps=560)
-        out[detour] = (np.asarray(ep.trajectory.poses)[-1], ep.metrics)
-    stuck, moved = out[False][0], out[True][0]
-    assert stuck[3, 0] < 14.4 and abs(stuck[3, 3]) < 0.1                # behind the obstacle at x = 14.4, standing
-    assert moved[3, 0] > 20.0
-    assert out[True][1]["collisions"] == 0
-    assert out[True][1]["controller_stats"]["detours"] >= 1
+def test_detours_in_closed_loop_keep_every_constraint():
+    """A wall of three obstacles across both lanes of a 4-robot formation: robots stall behind it and shift their
+    slots (several detours, side flips); shifting a slot changes only the robot's own error, so the guard still
+    sees every constraint and nothing is hit or predicted to be violated."""
+    scn = formation_env.make_scenario(num_robots=4, columns=2, duration=25.0,
+                                      obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
+    ep = run_episode(scn, "sldmpc", {"seed": 0}, seed=0)
+    st = ep.metrics["controller_stats"]
+    assert st["detours"] >= 1
+    assert ep.metrics["collisions"] == 0 and ep.metrics["constraint_violations"] == 0
+    assert st["predicted_violations_accepted"] == 0
