@@ -134,6 +134,10 @@ class SLDMPCConfig:
     (0) to its activation circle (1)."""
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
+    neighbor_release: float | None = 1.0
+    """Clip each in-neighbour term of a robot's formation error to this length [m] (:mod:`sldmpc_agents.release`):
+    a robot far from its neighbour's slot is pulled as by one this far away, so one robot held up behind an
+    obstacle does not hold up everyone downstream of it. None: the paper's linear coupling."""
     learn_near_constraints: bool = True
     """Descent learner: only robots with an obstacle or robot within feature range (without features: an
     active barrier) somewhere on their predicted horizon learn; the others run u⁰ (their actor rows are
@@ -163,6 +167,10 @@ class SLDMPCConfig:
         for name in ("stall_speed", "stall_time", "stall_error", "detour_timeout"):
             if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
                 raise ValueError(f"SLDMPCConfig.{name} must be a positive number, got {getattr(self, name)!r}")
+        if self.neighbor_release is not None and not (isinstance(self.neighbor_release, (int, float))
+                                                      and self.neighbor_release > 0):
+            raise ValueError(f"SLDMPCConfig.neighbor_release must be a positive number or None, "
+                             f"got {self.neighbor_release!r}")
         if not 0 <= self.detour_clearance <= 1:
             raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
         if not 0 <= self.guard_robot_buffer < 1:

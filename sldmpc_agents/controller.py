@@ -27,6 +27,7 @@ from .descent import DescentLearner
 from .detour import Detour
 from .learner import StepContext, Weights
 from .network import Network
+from .release import NeighborRelease
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
@@ -62,6 +63,7 @@ class SLDMPC:
         self.network.set_sensing_radius(model.constraints.sensing_radius)
         self.learner = DescentLearner(model, self.config, self.network, weights, np.random.default_rng(seed))
         self.detour = Detour(model, self.config)
+        self.release = NeighborRelease(model, self.config, self.network)
         self._k = 0
         self.weight_history: list[dict[str, float]] = []
 
@@ -75,6 +77,7 @@ class SLDMPC:
         self.model = model
         self.learner.set_model(model)
         self.detour.set_model(model)
+        self.release.set_model(model)
 
     @property
     def weights(self) -> Weights:
@@ -87,6 +90,7 @@ class SLDMPC:
         self.learner._terminal = None
         self.network.reset_counts()
         self.detour.reset()
+        self.release.reset()
         self.weight_history = []
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -110,6 +114,14 @@ class SLDMPC:
         ref_heading = np.broadcast_to(plan[:, None, 2], (len(plan), len(error))) if targets is None \
             else targets[..., 0]
         error, slot_shift = self.detour.apply(ob.pose, error, ref_heading)
+        release = self.release.shift(ob.pose, ob.neighbor_pose, ob.neighbor_valid, plan[0, 2], ref_heading[0])
+        if release is not None:   # held over the horizon (see sldmpc_agents.release)
+            th = ob.pose[:, 2]
+            error = error.copy()
+            error[:, 0] += np.cos(th) * release[:, 0] + np.sin(th) * release[:, 1]
+            error[:, 1] += np.cos(th) * release[:, 1] - np.sin(th) * release[:, 0]
+            slot_shift = (np.broadcast_to(release, (len(plan),) + release.shape) if slot_shift is None
+                          else slot_shift + release)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff, slot_shift)
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":
@@ -145,6 +157,7 @@ class SLDMPC:
     def stats(self) -> dict:
         s = dict(self.learner.stats)
         s.update(self.detour.stats)
+        s.update(self.release.stats)
         s.update({f"max_abs_{k}": v for k, v in self.learner.w.max_abs().items()})
         s["weights_finite"] = self.learner.w.finite()
         steps = max(self._k, 1)

@@ -134,9 +134,12 @@ def _load(m: int, mode: str) -> tuple[float, float, float]:
     """(messages per agent per step — online: per predicted stage, since the descent learner's line search
     predicts the horizon a varying number of times per step —, mean in-degree, mean sensing-set size) of a short
     obstacle-free run. Every robot learns at every step (``learn_near_constraints=False``): the worst case, and
-    the same mix of learning and deployed robots at every M."""
+    the same mix of learning and deployed robots at every M. The neighbour release sends nothing, but on this
+    5-step start transient it changes how many line-search rollouts the small team needs (M = 8: 32 against
+    46), and so the mix of rollout and adjoint stages the per-stage count averages over; it is off here so
+    that the count compares like with like."""
     env = formation_env.parallel_env(make_scenario(m, horizon=5, duration=0.25))
-    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learn_near_constraints=False), mode=mode, seed=0)
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(learn_near_constraints=False, neighbor_release=None), mode=mode, seed=0)
     traj = rollout(env, ctrl, seed=0)
     stats = ctrl.stats()
     assert stats["guard_rejections"] == 0
