@@ -132,6 +132,9 @@ class SLDMPCConfig:
     detour_clearance: float = 0.5
     """Detour: where the shifted lane passes the obstacle, as a fraction of the way from its constraint circle
     (0) to its activation circle (1)."""
+    detour_reach: float = 4.0
+    """Detour: a detouring robot's slot is drawn back to at most this many activation radii ahead of it (never
+    nearer than the obstacle's far activation edge), so the shifted lane steers it round the obstacle."""
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
     neighbor_release: float | None = 1.0
@@ -164,7 +167,7 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.delta must be in (0, 1), got {self.delta!r}")
         if self.learner not in ("descent", "paper", "none"):
             raise ValueError(f"SLDMPCConfig.learner must be 'descent', 'paper' or 'none', got {self.learner!r}")
-        for name in ("stall_speed", "stall_time", "stall_error", "detour_timeout"):
+        for name in ("stall_speed", "stall_time", "stall_error", "detour_reach", "detour_timeout"):
             if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
                 raise ValueError(f"SLDMPCConfig.{name} must be a positive number, got {getattr(self, name)!r}")
         if self.neighbor_release is not None and not (isinstance(self.neighbor_release, (int, float))

@@ -11,7 +11,10 @@ A robot that has not advanced along its reference (speed along it below ``stall_
 turned round) for ``stall_time``, with its slot further than ``stall_error`` away and an obstacle within its
 activation radius between it and its slot, moves its own slot sideways, so that its lane passes that obstacle
 at a clearance between the constraint and activation circles, on the side its slot already lies (else the
-side the robot is on, else its turn preference). Everything downstream then works as usual: the error the policy,
+side the robot is on, else its turn preference). A slot further ahead than ``detour_reach`` activation radii
+(a robot that fell behind; with :mod:`sldmpc_agents.release` its neighbours do not wait for it) is drawn back to
+that distance, so that the shifted slot is a point past the obstacle the robot can steer to rather than one 30 m
+ahead, a metre to the side, that still points it at the obstacle. Everything downstream then works as usual: the error the policy,
 learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
 dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
 
@@ -145,6 +148,12 @@ class Detour:
         r_c, r_a = cons.obstacle_constraint_radii[k], cons.obstacle_activation_radii[k]
         target = self.side[idx] * (r_c + cfg.detour_clearance * (r_a - r_c))   # the lane's offset from o
         lateral = np.where(done, 0.0, ((o - slot[idx]) * n).sum(1) + target)
+        # a slot far ahead (a robot that fell behind) is drawn back to detour_reach activation radii ahead of the
+        # robot (never nearer than the obstacle's far activation edge): a lane shifted by a metre 30 m ahead
+        # still points the robot straight at the obstacle
+        ahead = np.maximum(((o - p[idx]) * t).sum(1) + r_a, cfg.detour_reach * r_a)
+        reach = ahead - ((slot[idx] - p[idx]) * t).sum(1)
+        along = np.where(done, 0.0, np.minimum(reach, 0.0))
         out = np.zeros_like(p)
-        out[idx] = lateral[:, None] * n
+        out[idx] = lateral[:, None] * n + along[:, None] * t
         return out if out.any() else None

@@ -42,12 +42,16 @@ def test_a_robot_standing_behind_an_obstacle_shifts_its_lane_past_it_and_drops_t
     assert shift is not None and det.stats["detours"] == 1
     assert not shift[1].any()                                          # only the stalled robot moves its slot
     # its lane passes the obstacle on the side its slot lies (right of the centre: slot y 1.0 < 1.1), between
-    # the constraint and activation circles, and purely sideways
+    # the constraint and activation circles; its slot, 18 m ahead, is drawn back to detour_reach activation
+    # radii ahead of the robot, so the shifted slot is a point past the obstacle to steer to
     cons = model.constraints
     lane = slot[0, 1] + shift[0, 1]
     gap = 1.1 - lane
-    assert shift[0, 0] == 0.0 and gap > 0
+    assert gap > 0
     assert cons.obstacle_constraint_radii[0] < gap < cons.obstacle_activation_radii[0]
+    r_a = cons.obstacle_activation_radii[0]
+    assert slot[0, 0] + shift[0, 0] == pytest.approx(pose[0, 0] + max(3.0 - pose[0, 0] + r_a, cfg.detour_reach * r_a))
+    assert slot[0, 0] + shift[0, 0] > 3.0 + r_a
     # the robot moves on: the shift stays while the obstacle is ahead ...
     pose[0, 3] = 1.0
     assert det.shifts(pose, _error(model, pose, slot), heading) is not None
@@ -89,7 +93,7 @@ def test_a_robot_that_stalls_again_on_its_detour_tries_the_other_side():
     assert slot[0, 1] + again[0, 1] - 1.1 > model.constraints.obstacle_constraint_radii[0]
 
 
-@pytest.mark.parametrize("name, value", [("stall_time", 0.0), ("stall_speed", -1.0), ("detour_clearance", 1.5)])
+@pytest.mark.parametrize("name, value", [("stall_time", 0.0), ("stall_speed", -1.0), ("detour_clearance", 1.5), ("detour_reach", 0.0)])
 def test_detour_settings_are_checked(name, value):
     with pytest.raises(ValueError, match=name):
         SLDMPCConfig(**{name: value})
