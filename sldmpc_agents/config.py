@@ -9,6 +9,10 @@ from typing import Literal
 __all__ = ["SLDMPCConfig"]
 
 
+# fields that may be None (JSON null): the feature they set is off
+_OPTIONAL = frozenset({"neighbor_release"})
+
+
 @dataclass(frozen=True)
 class SLDMPCConfig:
     """Hyper-parameters of the barrier-based distributed actor-critic (paper eqs. 7-21)."""
@@ -227,12 +231,17 @@ class SLDMPCConfig:
         values = {}
         for name, value in data.items():
             default = known[name]
+            if value is None and name in _OPTIONAL:
+                values[name] = value
+                continue
             if isinstance(default, bool):
                 ok, kind = isinstance(value, bool), "true or false"
             elif isinstance(default, int):
                 ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
             elif isinstance(default, float):
                 ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a finite number"
+                if name in _OPTIONAL:
+                    kind += " or null"
                 try:
                     ok = ok and math.isfinite(value)
                 except OverflowError:                   # an integer beyond the float range

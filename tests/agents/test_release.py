@@ -120,3 +120,14 @@ def test_a_held_robot_no_longer_holds_up_its_followers():
     # the robots that do not listen to robot_8 are in their slots either way
     others = np.hypot(*model.slot_errors(free, q_r)[:6].T)
     assert others.max() < 0.05
+
+
+def test_the_release_can_be_switched_off_in_a_policy_file(tmp_path):
+    """None (the paper's linear coupling) survives a save and load (JSON null); other non-numbers do not load."""
+    env = formation_env.parallel_env("paper_sim")
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(neighbor_release=None))
+    path = ctrl.save(tmp_path / "p.npz")
+    assert SLDMPC.load(path, env).config.neighbor_release is None
+    assert SLDMPCConfig.from_dict({"neighbor_release": 2}).neighbor_release == 2.0
+    with pytest.raises(ValueError, match="neighbor_release must be a finite number or null"):
+        SLDMPCConfig.from_dict({"neighbor_release": "1"})
