@@ -142,9 +142,9 @@ class SLDMPCConfig:
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
     neighbor_release: float | None = 1.0
-    """Clip each in-neighbour term of a robot's formation error to this length [m] (:mod:`sldmpc_agents.release`):
-    a robot far from its neighbour's slot is pulled as by one this far away, so one robot held up behind an
-    obstacle does not hold up everyone downstream of it. None: the paper's linear coupling."""
+    """A neighbour more than this far [m] behind its slot (along the robot's reference heading) pulls back on a
+    robot's formation error as one this far behind (:mod:`sldmpc_agents.release`), so one robot held up behind
+    an obstacle does not hold up everyone downstream of it. None: the paper's linear coupling."""
     learn_near_constraints: bool = True
     """Descent learner: only robots with an obstacle or robot within feature range (without features: an
     active barrier) somewhere on their predicted horizon learn; the others run u⁰ (their actor rows are

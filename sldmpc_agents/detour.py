@@ -14,8 +14,8 @@ at a clearance between the constraint and activation circles, on the side its sl
 side the robot is on, else its turn preference). A slot further ahead than ``detour_reach`` activation radii
 (a robot that fell behind; with :mod:`sldmpc_agents.release` its neighbours do not wait for it) is drawn back to
 that distance, so that the shifted slot is a point past the obstacle the robot can steer to rather than one 30 m
-ahead, a metre to the side, that still points it at the obstacle. Everything downstream then works as usual: the error the policy,
-learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
+ahead, a metre to the side, that still points it at the obstacle. Everything downstream then works as usual:
+the error the policy, learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
 dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
 
 Each robot uses only what it knows: its pose, its own error, its slot offset's reference heading and the
