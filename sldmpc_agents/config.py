@@ -144,7 +144,8 @@ class SLDMPCConfig:
     neighbor_release: float | None = 1.0
     """A neighbour more than this far [m] behind its slot (along the robot's reference heading) pulls back on a
     robot's formation error as one this far behind (:mod:`sldmpc_agents.release`), so one robot held up behind
-    an obstacle does not hold up everyone downstream of it. None: the paper's linear coupling."""
+    an obstacle does not hold up everyone downstream of it. Online mode only (offline training and frozen
+    deployment keep the paper's error). None: the paper's linear coupling."""
     learn_near_constraints: bool = True
     """Descent learner: only robots with an obstacle or robot within feature range (without features: an
     active barrier) somewhere on their predicted horizon learn; the others run u⁰ (their actor rows are

@@ -114,7 +114,10 @@ class SLDMPC:
         ref_heading = np.broadcast_to(plan[:, None, 2], (len(plan), len(error))) if targets is None \
             else targets[..., 0]
         error, slot_shift = self.detour.apply(ob.pose, error, ref_heading)
-        release = self.release.shift(ob.pose, ob.neighbor_pose, ob.neighbor_valid, plan[0, 2], ref_heading[0])
+        # online only: the offline policy is trained and deployed on the paper's error (frozen, without the
+        # guard, the release let a robot run into an obstacle: 223 robot-steps on one reproduce layout)
+        release = None if self.mode != "online" else \
+            self.release.shift(ob.pose, ob.neighbor_pose, ob.neighbor_valid, plan[0, 2], ref_heading[0])
         if release is not None:   # held over the horizon (see sldmpc_agents.release)
             th = ob.pose[:, 2]
             error = error.copy()

@@ -20,6 +20,10 @@ The clip enters as a world-frame shift of the robot's own error term (the same c
 :class:`~sldmpc_agents.learner.StepContext` ``slot_shift``), held over the horizon: the prediction keeps the
 neighbour's motion and its exact Jacobians, with the neighbour's virtual slot moved to within c. Each robot
 uses only the neighbour poses it receives anyway; no message is added.
+
+The release is part of the online controller, whose guard checks every step. Offline training and the frozen
+explicit policy (``offline``, ``shielded``) keep the paper's error: deployed frozen without a guard, a policy with
+the release ran into an obstacle on one of ``sldmpc reproduce``'s layouts (223 robot-steps; 22 without).
 """
 
 from __future__ import annotations

@@ -131,3 +131,15 @@ def test_the_release_can_be_switched_off_in_a_policy_file(tmp_path):
     assert SLDMPCConfig.from_dict({"neighbor_release": 2}).neighbor_release == 2.0
     with pytest.raises(ValueError, match="neighbor_release must be a finite number or null"):
         SLDMPCConfig.from_dict({"neighbor_release": "1"})
+
+
+def test_the_frozen_policy_keeps_the_papers_error():
+    """Offline (frozen, no guard) the release stays off: the robots act on the env's error as published."""
+    env = formation_env.parallel_env("paper_sim")
+    obs, _ = env.reset(seed=0)           # a scattered start: the online release clips some terms here
+    online = SLDMPC.from_env(env, SLDMPCConfig(learn=False), mode="online")
+    offline = SLDMPC.from_env(env, SLDMPCConfig(learn=False), mode="offline")
+    online.act(obs)
+    offline.act(obs)
+    assert online.stats()["released_edge_steps"] > 0
+    assert offline.stats()["released_edge_steps"] == 0
