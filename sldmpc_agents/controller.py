@@ -25,7 +25,7 @@ from formation_env.report import atomic_paths
 from .config import SLDMPCConfig
 from .descent import DescentLearner
 from .detour import Detour
-from .learner import StepContext, Weights
+from .learner import StepContext, Weights, shifted_error
 from .network import Network
 from .release import NeighborRelease
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
@@ -119,10 +119,7 @@ class SLDMPC:
         release = None if self.mode != "online" else \
             self.release.shift(ob.pose, ob.neighbor_pose, ob.neighbor_valid, plan[0, 2], ref_heading[0])
         if release is not None:   # held over the horizon (see sldmpc_agents.release)
-            th = ob.pose[:, 2]
-            error = error.copy()
-            error[:, 0] += np.cos(th) * release[:, 0] + np.sin(th) * release[:, 1]
-            error[:, 1] += np.cos(th) * release[:, 1] - np.sin(th) * release[:, 0]
+            error = shifted_error(error, ob.pose[:, 2], release)
             slot_shift = (np.broadcast_to(release, (len(plan),) + release.shape) if slot_shift is None
                           else slot_shift + release)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff, slot_shift)

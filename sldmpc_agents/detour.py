@@ -15,8 +15,9 @@ side the robot is on, else its turn preference). A slot further ahead than ``det
 (a robot that fell behind; with :mod:`sldmpc_agents.release` its neighbours do not wait for it) is drawn back to
 that distance, so that the shifted slot is a point past the obstacle the robot can steer to rather than one 30 m
 ahead, a metre to the side, that still points it at the obstacle. Everything downstream then works as usual:
-the error the policy, learner and guard see is the one of the shifted slot. When the obstacle is behind the robot the shift is
-dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries the other side.
+the error the policy, learner and guard see is the one of the shifted slot. When the obstacle is behind the
+robot the shift is dropped; a robot that stalls again during a detour (the lane it picked is blocked too) tries
+the other side.
 
 Each robot uses only what it knows: its pose, its own error, its slot offset's reference heading and the
 obstacles the env publishes; the shift changes its own error term only (not what its neighbours see).
@@ -25,6 +26,8 @@ obstacles the env publishes; the shift changes its own error term only (not what
 from __future__ import annotations
 
 import numpy as np
+
+from .learner import shifted_error
 
 __all__ = ["Detour"]
 
@@ -72,11 +75,7 @@ class Detour:
         c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
         slot_shift = eta * np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
                                           axis=-1)
-        th = pose[:, 2]
-        error = error.copy()
-        error[:, 0] += np.cos(th) * slot_shift[0, :, 0] + np.sin(th) * slot_shift[0, :, 1]
-        error[:, 1] += np.cos(th) * slot_shift[0, :, 1] - np.sin(th) * slot_shift[0, :, 0]
-        return error, slot_shift
+        return shifted_error(error, pose[:, 2], slot_shift[0]), slot_shift
 
     def shifts(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray) -> np.ndarray | None:
         """Update the stall counters and detours from this step's poses (M, 4), errors (M, 4) and each robot's

@@ -84,7 +84,8 @@ class StepContext:
         feedforward: (N, M, 2) the slot inputs (a*, omega*) per stage added to the policy's output under the slot
             reference (``model.target_inputs_window``), or None (the paper's policy, no feedforward).
         slot_shift: (N + 1, M, 2) world-frame offsets added to each robot's own error term η_i(p*_i − p_i)
-            per stage — a detour's lateral shift of its slot (:mod:`sldmpc_agents.detour`) — or None.
+            per stage — a detour's shift of its slot (:mod:`sldmpc_agents.detour`) plus the neighbour release's
+            (:mod:`sldmpc_agents.release`) — or None.
     """
 
     k: int
@@ -95,6 +96,16 @@ class StepContext:
     targets: np.ndarray | None = None
     feedforward: np.ndarray | None = None
     slot_shift: np.ndarray | None = None
+
+
+def shifted_error(error: np.ndarray, heading: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """``error`` (M, 4) with a world-frame shift (M, 2) of each robot's own error term added in its body frame
+    (``heading``: (M,) robot headings): a :class:`StepContext` ``slot_shift`` stage applied to an error. A copy."""
+    c, s = np.cos(heading), np.sin(heading)
+    error = error.copy()
+    error[:, 0] += c * shift[:, 0] + s * shift[:, 1]
+    error[:, 1] += c * shift[:, 1] - s * shift[:, 0]
+    return error
 
 
 def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
@@ -256,10 +267,7 @@ class TeamLearner:
             x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1,
                                             targets=None if ctx.targets is None else ctx.targets[l + 1])
             if ctx.slot_shift is not None:
-                sh = ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)]
-                c1, s1 = np.cos(q1[:, 2]), np.sin(q1[:, 2])
-                x1[:, 0] += c1 * sh[:, 0] + s1 * sh[:, 1]
-                x1[:, 1] += c1 * sh[:, 1] - s1 * sh[:, 0]
+                x1 = shifted_error(x1, q1[:, 2], ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)])
             return q1, x1
         dr, spr = self._stage_offsets(ctx)
         dt = self.model.dt

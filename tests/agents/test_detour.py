@@ -93,7 +93,8 @@ def test_a_robot_that_stalls_again_on_its_detour_tries_the_other_side():
     assert slot[0, 1] + again[0, 1] - 1.1 > model.constraints.obstacle_constraint_radii[0]
 
 
-@pytest.mark.parametrize("name, value", [("stall_time", 0.0), ("stall_speed", -1.0), ("detour_clearance", 1.5), ("detour_reach", 0.0)])
+@pytest.mark.parametrize("name, value", [("stall_time", 0.0), ("stall_speed", -1.0), ("detour_clearance", 1.5),
+                                         ("detour_reach", 0.0)])
 def test_detour_settings_are_checked(name, value):
     with pytest.raises(ValueError, match=name):
         SLDMPCConfig(**{name: value})
