@@ -130,7 +130,24 @@ class DescentLearner(TeamLearner):
                 out.bars.append(bar)
         px = np.matmul(self.P, x[:, :, None])[:, :, 0]
         cost += (x * px).sum(1) + mu * bar.value
+        if self.cfg.terminal_stop:
+            np.minimum(worst, self.stop_margin(q), out=worst)
         return out
+
+    def stop_margin(self, q: np.ndarray) -> np.ndarray:
+        """(M,) the smallest obstacle margin s at the point where each robot would stand after braking at full
+        deceleration, heading held, from the pose q (M, 4) (the horizon's last predicted one): the terminal
+        condition of ``SLDMPCConfig.terminal_stop``. Obstacles only: they stay where they are, while a
+        neighbour's last predicted state is its plan, not a commitment."""
+        cons = self._step_cons
+        if cons.num_obstacles == 0:
+            return np.full(len(q), np.inf)
+        v = q[:, 3]
+        reach = v * np.abs(v) / (2.0 * self.model.u_max[0])     # signed: a robot reversing stops behind
+        pb = q[:, :2] + reach[:, None] * np.stack((np.cos(q[:, 2]), np.sin(q[:, 2])), axis=1)
+        d = pb[:, None, :] - cons.obstacle_centers[None]
+        r, rho = cons.obstacle_constraint_radii, cons.obstacle_activation_radii
+        return (((d * d).sum(-1) - r * r) / (rho * rho - r * r)).min(axis=1)
 
     def _speed_band(self, u: np.ndarray, q: np.ndarray, ctx: StepContext, l: int) -> np.ndarray:
         """An open-loop plan's inputs at stage ``l`` with the acceleration limited so that the speed stays in

@@ -9,6 +9,7 @@ import pytest
 import formation_env
 from formation_env.evaluation import rollout
 from formation_env.metrics import episode_metrics
+from formation_env.runner import run_episode
 from sldmpc_agents.barrier import evaluate_barrier
 from sldmpc_agents.controller import SLDMPC, SLDMPCConfig, train_offline
 from sldmpc_agents.features import relative_features
@@ -253,3 +254,61 @@ def test_learning_near_constraints_only_runs_u0_in_free_space_and_learns_near_ob
     met = episode_metrics(traj, env.model, scenario="paper_sim", controller="sldmpc", mode="online", seed=0)
     assert ctrl.stats()["descent_accepted"] > 0
     assert met["collisions"] == 0 and met["constraint_violations"] == 0
+
+
+def _straight_at_obstacle(terminal_stop: bool, gap: float, v: float = 1.5):
+    """Robot 1 driving at ``v`` straight at an obstacle whose constraint circle is ``gap`` beyond where it will
+    be after the horizon at constant speed; the predicted horizon of zero inputs."""
+    scn = formation_env.make_scenario(num_robots=2, columns=2, obstacles=[(5.0, 1.0, 0.3)])
+    env = formation_env.parallel_env(scn)
+    env.reset(seed=0)
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(terminal_stop=terminal_stop))
+    cons, model = env.model.constraints, env.model
+    pose = env.world.poses.copy()
+    travel = v * model.horizon * model.dt
+    pose[0] = [5.0 - cons.obstacle_constraint_radii[0] - gap - travel, 1.0, 0.0, v]
+    pose[1] = [pose[0, 0], -3.0, 0.0, v]
+    ctx = _context(ctrl, env, pose)
+    ro = ctrl.learner.rollout(ctx, sequence=np.zeros((model.horizon, 2, 2)), record=True)
+    return ctrl, ro, np.array(ro.q)
+
+
+def test_a_horizon_that_ends_too_fast_in_front_of_an_obstacle_is_unsafe_under_the_terminal_stop():
+    """1.5 m/s, 0.2 m short of the constraint circle at the horizon's end: every predicted stage keeps its
+    margin, but braking at 3 m/s² needs 0.375 m, so there is no safe continuation."""
+    ctrl, ro, q = _straight_at_obstacle(False, gap=0.2)
+    assert q[-1, 0, 3] == pytest.approx(1.5) and ro.margins[0] > 0          # the horizon itself is safe
+    ctrl, ro, q = _straight_at_obstacle(True, gap=0.2)
+    assert ro.margins[0] < 0 and not ctrl.learner._safe(ro.margins, np.ones(2))
+    stop = 1.5 ** 2 / (2 * ctrl.model.u_max[0])
+    cons = ctrl.model.constraints
+    r, rho = cons.obstacle_constraint_radii[0], cons.obstacle_activation_radii[0]
+    d = 0.2 + r - stop                                                       # the stop point's centre distance
+    assert ctrl.learner.stop_margin(q[-1])[0] == pytest.approx((d * d - r * r) / (rho * rho - r * r))
+    # with room to stop, the same horizon is safe
+    ctrl, ro, _ = _straight_at_obstacle(True, gap=0.5)
+    assert ro.margins[0] > 0
+
+
+def test_the_stop_point_of_a_reversing_or_standing_robot():
+    ctrl, _, q = _straight_at_obstacle(True, gap=0.5)
+    cons = ctrl.model.constraints
+    r, rho = cons.obstacle_constraint_radii[0], cons.obstacle_activation_radii[0]
+    last = q[-1].copy()
+    for v, shift in ((0.0, 0.0), (-1.5, -1.5 ** 2 / (2 * ctrl.model.u_max[0]))):
+        last[:, 3] = v
+        d = 5.0 - (last[0, 0] + shift)
+        assert ctrl.learner.stop_margin(last)[0] == pytest.approx((d * d - r * r) / (rho * rho - r * r))
+
+
+def test_without_the_terminal_stop_a_robot_is_driven_into_the_pocket_between_two_obstacles():
+    """The three-obstacle wall of test_detour, μ = 1: without the terminal condition the guard finds a robot
+    0.2 m from the pocket between two overlapping constraint circles at 1.4 m/s, too late to stop, and it
+    collides; with it (the default) nothing is hit or predicted to be violated."""
+    scn = formation_env.make_scenario(num_robots=4, columns=2, duration=12.0,
+                                      obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
+    off = run_episode(scn, "sldmpc", {"seed": 0, "config": {"terminal_stop": False}}, seed=0).metrics
+    on = run_episode(scn, "sldmpc", {"seed": 0}, seed=0).metrics
+    assert off["collisions"] > 0
+    assert on["collisions"] == 0 and on["constraint_violations"] == 0
+    assert on["controller_stats"]["predicted_violations_accepted"] == 0
