@@ -24,10 +24,9 @@ class SLDMPCConfig:
     and every predicted margin stays positive (:mod:`sldmpc_agents.descent`). ``"paper"``: the paper-literal
     actor-critic (critic eqs. 14-18, actor regressed on the desired control of eq. 20). ``"none"``: the initial
     policy u⁰ with the same guard and no learning (the reference that shows what learning adds)."""
-    mu: float = 1.0
-    """Barrier weight μ in the stage and terminal costs (eq. 7). The spec's 0.5 was chosen with the paper
-    learner; with the descent learner μ = 1 lowers S1's J_cl by about 12 % (README, "Decisions and
-    deviations")."""
+    mu: float = 0.5
+    """Barrier weight μ in the stage and terminal costs (eq. 7). With ``terminal_stop``, μ = 1 lowered S1's J_cl
+    by 13 % (L4 met) but the `mixed` sweep got worse (README, "Decisions and deviations")."""
     scale_x: float = 2.0
     """Feature scale s_x: actor z = tanh(x / s_x), critic z = x / s_x."""
     gamma_c: float = 0.05
@@ -110,11 +109,12 @@ class SLDMPCConfig:
     """The actor's time-to-go features ρ·z inside the horizon (spec §4.2). False: the descent learner predicts
     with the stationary policy it applies (ρ = 1 at every stage), so J̄_N is the closed-loop cost of the next
     N steps under the current weights."""
-    terminal_stop: bool = True
+    terminal_stop: bool = False
     """Descent learner's guard (and the shield): a predicted horizon is safe only if every robot could also
     brake to a stop at full deceleration from its last predicted state without violating an obstacle
     constraint — a terminal condition, since a safe horizon that ends at speed in front of an obstacle can
-    have no safe continuation (a robot driven into the pocket between two overlapping obstacles did)."""
+    have no safe continuation (with μ = 1 and without it, a robot was driven into the pocket between two
+    overlapping obstacles). Off by default: measured only together with μ = 1 (README)."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can

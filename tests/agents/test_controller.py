@@ -201,9 +201,9 @@ def test_config_rejects_bad_values_naming_the_field(field, value):
         SLDMPCConfig(**{field: value})
 
 
-def test_config_defaults_are_the_documented_values_and_frozen():
+def test_config_defaults_are_the_spec_values_and_frozen():
     cfg = SLDMPCConfig()
-    assert (cfg.mu, cfg.scale_x, cfg.gamma_c, cfg.gamma_a, cfg.gamma_L) == (1.0, 2.0, 0.05, 0.05, 0.01)
+    assert (cfg.mu, cfg.scale_x, cfg.gamma_c, cfg.gamma_a, cfg.gamma_L) == (0.5, 2.0, 0.05, 0.05, 0.01)
     assert (cfg.q_c1, cfg.q_c2, cfg.sweeps, cfg.tolerance, cfg.lookahead, cfg.delta) == (1.0, 0.1, 1, 1e-3, 0.3, 0.05)
     assert cfg.guard and cfg.init == "lqr" and cfg.normalize
     assert SLDMPCConfig(**cfg.to_dict()) == cfg

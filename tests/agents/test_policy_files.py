@@ -348,7 +348,7 @@ def test_config_values(saved, tmp_path, changes, match):
 
 
 def test_config_integer_beyond_the_float_range(saved, tmp_path):
-    text = json.dumps(saved[3]).replace('"mu": 1.0', '"mu": 1' + "0" * 400)
+    text = json.dumps(saved[3]).replace('"mu": 0.5', '"mu": 1' + "0" * 400)
     assert_refused(with_meta(saved, tmp_path / "cfg.npz", text=text), "SLDMPCConfig.mu must be a finite number")
 
 
