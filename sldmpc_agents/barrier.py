@@ -22,7 +22,7 @@ from formation_env import apf_penalty, ipf_penalty
 
 from .features import NUM_FEATURES, relative_terms
 
-__all__ = ["BarrierValues", "beta", "evaluate_barrier"]
+__all__ = ["BarrierValues", "beta", "evaluate_barrier", "obstacle_margins"]
 
 # The shaped-cost ablation's penalty settings (spec §5.3): IPF fires within 0.3 m of a constraint; the APF
 # gap is floored at 1 mm, so a violated constraint costs a large finite amount (PPO's reward uses 5 cm).
@@ -167,6 +167,14 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
     pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
     return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats)
+
+
+def obstacle_margins(cons, points: np.ndarray) -> np.ndarray:
+    """(M, K) the normalised obstacle margins s = (‖π − c‖² − r²) / (ρ² − r²) of points π (M, 2), the same s as
+    the barrier's position terms (≤ 0: violated, ≥ 1: outside the activation circle)."""
+    span, r2 = _constants(cons, 0.0, 0)
+    d = points[:, None, :] - cons.obstacle_centers[None]
+    return ((d * d).sum(-1) - r2) / span
 
 
 _PADDING: dict = {}

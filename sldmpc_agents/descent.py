@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .barrier import obstacle_margins
 from .learner import StepContext, TeamLearner, Weights, _ff
 
 __all__ = ["DescentLearner", "Rollout"]
@@ -145,9 +146,7 @@ class DescentLearner(TeamLearner):
         v = q[:, 3]
         reach = v * np.abs(v) / (2.0 * self.model.u_max[0])     # signed: a robot reversing stops behind
         pb = q[:, :2] + reach[:, None] * np.stack((np.cos(q[:, 2]), np.sin(q[:, 2])), axis=1)
-        d = pb[:, None, :] - cons.obstacle_centers[None]
-        r, rho = cons.obstacle_constraint_radii, cons.obstacle_activation_radii
-        return (((d * d).sum(-1) - r * r) / (rho * rho - r * r)).min(axis=1)
+        return obstacle_margins(cons, pb).min(axis=1)
 
     def _speed_band(self, u: np.ndarray, q: np.ndarray, ctx: StepContext, l: int) -> np.ndarray:
         """An open-loop plan's inputs at stage ``l`` with the acceleration limited so that the speed stays in

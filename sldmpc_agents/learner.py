@@ -340,10 +340,10 @@ class TeamLearner:
         if cons.num_obstacles == 0:
             return cons
         t = self.horizon * self.model.dt
-        vmax = np.abs(pose[:, 3]).max() + self.model.u_max[0] * t
-        travel = (np.abs(pose[:, 3]).max() + 0.5 * self.model.u_max[0] * t) * t
+        speed, a_max = np.abs(pose[:, 3]).max(), self.model.u_max[0]
+        travel = (speed + 0.5 * a_max * t) * t
         if self.cfg.terminal_stop:          # the descent guard's braking point beyond the horizon
-            travel += vmax * vmax / (2.0 * self.model.u_max[0])
+            travel += (speed + a_max * t) ** 2 / (2.0 * a_max)
         reach = cons.obstacle_activation_radii + self.cfg.lookahead + travel + \
             max(self.cfg.feature_range_obstacle - (cons.obstacle_activation_radii.min() -
                                                    cons.obstacle_constraint_radii.max()), 0.0) + 1e-6
