@@ -59,8 +59,10 @@ class BarrierValues:
             the barrier (≤ 0: violated; inf if none).
         grad_pos, grad_theta: (M, 2), (M,) ∇_q B_i in pose coordinates (position and heading; None when no
             constraint is active) — what the adjoint pass of the descent learner needs.
-        pair_grad: (M, C, 2) ∂β_ic/∂p_i of each collision-set term (None when none is active); the term also
-            depends on the partner's position with the opposite sign, which the partner receives back.
+        grad_speed: (M,) ∂B_i/∂v_i (None unless the inter-robot terms are speed-aware, ``robot_braking`` > 0).
+        pair_grad: (M, C, k) the derivative of each collision-set term β_ic with respect to the partner's state as
+            received — its position (k = 2), or its pose (k = 4) with ``robot_braking`` — what the partner
+            receives back over the collision link (None when none is active).
         features: (M, F) obstacle- and neighbour-relative actor features (:mod:`sldmpc_agents.features`), or
             None when the policy does not use them.
     """
@@ -72,12 +74,13 @@ class BarrierValues:
     grad_theta: np.ndarray | None = None
     pair_grad: np.ndarray | None = None
     features: np.ndarray | None = None
+    grad_speed: np.ndarray | None = None
 
 
 def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partners: np.ndarray,
                      partner_mask: np.ndarray, lookahead: float, delta: float,
                      feature_ranges: tuple[float, float] | None = None, robot_buffer: float = 0.0,
-                     constraints=None) -> BarrierValues:
+                     constraints=None, robot_braking: float = 0.0) -> BarrierValues:
     """B_i and ∇_x B_i for every robot (vectorised over robots and constraints).
 
     All constraints of a robot — obstacles at its position, obstacles at its look-ahead point, the robots of
@@ -88,8 +91,8 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         q: (M, 4) each robot's own (predicted) pose.
         e: (M, 4) its (predicted) formation error (for the Jacobian G_i of spec §3.3).
         q_r: (4,) leader state at this stage (unused: G_i takes the robot's own heading).
-        partners: (M, C, 2) positions of the robots in each collision set, as received (parameters, not
-            differentiated).
+        partners: (M, C, 2) positions of the robots in each collision set, as received — or (M, C, 4) their
+            poses, needed with ``robot_braking``.
         partner_mask: (M, C) 1 for a real partner, 0 for padding.
         lookahead: ℓ of the obstacle look-ahead point [m] (0: position-only barrier).
         delta: relaxation threshold δ.
@@ -99,6 +102,10 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
             apart than their constraint: the other robot's plan can still change, an obstacle's cannot).
         constraints: the obstacles to consider (a subset of ``model.constraints`` that cannot matter otherwise
             is left out for speed); default all.
+        robot_braking: κ ≥ 0 of the speed-aware inter-robot term: the pair barrier is evaluated on the distance
+            less what braking the closing speed takes, d − κ c₊²/(2 a_max), c the rate at which the pair's
+            distance shrinks (c₊ = max(c, 0); both robots run the same term, so κ = ½ shares the braking). 0:
+            the paper's position barrier. The guard's margins (``min_s``) stay on the real distance.
     """
     cons = model.constraints if constraints is None else constraints
     m = q.shape[0]
@@ -117,7 +124,7 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
             pla[:, 1] = p[:, 1] + lookahead * sn
             diffs.append(pla[:, None, :] - cons.obstacle_centers[None])
     if npart:
-        diffs.append(p[:, None, :] - partners)
+        diffs.append(p[:, None, :] - partners[..., :2])
     feats = np.zeros((m, NUM_FEATURES)) if feature_ranges is not None else None
     if not diffs:
         return BarrierValues(np.zeros(m), np.zeros((m, 4)), np.full(m, np.inf), features=feats)
@@ -146,16 +153,33 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         min_s = np.minimum(s[:, :s.shape[1] - npart].min(axis=1, initial=np.inf), s[:, -npart:].min(axis=1) - robot_buffer)
     else:
         min_s = s.min(axis=1)
+    brake = None
+    if npart and robot_braking > 0:
+        brake = _braking_terms(q, partners, diff[:, -npart:], w[:, -npart:], robot_braking / (2.0 * model.u_max[0]))
+        s[:, -npart:] = (brake[0] - r2[-npart:]) / span[-npart:] + _padding(partner_mask)
     active = s < 1.0
     if not active.any():          # the common case away from obstacles and neighbours: no barrier at all
         return BarrierValues(np.zeros(m), np.zeros((m, 4)), min_s, features=feats)
     b, db = beta(s, delta)
     coef = 2.0 * db / span                                       # dβ/dw per constraint (span broadcasts)
-    gpos = np.einsum("mt,mtc->mc", coef, diff)                   # ∇_p B (both points move with p)
-    gth = np.zeros(m)
+    gv = None
+    if brake is None:
+        gpos = np.einsum("mt,mtc->mc", coef, diff)               # ∇_p B (both points move with p)
+        pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
+        if pair is not None:
+            pair = -pair                                         # the pair term depends on p_i − p_j
+        gth = np.zeros(m)
+    else:
+        # the speed-aware pair terms: dβ/dw_eff times ∂w_eff/∂(own pose) and ∂w_eff/∂(partner pose)
+        cp = coef[:, -npart:] * 0.5
+        dpos, dth, dv, pair = brake[1], brake[2], brake[3], brake[4]
+        gpos = np.einsum("mt,mtc->mc", coef[:, :-npart], diff[:, :-npart]) + np.einsum("mt,mtc->mc", cp, dpos)
+        gth = (cp * dth).sum(axis=1)
+        gv = (cp * dv).sum(axis=1)
+        pair = cp[..., None] * pair
     if k and lookahead > 0:
         gla = np.einsum("mt,mtc->mc", coef[:, k:2 * k], diff[:, k:2 * k])
-        gth = lookahead * (-sn * gla[:, 0] + c * gla[:, 1])     # look-ahead point moves with θ
+        gth = gth + lookahead * (-sn * gla[:, 0] + c * gla[:, 1])     # look-ahead point moves with θ
     # ∇_x B = G_iᵀ ∇_q B with G_i of the inverse map: p = (κ − R(θ) e_xy)/η, θ = θ_r − e_θ
     eta = model.graph.eta
     grad_x = np.zeros((m, 4))
@@ -165,8 +189,41 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     rsx = c * -e[:, 1] - sn * e[:, 0]
     rsy = sn * -e[:, 1] + c * e[:, 0]
     grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
-    pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
-    return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats)
+    if gv is not None:
+        grad_x[:, 3] = -gv                                        # e_v = v* − v
+    return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats, gv)
+
+
+def _braking_terms(q: np.ndarray, partners: np.ndarray, diff: np.ndarray, w: np.ndarray, kb: float):
+    """The speed-aware inter-robot terms: w_eff = d_eff|d_eff| with d_eff = d − kb c₊², d = ‖p_i − p_j‖ and
+    c = −(v_i t_i − v_j t_j)·n the closing speed (n = (p_i − p_j)/d, t the heading's unit vector), and the
+    derivatives of w_eff with respect to the own position (M, C, 2), heading and speed (M, C), and to the
+    partner's pose (M, C, 4). Where the pair is not closing, w_eff = w and the derivatives are the position
+    barrier's (2 diff; the partner's −2 diff): the term changes nothing for robots that keep their distance."""
+    d = np.sqrt(np.maximum(w, 1e-18))
+    n = diff / d[..., None]
+    ci, si, vi = np.cos(q[:, 2]), np.sin(q[:, 2]), q[:, 3]
+    cj, sj, vj = np.cos(partners[..., 2]), np.sin(partners[..., 2]), partners[..., 3]
+    rvx = (vi * ci)[:, None] - vj * cj
+    rvy = (vi * si)[:, None] - vj * sj
+    closing = -(rvx * n[..., 0] + rvy * n[..., 1])
+    cpos = np.maximum(closing, 0.0)
+    d_eff = d - kb * cpos * cpos
+    w_eff = d_eff * np.abs(d_eff)
+    a = 2.0 * np.abs(d_eff)                                      # ∂w_eff/∂d_eff
+    b = -2.0 * kb * cpos                                         # ∂d_eff/∂c
+    # ∂c/∂p_i = −(rv − (rv·n) n)/d, the partner's the opposite; ∂c/∂θ_i = −v_i t_i⊥·n, ∂c/∂v_i = −t_i·n,
+    # ∂c/∂θ_j = v_j t_j⊥·n, ∂c/∂v_j = t_j·n
+    rvn = rvx * n[..., 0] + rvy * n[..., 1]
+    dcp = -np.stack((rvx - rvn * n[..., 0], rvy - rvn * n[..., 1]), axis=-1) / d[..., None]
+    dpos = a[..., None] * (n + b[..., None] * dcp)
+    tin = ci[:, None] * n[..., 0] + si[:, None] * n[..., 1]
+    tpin = -si[:, None] * n[..., 0] + ci[:, None] * n[..., 1]
+    tjn = cj * n[..., 0] + sj * n[..., 1]
+    tpjn = -sj * n[..., 0] + cj * n[..., 1]
+    ab = a * b
+    partner = np.stack((-dpos[..., 0], -dpos[..., 1], ab * vj * tpjn, ab * tjn), axis=-1)
+    return w_eff, dpos, ab * -(vi[:, None] * tpin), ab * -tin, partner
 
 
 def obstacle_margins(cons, points: np.ndarray) -> np.ndarray:

@@ -115,6 +115,12 @@ class SLDMPCConfig:
     constraint — a terminal condition, since a safe horizon that ends at speed in front of an obstacle can
     have no safe continuation (with μ = 1 and without it, a robot was driven into the pocket between two
     overlapping obstacles). Off by default: measured only together with μ = 1 (README)."""
+    robot_braking: float = 0.0
+    """κ of the speed-aware inter-robot barrier: the pair term is evaluated on d − κ c₊²/(2 a_max), c the pair's
+    closing speed, so a robot closing fast on another feels the barrier (and brakes) at the distance braking
+    needs rather than at the fixed activation radius (at 1.8 m/s the stopping distance exceeds the gap between
+    activation and constraint radius); the partners then send their poses, not only their positions. 0: the
+    paper's position barrier. The guard's margins stay on the real distance."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -172,7 +178,7 @@ class SLDMPCConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("gamma_c", "gamma_a", "gamma_L", "q_c1", "q_c2", "tolerance", "lookahead", "init_noise",
-                     "random_init_scale", "weight_cap", "shaping_kappa"):
+                     "random_init_scale", "weight_cap", "shaping_kappa", "robot_braking"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 < self.delta < 1:

@@ -205,8 +205,10 @@ class DescentLearner(TeamLearner):
             mu = self.cfg.mu if mu is None else mu
             g[:, :2] += mu * bar.grad_pos
             g[:, 2] += mu * bar.grad_theta
-            if bar.pair_grad is not None:
-                g[:, :2] -= mu * self.net.collision_reverse_sum(bar.pair_grad)
+            if bar.grad_speed is not None:
+                g[:, 3] += mu * bar.grad_speed
+            if bar.pair_grad is not None:       # the terms of the robots that sense i, sent back to it
+                g[:, :bar.pair_grad.shape[-1]] += mu * self.net.collision_reverse_sum(bar.pair_grad)
         return g
 
     def gradient(self, ctx: StepContext, ro: Rollout, w: Weights | None = None,

@@ -213,10 +213,13 @@ class TeamLearner:
         return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
 
     def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
-        partners = self.net.gather("collision", q[:, :2])
+        braking = self.cfg.robot_braking if self.cfg.barrier_policy else 0.0
+        # the speed-aware pair term needs the partners' headings and speeds, so they send their poses
+        partners = self.net.gather("collision", q if braking > 0 else q[:, :2])
         if self.cfg.barrier_policy:
             return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                                    self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons)
+                                    self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons,
+                                    braking)
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.

@@ -291,3 +291,79 @@ def test_shaped_penalty_robot_pairs_respect_the_mask():
     expected = sum(0.5 * 2.0 * (1 / (d - 0.5) - 1 / 0.4) ** 2 for d in (0.7, 0.85))
     assert apf[0] == pytest.approx(expected, rel=1e-9)
     assert np.all(apf[1:] == 0.0)
+
+
+def _pair_setup(model, i, partner_poses):
+    m = model.num_robots
+    partners = np.zeros((m, len(partner_poses) + 1, 4))
+    mask = np.zeros((m, len(partner_poses) + 1))
+    partners[i, :len(partner_poses)] = partner_poses
+    mask[i, :len(partner_poses)] = 1.0
+    partners[i, -1] = [0.0, 0.0, 0.0, 5.0]                  # padding slot: ignored because its mask is 0
+    return partners, mask
+
+
+def test_speed_aware_pair_term_is_the_position_barrier_when_robots_keep_their_distance():
+    """A partner beside robot i driving the same way at the same speed, one moving away: no closing speed, so
+    ``robot_braking`` changes nothing (value, ∇_x B, margins, what is sent back) and needs no heading or speed."""
+    model = _model(obstacles=())
+    q_r = model.reference(0)
+    i = 2
+    q = _poses(model, q_r, {i: (0.0, 0.0, 0.2, 1.0)})
+    e = model.formation_error(q, q_r)
+    same = (0.3, 0.55, 0.2, 1.0)                            # 0.63 m, the same velocity
+    away = (-0.55, -0.3, 0.2 + np.pi, 0.8)                  # behind, driving away
+    partners, mask = _pair_setup(model, i, [same, away])
+    ref = evaluate_barrier(model, q, e, q_r, partners[..., :2], mask, 0.3, DELTA)
+    new = evaluate_barrier(model, q, e, q_r, partners, mask, 0.3, DELTA, robot_braking=1.0)
+    assert ref.value[i] > 0
+    np.testing.assert_allclose(new.value, ref.value, rtol=1e-12)
+    np.testing.assert_allclose(new.grad_x, ref.grad_x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(new.min_s, ref.min_s)
+    np.testing.assert_allclose(new.pair_grad[..., :2], ref.pair_grad, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(new.pair_grad[..., 2:], 0.0, atol=1e-12)
+    assert new.grad_speed[i] == 0.0
+
+
+def test_speed_aware_pair_term_brakes_a_robot_closing_fast_and_its_gradients_are_exact():
+    """Robot i at 1.8 m/s heading at a partner 1.2 m away (beyond ρ_c = 0.9 m: the position barrier is silent):
+    with κ = 1 the term is active — d − c²/(2 a_max) = 1.2 − 3.24/6 = 0.66 m — its ∂B/∂v is positive (braking
+    lowers it), ``min_s`` stays the real distance's, and ∇_x B and the derivatives sent to the partner match
+    central finite differences."""
+    model = _model(obstacles=())
+    q_r = model.reference(0)
+    i = 2
+    q = _poses(model, q_r, {i: (0.0, 0.0, 0.1, 1.8)})
+    e = model.formation_error(q, q_r)
+    target = (1.2 * np.cos(0.05), 1.2 * np.sin(0.05), 2.5, 0.3)
+    partners, mask = _pair_setup(model, i, [target])
+    kw = dict(robot_braking=1.0)
+    assert evaluate_barrier(model, q, e, q_r, partners[..., :2], mask, 0.3, DELTA).value[i] == 0.0
+    bv = evaluate_barrier(model, q, e, q_r, partners, mask, 0.3, DELTA, **kw)
+    assert bv.value[i] > 0.1 and bv.grad_speed[i] > 0
+    assert bv.min_s[i] == pytest.approx(_s(1.2, 0.5, 0.9), rel=1e-12)
+    h = 1e-6
+    g = np.zeros(4)
+    for a in range(4):                                  # ∇_x B the way the learner uses it (pose from error)
+        vals = []
+        for sign in (1, -1):
+            e2 = e.copy()
+            e2[i, a] += sign * h
+            q2 = q.copy()
+            q2[i] = model.pose_from_error(e2, q[:, :2], q_r)[i]
+            vals.append(evaluate_barrier(model, q2, e2, q_r, partners, mask, 0.3, DELTA, **kw).value[i])
+        g[a] = (vals[0] - vals[1]) / (2 * h)
+    np.testing.assert_allclose(bv.grad_x[i], g, rtol=1e-6, atol=1e-8)
+    gp = np.zeros(4)
+    for a in range(4):                                  # the partner's share: its own pose, as received
+        vals = []
+        for sign in (1, -1):
+            p2 = partners.copy()
+            p2[i, 0, a] += sign * h
+            vals.append(evaluate_barrier(model, q, e, q_r, p2, mask, 0.3, DELTA, **kw).value[i])
+        gp[a] = (vals[0] - vals[1]) / (2 * h)
+    np.testing.assert_allclose(bv.pair_grad[i, 0], gp, rtol=1e-6, atol=1e-8)
+    # slower, the term is weaker: at 1 m/s, d − 1/6 = 1.03 m is beyond ρ_c again
+    q[i, 3] = 1.0
+    assert evaluate_barrier(model, q, model.formation_error(q, q_r), q_r, partners, mask, 0.3, DELTA,
+                            **kw).value[i] < bv.value[i]

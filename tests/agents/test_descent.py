@@ -35,19 +35,27 @@ def _fd(f, shape, h=1e-6):
     return out
 
 
-def test_open_loop_gradient_matches_finite_differences_with_active_barriers():
+@pytest.mark.parametrize("braking", [0.0, 0.5])
+def test_open_loop_gradient_matches_finite_differences_with_active_barriers(braking):
     """Robot 1 next to an obstacle, robots 2 and 3 inside each other's activation radius: every term of J̄_N
-    (formation errors of listeners, inputs, obstacle and pair barriers, terminal cost) is in play."""
+    (formation errors of listeners, inputs, obstacle and pair barriers, terminal cost) is in play. With the
+    speed-aware pair term, robot 2 drives at robot 3 fast, so the term's heading and speed derivatives (own and,
+    sent back, the partner's) are in play too."""
     env = formation_env.parallel_env(formation_env.make_scenario(num_robots=4, obstacles=[(1.0, 1.2, 0.25)]))
     env.reset(seed=0)
-    ctrl = SLDMPC.from_env(env)
+    ctrl = SLDMPC.from_env(env, config=SLDMPCConfig(robot_braking=braking))
     pose = env.world.poses.copy()
     pose[0, :2] = [0.2, 1.4]
     pose[1, :2] = pose[2, :2] + [0.3, 0.45]
+    if braking:
+        pose[1, 2:] = [np.arctan2(-0.45, -0.3) + 0.2, 1.6]
+        pose[2, 2:] = [0.3, 0.8]
     ctx = _context(ctrl, env, pose)
     ln = ctrl.learner
     ro = ln.rollout(ctx, record=True)
     assert ro.margins.min() < 1.0                       # constraints are active along the prediction
+    if braking:                                         # the closing pair's speed matters to the barrier
+        assert np.abs(ro.bars[1].grad_speed).max() > 1e-2
     u = np.array(ro.u)
     assert ln.sequence_cost(ctx, u) == pytest.approx(ro.total, rel=1e-12)
     g = ln.gradient(ctx, ro)

@@ -105,6 +105,16 @@ def test_file_without_obstacle_weights_loads_with_zero_obstacle_weights(saved, t
     assert not loaded.weights.obstacle.any()
 
 
+def test_file_written_before_the_speed_aware_pair_term_keeps_the_position_barrier(saved, tmp_path):
+    meta = dict(saved[3])
+    meta["config"] = {k: v for k, v in meta["config"].items() if k != "robot_braking"}
+    loaded = SLDMPC.load(with_meta(saved, tmp_path / "old.npz", meta=meta), _env())
+    assert loaded.config.robot_braking == 0.0
+    # a file that has the field keeps its value
+    loaded = SLDMPC.load(with_config(saved, tmp_path / "new.npz", robot_braking=0.7), _env())
+    assert loaded.config.robot_braking == 0.7
+
+
 def test_content_decides_not_the_name(saved, tmp_path):
     renamed = tmp_path / "policy.zip"
     renamed.write_bytes(saved[1].read_bytes())
