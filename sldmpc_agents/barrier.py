@@ -155,6 +155,8 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         min_s = s.min(axis=1)
     brake = None
     if npart and robot_braking > 0:
+        if partners.shape[-1] != 4:
+            raise ValueError(f"robot_braking needs the partners' poses (M, C, 4), got shape {partners.shape}")
         brake = _braking_terms(q, partners, diff[:, -npart:], w[:, -npart:], robot_braking / (2.0 * model.u_max[0]))
         s[:, -npart:] = (brake[0] - r2[-npart:]) / span[-npart:] + _padding(partner_mask)
     active = s < 1.0
@@ -162,21 +164,19 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         return BarrierValues(np.zeros(m), np.zeros((m, 4)), min_s, features=feats)
     b, db = beta(s, delta)
     coef = 2.0 * db / span                                       # dβ/dw per constraint (span broadcasts)
+    gth = np.zeros(m)
     gv = None
     if brake is None:
         gpos = np.einsum("mt,mtc->mc", coef, diff)               # ∇_p B (both points move with p)
-        pair = coef[:, -npart:, None] * diff[:, -npart:] if npart else None
-        if pair is not None:
-            pair = -pair                                         # the pair term depends on p_i − p_j
-        gth = np.zeros(m)
+        pair = -coef[:, -npart:, None] * diff[:, -npart:] if npart else None   # the pair term is of p_i − p_j
     else:
-        # the speed-aware pair terms: dβ/dw_eff times ∂w_eff/∂(own pose) and ∂w_eff/∂(partner pose)
-        cp = coef[:, -npart:] * 0.5
-        dpos, dth, dv, pair = brake[1], brake[2], brake[3], brake[4]
-        gpos = np.einsum("mt,mtc->mc", coef[:, :-npart], diff[:, :-npart]) + np.einsum("mt,mtc->mc", cp, dpos)
-        gth = (cp * dth).sum(axis=1)
-        gv = (cp * dv).sum(axis=1)
-        pair = cp[..., None] * pair
+        # the speed-aware pair terms: dβ/dw_eff times ∂w_eff/∂(own pose) and, sent back, ∂w_eff/∂(partner pose)
+        cb = 0.5 * coef[:, -npart:]
+        _, dpos, dth, dv, partner = brake
+        gpos = np.einsum("mt,mtc->mc", coef[:, :-npart], diff[:, :-npart]) + np.einsum("mt,mtc->mc", cb, dpos)
+        gth = (cb * dth).sum(axis=1)
+        gv = (cb * dv).sum(axis=1)
+        pair = cb[..., None] * partner
     if k and lookahead > 0:
         gla = np.einsum("mt,mtc->mc", coef[:, k:2 * k], diff[:, k:2 * k])
         gth = gth + lookahead * (-sn * gla[:, 0] + c * gla[:, 1])     # look-ahead point moves with θ

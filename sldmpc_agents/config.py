@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Literal
 
 __all__ = ["SLDMPCConfig"]
 
 
 # fields that may be None (JSON null): the feature they set is off
-_OPTIONAL = frozenset({"neighbor_release"})
+_OPTIONAL = frozenset({"neighbor_release", "robot_braking"})
 
 
 @dataclass(frozen=True)
@@ -115,12 +115,15 @@ class SLDMPCConfig:
     constraint — a terminal condition, since a safe horizon that ends at speed in front of an obstacle can
     have no safe continuation (with μ = 1 and without it, a robot was driven into the pocket between two
     overlapping obstacles). Off by default: measured only together with μ = 1 (README)."""
-    robot_braking: float = 0.0
+    robot_braking: float | None = None
     """κ of the speed-aware inter-robot barrier: the pair term is evaluated on d − κ c₊²/(2 a_max), c the pair's
     closing speed, so a robot closing fast on another feels the barrier (and brakes) at the distance braking
     needs rather than at the fixed activation radius (at 1.8 m/s the stopping distance exceeds the gap between
     activation and constraint radius); the partners then send their poses, not only their positions. 0: the
-    paper's position barrier. The guard's margins stay on the real distance."""
+    paper's position barrier. The guard's margins stay on the real distance. None (the default) is resolved
+    when the controller is built (:meth:`resolved`): 1 where the explicit policy acts without the online guard
+    (the ``offline`` and ``shielded`` modes and offline training), 0 online, where the guard's predicted
+    rollouts keep pairs apart and the term cost success on the mixed family (README, "Decisions")."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -178,7 +181,7 @@ class SLDMPCConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("gamma_c", "gamma_a", "gamma_L", "q_c1", "q_c2", "tolerance", "lookahead", "init_noise",
-                     "random_init_scale", "weight_cap", "shaping_kappa", "robot_braking"):
+                     "random_init_scale", "weight_cap", "shaping_kappa"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SLDMPCConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 < self.delta < 1:
@@ -194,6 +197,9 @@ class SLDMPCConfig:
                              f"got {self.neighbor_release!r}")
         if not 0 <= self.detour_clearance <= 1:
             raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
+        if self.robot_braking is not None and not (isinstance(self.robot_braking, (int, float))
+                                                   and self.robot_braking >= 0):
+            raise ValueError(f"SLDMPCConfig.robot_braking must be a number >= 0 or None, got {self.robot_braking!r}")
         if not 0 <= self.guard_robot_buffer < 1:
             raise ValueError(f"SLDMPCConfig.guard_robot_buffer must be in [0, 1), got {self.guard_robot_buffer!r}")
         for name in ("feature_range_obstacle", "feature_range_robot", "trust_radius", "trust_radius_max"):
@@ -220,6 +226,13 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.shaping must be 'none', 'ipf' or 'apf', got {self.shaping!r}")
         if not self.terminal_scale > 0:
             raise ValueError(f"SLDMPCConfig.terminal_scale must be > 0, got {self.terminal_scale!r}")
+
+    def resolved(self, mode: str) -> "SLDMPCConfig":
+        """This config with the defaults that depend on the deployment mode filled in (``robot_braking``: 1 for
+        an explicit policy acting without the online guard — ``offline``, ``shielded``, ``train`` — else 0)."""
+        if self.robot_braking is not None:
+            return self
+        return replace(self, robot_braking=0.0 if mode == "online" else 1.0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -252,7 +265,7 @@ class SLDMPCConfig:
                 ok, kind = isinstance(value, bool), "true or false"
             elif isinstance(default, int):
                 ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
-            elif isinstance(default, float):
+            elif isinstance(default, float) or (default is None and name in _OPTIONAL):
                 ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a finite number"
                 if name in _OPTIONAL:
                     kind += " or null"

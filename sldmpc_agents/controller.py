@@ -56,7 +56,7 @@ class SLDMPC:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(map(repr, MODES))}, got {mode!r}")
         self.model = model
-        self.config = config or SLDMPCConfig()
+        self.config = (config or SLDMPCConfig()).resolved(mode)
         self.mode = mode
         self.agents = list(model.agents)
         self.network = Network(model.graph, model.observation.max_robots)
@@ -243,6 +243,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
                  "integrator": "euler" if base.integrator == "rk4" else base.integrator}
     overrides.update(training_overrides or {})
     probe = formation_env.parallel_env(base, **overrides)
+    # trained with the barrier it is deployed with (frozen, without the online guard)
+    config = (config or SLDMPCConfig()).resolved("offline")
     ctrl = SLDMPC.from_env(probe, config, mode="online", seed=seed)
     if ctrl.config.learner == "descent":
         ctrl.mode = "train"

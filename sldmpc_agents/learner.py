@@ -213,7 +213,8 @@ class TeamLearner:
         return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
 
     def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
-        braking = self.cfg.robot_braking if self.cfg.barrier_policy else 0.0
+        # (None: a learner built without a controller, which resolves it per mode, is the online one)
+        braking = (self.cfg.robot_braking or 0.0) if self.cfg.barrier_policy else 0.0
         # the speed-aware pair term needs the partners' headings and speeds, so they send their poses
         partners = self.net.gather("collision", q if braking > 0 else q[:, :2])
         if self.cfg.barrier_policy:

@@ -367,3 +367,4 @@ def test_speed_aware_pair_term_brakes_a_robot_closing_fast_and_its_gradients_are
     q[i, 3] = 1.0
     assert evaluate_barrier(model, q, model.formation_error(q, q_r), q_r, partners, mask, 0.3, DELTA,
                             **kw).value[i] < bv.value[i]
+

@@ -55,7 +55,7 @@ def test_open_loop_gradient_matches_finite_differences_with_active_barriers(brak
     ro = ln.rollout(ctx, record=True)
     assert ro.margins.min() < 1.0                       # constraints are active along the prediction
     if braking:                                         # the closing pair's speed matters to the barrier
-        assert np.abs(ro.bars[1].grad_speed).max() > 1e-2
+        assert np.abs(ro.bars[1].grad_speed[1:3]).max() > 1e-2
     u = np.array(ro.u)
     assert ln.sequence_cost(ctx, u) == pytest.approx(ro.total, rel=1e-12)
     g = ln.gradient(ctx, ro)
@@ -148,22 +148,27 @@ def test_guard_resolves_the_seed_11_conflict_without_halting():
 
 
 def test_shield_keeps_the_frozen_weights_and_is_collision_free_where_the_frozen_policy_is_not():
-    """Two robots in one lane, the chaser fast: the frozen u⁰ drives inside r_c; behind the shield it does not,
-    and the weights never change (the shield decides per step)."""
+    """Two robots in one lane, the chaser fast: the frozen u⁰ with the position-only pair barrier drives inside
+    r_c; behind the shield it does not, and the weights never change (the shield decides per step). With the
+    deployed default, the speed-aware pair term, the frozen policy alone brakes in time."""
     scn = formation_env.make_scenario(2, columns=1, duration=6.0, initial={
         "kind": "fixed", "poses": [[-9.6, 1.0, 0.0, 1.6], [-8.5, 1.05, 0.0, 0.1]]})
     out = {}
-    for mode in ("offline", "shielded"):
+    for mode, braking in (("offline", 0.0), ("shielded", 0.0), ("offline", None)):
         env = formation_env.parallel_env(scn)
-        ctrl = SLDMPC.from_env(env, mode=mode)
+        ctrl = SLDMPC.from_env(env, SLDMPCConfig(robot_braking=braking), mode=mode)
         w0 = ctrl.weights.copy()
         traj = rollout(env, ctrl, seed=0)
-        out[mode] = episode_metrics(traj, env.model, scenario="chase", controller="s", mode=mode, seed=0), ctrl
+        out[mode, braking] = episode_metrics(traj, env.model, scenario="chase", controller="s", mode=mode,
+                                             seed=0), ctrl
         for name in ("actor", "gain", "obstacle"):
             np.testing.assert_array_equal(getattr(ctrl.weights, name), getattr(w0, name))
-    assert out["offline"][0]["robot_constraint_violations"] > 0
-    assert out["shielded"][0]["robot_constraint_violations"] == 0
-    assert out["shielded"][1].stats()["shield_interventions"] > 0
+    assert out["offline", 0.0][0]["robot_constraint_violations"] > 0
+    assert out["shielded", 0.0][0]["robot_constraint_violations"] == 0
+    assert out["shielded", 0.0][1].stats()["shield_interventions"] > 0
+    deployed = out["offline", None]
+    assert deployed[1].config.robot_braking == 1.0
+    assert deployed[0]["robot_constraint_violations"] == 0 and deployed[0]["min_robot_distance_m"] > 0.5
 
 
 def test_offline_training_is_seeded_and_returns_a_frozen_policy(tmp_path):

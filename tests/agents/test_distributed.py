@@ -235,7 +235,7 @@ def test_deployed_action_ignores_robots_outside_the_neighbourhood_and_sensing_ra
     base, ctrl = _act(env, obs, "offline", None)
     g = env.model.graph
     m = len(agents)
-    checked = changed_by_neighbour = 0
+    checked = changed_by_neighbour = free_edges = 0
     for f in range(m):
         u, c2 = _act(env, obs, "offline", agents[f])
         for i in range(m):
@@ -246,10 +246,12 @@ def test_deployed_action_ignores_robots_outside_the_neighbourhood_and_sensing_ra
             if not linked:
                 np.testing.assert_array_equal(u[i], base[i], err_msg=f"{agents[i]} reacted to {agents[f]}")
                 checked += 1
-            elif g.adjacency[i, f] == 1:
+            elif g.adjacency[i, f] == 1 and np.any(np.abs(base[i]) < env.model.u_max):
+                # (a robot saturated in both inputs cannot show a dependence)
                 changed_by_neighbour += not np.array_equal(u[i], base[i])
+                free_edges += 1
     assert checked >= m * (m - 1) // 2
-    assert changed_by_neighbour >= g.num_edges - 1       # the test can see a dependence when there is one
+    assert free_edges >= g.num_edges // 2 and changed_by_neighbour == free_edges   # a dependence shows when there is one
 
 
 @pytest.mark.parametrize("horizon, graph, columns", [(2, "chain", 1), (3, "chain", 1), (2, "paper", 2)])

@@ -22,7 +22,7 @@ from baselines import cli
 from baselines.shaped_ac import ShapedACController
 from formation_env.evaluation import rollout
 from sldmpc_agents import policy_file
-from sldmpc_agents.controller import SLDMPC
+from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
 
 WEIGHTS = ("actor", "gain", "omega0", "omega1", "barrier_weight", "obstacle")
 
@@ -410,3 +410,23 @@ def test_cli_console_script_one_line_error(saved, tmp_path):
     assert proc.stderr.strip() == (f"sldmpc: error: cannot load SL-DMPC policy {str(path)!r}: its 'actor' array is "
                                    "complex128 with shape (2, 16, 2), expected float64 with shape (2, 16, 2) (the "
                                    "shape this scenario's controller has)"), proc.stderr
+
+
+def test_robot_braking_default_depends_on_the_deployment_mode(tmp_path):
+    """None is resolved when the controller is built: the speed-aware pair term for an explicit policy without
+    the online guard, the position barrier online; a saved file records the number; bad values are refused."""
+    env = _env()
+    assert SLDMPC.from_env(env).config.robot_braking == 0.0
+    for mode in ("offline", "shielded"):
+        assert SLDMPC.from_env(env, mode=mode).config.robot_braking == 1.0
+    assert SLDMPC.from_env(env, SLDMPCConfig(robot_braking=0.3), mode="offline").config.robot_braking == 0.3
+    path = SLDMPC.from_env(env, mode="offline").save(tmp_path / "p.npz")
+    meta = json.loads(str(np.load(path, allow_pickle=False)["meta"]))
+    assert meta["config"]["robot_braking"] == 1.0
+    assert SLDMPCConfig.from_dict({"robot_braking": None}).robot_braking is None
+    assert SLDMPCConfig.from_dict({"robot_braking": 2}).robot_braking == 2.0
+    for bad in (-1.0, "fast", True):
+        with pytest.raises(ValueError, match="robot_braking"):
+            SLDMPCConfig.from_dict({"robot_braking": bad})
+    with pytest.raises(ValueError, match="robot_braking"):
+        SLDMPCConfig(robot_braking=-0.5)
