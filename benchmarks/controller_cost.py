@@ -6,7 +6,7 @@ controller is timed in the same run as a peer. Online is the default descent lea
 gradient, up to 5 line-searched updates and the guard per step). Targets (issue 3): online M = 8 under 5 ms per
 step, deployed under 0.02 ms per robot per step, both linear in M.
 
-    python benchmarks/controller_cost.py [--steps 60] [--sizes 2 8 32 128]
+    python benchmarks/controller_cost.py [--steps 60] [--sizes 2 8 32 128] [--only deployed "deployed, κ = 0"]
 """
 
 import os
@@ -42,11 +42,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--sizes", type=int, nargs="+", default=[2, 8, 32, 128, 512])
+    ap.add_argument("--only", nargs="+", help="time only these controllers (names as in the table)")
     args = ap.parse_args()
     rows = []
     makers = {"online": lambda env: SLDMPC.from_env(env),
               "deployed": lambda env: SLDMPC.from_env(env, mode="offline"),
+              # the deployed default's speed-aware pair barrier against the position-only one it replaced
+              "deployed, κ = 0": lambda env: SLDMPC.from_env(env, SLDMPCConfig(robot_braking=0.0), mode="offline"),
               "lqr (peer)": LQRController.from_env}
+    if args.only:
+        unknown = sorted(set(args.only) - set(makers))
+        if unknown:
+            ap.error(f"--only: unknown controllers {unknown}; choose from {sorted(makers)}")
+        makers = {k: v for k, v in makers.items() if k in args.only}
     for m in args.sizes:
         for name, make in makers.items():
             med, p95 = time_controller(m, args.steps, make)
@@ -58,11 +66,17 @@ def main() -> None:
     for name in ("online", "deployed"):
         ms = np.array([r[0] for r in rows if r[1] == name])
         t = np.array([r[2] for r in rows if r[1] == name])
+        if len(ms) < 2:
+            continue
         fit = np.polyfit(ms, t, 1)
         pred = np.polyval(fit, ms)
         r2 = 1 - np.sum((t - pred) ** 2) / np.sum((t - t.mean()) ** 2)
         per = t / ms
         print(f"{name}: linear fit R^2 = {r2:.3f}; ms per robot ranges {per.min():.4f}..{per.max():.4f}")
+    peer = {r[0]: r[2] for r in rows if r[1] == "deployed, κ = 0"}
+    ratio = [f"M={r[0]} {r[2] / peer[r[0]]:.2f}" for r in rows if r[1] == "deployed" and r[0] in peer]
+    if ratio:
+        print("deployed / deployed with kappa = 0 (same run): " + ", ".join(ratio))
     on8 = [r[2] for r in rows if r[0] == 8 and r[1] == "online"]
     # per-robot cost at M = 2 is the fixed per-step overhead of numpy calls, so the target is read from M = 8 on
     dep = [r[2] / r[0] for r in rows if r[1] == "deployed" and r[0] >= 8]

@@ -157,8 +157,10 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     if npart and robot_braking > 0:
         if partners.shape[-1] != 4:
             raise ValueError(f"robot_braking needs the partners' poses (M, C, 4), got shape {partners.shape}")
-        brake = _braking_terms(q, partners, diff[:, -npart:], w[:, -npart:], robot_braking / (2.0 * model.u_max[0]))
-        s[:, -npart:] = (brake[0] - r2[-npart:]) / span[-npart:] + _padding(partner_mask)
+        brake = _braking_terms(q, partners, diff[:, -npart:], w[:, -npart:], robot_braking / (2.0 * model.u_max[0]),
+                               partner_mask, cons.robot_activation_radius)
+        if brake is not None:
+            s[:, -npart:] = (brake[0] - r2[-npart:]) / span[-npart:] + _padding(partner_mask)
     active = s < 1.0
     if not active.any():          # the common case away from obstacles and neighbours: no barrier at all
         return BarrierValues(np.zeros(m), np.zeros((m, 4)), min_s, features=feats)
@@ -194,21 +196,29 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats, gv)
 
 
-def _braking_terms(q: np.ndarray, partners: np.ndarray, diff: np.ndarray, w: np.ndarray, kb: float):
+def _braking_terms(q: np.ndarray, partners: np.ndarray, diff: np.ndarray, w: np.ndarray, kb: float,
+                   mask: np.ndarray, rho: float):
     """The speed-aware inter-robot terms: w_eff = d_eff|d_eff| with d_eff = d − kb c₊², d = ‖p_i − p_j‖ and
     c = −(v_i t_i − v_j t_j)·n the closing speed (n = (p_i − p_j)/d, t the heading's unit vector), and the
     derivatives of w_eff with respect to the own position (M, C, 2), heading and speed (M, C), and to the
     partner's pose (M, C, 4). Where the pair is not closing, w_eff = w and the derivatives are the position
-    barrier's (2 diff; the partner's −2 diff): the term changes nothing for robots that keep their distance."""
-    d = np.sqrt(np.maximum(w, 1e-18))
-    n = diff / d[..., None]
+    barrier's (2 diff; the partner's −2 diff): the term changes nothing for robots that keep their distance.
+    None when no real pair closing on each other is within the activation radius ``rho`` of d_eff (then the
+    position barrier is exactly the term, and cheaper)."""
     ci, si, vi = np.cos(q[:, 2]), np.sin(q[:, 2]), q[:, 3]
     cj, sj, vj = np.cos(partners[..., 2]), np.sin(partners[..., 2]), partners[..., 3]
     rvx = (vi * ci)[:, None] - vj * cj
     rvy = (vi * si)[:, None] - vj * sj
-    closing = -(rvx * n[..., 0] + rvy * n[..., 1])
-    cpos = np.maximum(closing, 0.0)
+    rvd = rvx * diff[..., 0] + rvy * diff[..., 1]                # = −c·d: negative where the pair closes
+    closing_pair = (rvd < 0) & (mask > 0)
+    if not closing_pair.any():
+        return None
+    d = np.sqrt(np.maximum(w, 1e-18))
+    cpos = np.where(closing_pair, -rvd / d, 0.0)
     d_eff = d - kb * cpos * cpos
+    if not (closing_pair & (d_eff < rho)).any():
+        return None
+    n = diff / d[..., None]
     w_eff = d_eff * np.abs(d_eff)
     a = 2.0 * np.abs(d_eff)                                      # ∂w_eff/∂d_eff
     b = -2.0 * kb * cpos                                         # ∂d_eff/∂c

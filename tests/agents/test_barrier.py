@@ -320,8 +320,20 @@ def test_speed_aware_pair_term_is_the_position_barrier_when_robots_keep_their_di
     np.testing.assert_allclose(new.value, ref.value, rtol=1e-12)
     np.testing.assert_allclose(new.grad_x, ref.grad_x, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(new.min_s, ref.min_s)
-    np.testing.assert_allclose(new.pair_grad[..., :2], ref.pair_grad, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(new.pair_grad[..., 2:], 0.0, atol=1e-12)
+    np.testing.assert_array_equal(new.pair_grad, ref.pair_grad)     # (position-only: nothing to send for θ, v)
+    assert new.grad_speed is None
+    # a closing pair elsewhere in the team makes the speed-aware terms run for everybody: still the same for i
+    q[0, 2:] = [0.0, 1.5]
+    partners[0, 0] = (q[0, 0] + 1.0, q[0, 1], np.pi, 1.0)
+    mask = mask.copy()                                  # (a new mask object, as the network makes)
+    mask[0, 0] = 1.0
+    ref = evaluate_barrier(model, q, e, q_r, partners[..., :2], mask, 0.3, DELTA)
+    new = evaluate_barrier(model, q, e, q_r, partners, mask, 0.3, DELTA, robot_braking=1.0)
+    assert new.value[0] > ref.value[0] and new.grad_speed[0] > 0
+    assert new.value[i] == pytest.approx(ref.value[i], rel=1e-12)
+    np.testing.assert_allclose(new.grad_x[i], ref.grad_x[i], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(new.pair_grad[i, :, :2], ref.pair_grad[i], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(new.pair_grad[i, :, 2:], 0.0, atol=1e-12)
     assert new.grad_speed[i] == 0.0
 
 
