@@ -124,6 +124,12 @@ class SLDMPCConfig:
     when the controller is built (:meth:`resolved`): 1 where the explicit policy acts without the online guard
     (the ``offline`` and ``shielded`` modes and offline training), 0 online, where the guard's predicted
     rollouts keep pairs apart and the term cost success on the mixed family (README, "Decisions")."""
+    barrier_heading: Literal["error", "pose"] = "error"
+    """The e_θ entry of ∇B in the policy's L̂∇B term: ``"error"`` (the paper's ∂B/∂e_θ with e_xy held fixed, which
+    also rotates the pose about the slot and so grows with the formation error: 2.3 m from its slot, it turned a
+    frozen policy into an obstacle) or ``"pose"`` (−∂B/∂θ at the robot's position: only the look-ahead point
+    turns). The horizon cost and its adjoint are the same in both. Measured, not the default (README,
+    "Decisions")."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -219,6 +225,8 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
         if self.init not in ("lqr", "random"):
             raise ValueError(f"SLDMPCConfig.init must be 'lqr' or 'random', got {self.init!r}")
+        if self.barrier_heading not in ("error", "pose"):
+            raise ValueError(f"SLDMPCConfig.barrier_heading must be 'error' or 'pose', got {self.barrier_heading!r}")
         if self.costate_gradient not in ("error_model", "prediction"):
             raise ValueError(f"SLDMPCConfig.costate_gradient must be 'error_model' or 'prediction', "
                              f"got {self.costate_gradient!r}")

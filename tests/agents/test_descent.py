@@ -325,3 +325,30 @@ def test_without_the_terminal_stop_a_robot_is_driven_into_the_pocket_between_two
     assert off["collisions"] > 0
     assert on["collisions"] == 0 and on["constraint_violations"] == 0
     assert on["controller_stats"]["predicted_violations_accepted"] == 0
+
+
+def test_the_pose_heading_option_steers_by_the_heading_alone():
+    """``barrier_heading="pose"``: the e_θ entry of the policy's ∇B is −∂B/∂θ at the robot's position, the same
+    whatever the formation error; the paper's ∂B/∂e_θ (e_xy held fixed) changes with it. Other entries agree."""
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=2, obstacles=[(1.0, 0.3, 0.25)]))
+    env.reset(seed=0)
+    q = env.world.poses.copy()
+    q[0] = [0.0, 0.0, 0.4, 1.0]                           # the obstacle ahead-left, inside the activation radius
+    out = {}
+    for heading in ("error", "pose"):
+        ctrl = SLDMPC.from_env(env, SLDMPCConfig(barrier_heading=heading))
+        ln = ctrl.learner
+        ln._step_cons = env.model.constraints
+        ctrl.network.connect_collision_sets(q[:, :2])
+        rows = []
+        for lag in (0.0, 2.0):                            # the same pose, two formation errors
+            x = env.model.formation_error(q, env.model.reference(0))
+            x[0, 0] += lag
+            rows.append(ln._barrier(q, x, env.model.reference(0)))
+        out[heading] = rows
+    pose, err = out["pose"], out["error"]
+    assert pose[0].grad_x[0, 2] == pose[1].grad_x[0, 2] == -pose[0].grad_theta[0] != 0.0
+    assert abs(err[0].grad_x[0, 2] - err[1].grad_x[0, 2]) > 1.0
+    np.testing.assert_array_equal(pose[1].grad_x[0, :2], err[1].grad_x[0, :2])
+    with pytest.raises(ValueError, match="barrier_heading"):
+        SLDMPCConfig(barrier_heading="world")
