@@ -9,8 +9,10 @@ from typing import Literal
 __all__ = ["SLDMPCConfig"]
 
 
-# fields that may be None (JSON null): the feature they set is off
-_OPTIONAL = frozenset({"neighbor_release", "robot_braking"})
+# fields that may be None (JSON null): the feature they set is off, or (robot_braking, barrier_heading) its value
+# depends on the deployment mode (SLDMPCConfig.resolved)
+_OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading"})
+_OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking"})   # (barrier_heading: a string or None)
 
 
 @dataclass(frozen=True)
@@ -124,12 +126,14 @@ class SLDMPCConfig:
     when the controller is built (:meth:`resolved`): 1 where the explicit policy acts without the online guard
     (the ``offline`` and ``shielded`` modes and offline training), 0 online, where the guard's predicted
     rollouts keep pairs apart and the term cost success on the mixed family (README, "Decisions")."""
-    barrier_heading: Literal["error", "pose"] = "error"
+    barrier_heading: Literal["error", "pose"] | None = None
     """The e_θ entry of ∇B in the policy's L̂∇B term: ``"error"`` (the paper's ∂B/∂e_θ with e_xy held fixed, which
     also rotates the pose about the slot and so grows with the formation error: 2.3 m from its slot, it turned a
     frozen policy into an obstacle) or ``"pose"`` (−∂B/∂θ at the robot's position: only the look-ahead point
-    turns). The horizon cost and its adjoint are the same in both. Measured, not the default (README,
-    "Decisions")."""
+    turns). The horizon cost and its adjoint are the same in both. None (the default) is resolved when the
+    controller is built (:meth:`resolved`): ``"pose"`` for an explicit policy without the online guard (``offline``,
+    ``shielded``, offline training), ``"error"`` online, where the ``mixed`` sweep has not measured the change
+    (README, "Decisions")."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -225,7 +229,7 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
         if self.init not in ("lqr", "random"):
             raise ValueError(f"SLDMPCConfig.init must be 'lqr' or 'random', got {self.init!r}")
-        if self.barrier_heading not in ("error", "pose"):
+        if self.barrier_heading not in ("error", "pose", None):
             raise ValueError(f"SLDMPCConfig.barrier_heading must be 'error' or 'pose', got {self.barrier_heading!r}")
         if self.costate_gradient not in ("error_model", "prediction"):
             raise ValueError(f"SLDMPCConfig.costate_gradient must be 'error_model' or 'prediction', "
@@ -236,11 +240,16 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.terminal_scale must be > 0, got {self.terminal_scale!r}")
 
     def resolved(self, mode: str) -> "SLDMPCConfig":
-        """This config with the defaults that depend on the deployment mode filled in (``robot_braking``: 1 for
-        an explicit policy acting without the online guard — ``offline``, ``shielded``, ``train`` — else 0)."""
-        if self.robot_braking is not None:
-            return self
-        return replace(self, robot_braking=0.0 if mode == "online" else 1.0)
+        """This config with the defaults that depend on the deployment mode filled in: for an explicit policy
+        acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1 and
+        ``barrier_heading`` ``"pose"``, online 0 and ``"error"``."""
+        online = mode == "online"
+        fill = {}
+        if self.robot_braking is None:
+            fill["robot_braking"] = 0.0 if online else 1.0
+        if self.barrier_heading is None:
+            fill["barrier_heading"] = "error" if online else "pose"
+        return replace(self, **fill) if fill else self
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -273,7 +282,7 @@ class SLDMPCConfig:
                 ok, kind = isinstance(value, bool), "true or false"
             elif isinstance(default, int):
                 ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
-            elif isinstance(default, float) or (default is None and name in _OPTIONAL):
+            elif isinstance(default, float) or name in _OPTIONAL_FLOATS:
                 ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a finite number"
                 if name in _OPTIONAL:
                     kind += " or null"

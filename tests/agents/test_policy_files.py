@@ -107,9 +107,9 @@ def test_file_without_obstacle_weights_loads_with_zero_obstacle_weights(saved, t
 
 def test_file_written_before_the_speed_aware_pair_term_keeps_the_position_barrier(saved, tmp_path):
     meta = dict(saved[3])
-    meta["config"] = {k: v for k, v in meta["config"].items() if k != "robot_braking"}
+    meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("robot_braking", "barrier_heading")}
     loaded = SLDMPC.load(with_meta(saved, tmp_path / "old.npz", meta=meta), _env())
-    assert loaded.config.robot_braking == 0.0
+    assert loaded.config.robot_braking == 0.0 and loaded.config.barrier_heading == "error"
     # a file that has the field keeps its value
     loaded = SLDMPC.load(with_config(saved, tmp_path / "new.npz", robot_braking=0.7), _env())
     assert loaded.config.robot_braking == 0.7
@@ -412,13 +412,16 @@ def test_cli_console_script_one_line_error(saved, tmp_path):
                                    "shape this scenario's controller has)"), proc.stderr
 
 
-def test_robot_braking_default_depends_on_the_deployment_mode(tmp_path):
+def test_deployed_barrier_defaults_depend_on_the_mode(tmp_path):
     """None is resolved when the controller is built: the speed-aware pair term for an explicit policy without
     the online guard, the position barrier online; a saved file records the number; bad values are refused."""
     env = _env()
-    assert SLDMPC.from_env(env).config.robot_braking == 0.0
+    online = SLDMPC.from_env(env).config
+    assert online.robot_braking == 0.0 and online.barrier_heading == "error"
     for mode in ("offline", "shielded"):
-        assert SLDMPC.from_env(env, mode=mode).config.robot_braking == 1.0
+        cfg = SLDMPC.from_env(env, mode=mode).config
+        assert cfg.robot_braking == 1.0 and cfg.barrier_heading == "pose"
+    assert SLDMPC.from_env(env, SLDMPCConfig(barrier_heading="error"), mode="offline").config.barrier_heading == "error"
     assert SLDMPC.from_env(env, SLDMPCConfig(robot_braking=0.3), mode="offline").config.robot_braking == 0.3
     path = SLDMPC.from_env(env, mode="offline").save(tmp_path / "p.npz")
     meta = json.loads(str(np.load(path, allow_pickle=False)["meta"]))
