@@ -59,7 +59,8 @@ class BarrierValues:
             the barrier (≤ 0: violated; inf if none).
         grad_pos, grad_theta: (M, 2), (M,) ∇_q B_i in pose coordinates (position and heading; None when no
             constraint is active) — what the adjoint pass of the descent learner needs.
-        grad_speed: (M,) ∂B_i/∂v_i (None unless the inter-robot terms are speed-aware, ``robot_braking`` > 0).
+        grad_speed: (M,) ∂B_i/∂v_i (None when no term depends on the speed: ``robot_braking`` = 0, or no pair
+            within reach is closing).
         pair_grad: (M, C, k) the derivative of each collision-set term β_ic with respect to the partner's state as
             received — its position (k = 2), or its pose (k = 4) with ``robot_braking`` — what the partner
             receives back over the collision link (None when none is active).
