@@ -18,6 +18,7 @@ for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import json  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 from functools import partial  # noqa: E402
@@ -47,13 +48,16 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be >= 1")
+    if args.workers < 1:
+        ap.error("--workers must be >= 1")
     layouts = _unseen_obstacles(formation_env.parallel_env(args.scenario).model,
                                 np.random.default_rng(args.layout_seed), args.runs)
     rows = {}
-    with ProcessPoolExecutor(args.workers) as pool:
+    # (--workers 1: in this process, no pool)
+    with ProcessPoolExecutor(args.workers) if args.workers > 1 else contextlib.nullcontext() as pool:
         for name, policy, cfg in [("u0, frozen", None, args.config)] + [(p, p, {}) for p in args.policy]:
             jobs = [(args.scenario, args.start_offset + s, cfg, policy, layouts[s]) for s in range(args.runs)]
-            rows[name] = list(pool.map(_run, jobs))
+            rows[name] = list((pool.map if pool is not None else map)(_run, jobs))
     print(f"{args.scenario}: {args.runs} frozen runs, layouts of generator seed {args.layout_seed}, random starts "
           f"{args.start_offset}-{args.start_offset + args.runs - 1}\n")
     print("| controller | collisions [robot-steps] | runs with contact | obstacle / robot | min obstacle distance [m] "

@@ -81,7 +81,7 @@ class BarrierValues:
 def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partners: np.ndarray,
                      partner_mask: np.ndarray, lookahead: float, delta: float,
                      feature_ranges: tuple[float, float] | None = None, robot_buffer: float = 0.0,
-                     constraints=None, robot_braking: float = 0.0) -> BarrierValues:
+                     constraints=None, robot_braking: float = 0.0, heading: str = "error") -> BarrierValues:
     """B_i and ∇_x B_i for every robot (vectorised over robots and constraints).
 
     All constraints of a robot — obstacles at its position, obstacles at its look-ahead point, the robots of
@@ -107,6 +107,8 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
             less what braking the closing speed takes, d − κ c₊²/(2 a_max), c the rate at which the pair's
             distance shrinks (c₊ = max(c, 0); both robots run the same term, so κ = ½ shares the braking). 0:
             the paper's position barrier. The guard's margins (``min_s``) stay on the real distance.
+        heading: the e_θ entry of ``grad_x``: ``"error"`` ∂B/∂e_θ with e_xy held fixed (the paper's), ``"pose"``
+            −∂B/∂θ at the robot's position (``SLDMPCConfig.barrier_heading``).
     """
     cons = model.constraints if constraints is None else constraints
     m = q.shape[0]
@@ -188,10 +190,13 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     grad_x = np.zeros((m, 4))
     grad_x[:, 0] = -(c * gpos[:, 0] + sn * gpos[:, 1]) / eta
     grad_x[:, 1] = -(-sn * gpos[:, 0] + c * gpos[:, 1]) / eta
-    # R(θ) S e_xy = R(θ) (−e_y, e_x)
-    rsx = c * -e[:, 1] - sn * e[:, 0]
-    rsy = sn * -e[:, 1] + c * e[:, 0]
-    grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
+    if heading == "pose":
+        grad_x[:, 2] = -gth                                       # the position held
+    else:
+        # R(θ) S e_xy = R(θ) (−e_y, e_x)
+        rsx = c * -e[:, 1] - sn * e[:, 0]
+        rsy = sn * -e[:, 1] + c * e[:, 0]
+        grad_x[:, 2] = (gpos[:, 0] * rsx + gpos[:, 1] * rsy) / eta - gth
     if gv is not None:
         grad_x[:, 3] = -gv                                        # e_v = v* − v
     return BarrierValues(b.sum(axis=1), grad_x, min_s, gpos, gth, pair, feats, gv)

@@ -218,11 +218,9 @@ class TeamLearner:
         # the speed-aware pair term needs the partners' headings and speeds, so they send their poses
         partners = self.net.gather("collision", q if braking > 0 else q[:, :2])
         if self.cfg.barrier_policy:
-            bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                                  self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons, braking)
-            if self.cfg.barrier_heading == "pose" and bv.grad_theta is not None:
-                bv.grad_x[:, 2] = -bv.grad_theta          # θ = θ_r − e_θ, the position held
-            return bv
+            return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
+                                    self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons,
+                                    braking, self.cfg.barrier_heading or "error")
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.

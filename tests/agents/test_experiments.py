@@ -103,3 +103,28 @@ def test_reproduce_keeps_the_finished_runs_when_a_stage_fails(tmp_path):
         experiments._pool_map(Backend(), [None] * 3, "S2", lambda rows: save("S2 (running)", rows))
     data = json.loads((tmp_path / experiments.PARTIAL).read_text())
     assert data == {"S1": [{"seed": "done"}], "S2 (running)": [{"seed": 0}, {"seed": 1}]}
+
+
+def _benchmark(name):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_heldout_deploy_reports_frozen_runs_and_refuses_bad_counts(capsys):
+    """benchmarks/heldout_deploy.py: one frozen u⁰ run on a held-out paper_real layout, a table row with its
+    collisions and cost; --runs 0 is a one-line usage error."""
+    mod = _benchmark("heldout_deploy")
+    mod.main(["--scenario", "paper_real", "--runs", "1", "--workers", "1"])
+    out = capsys.readouterr().out
+    row = [line for line in out.splitlines() if line.startswith("| u0, frozen |")]
+    assert len(row) == 1 and "layouts of generator seed 7, random starts 100-100" in out
+    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    assert int(cells[1]) >= 0 and float(cells[-1]) > 0
+    with pytest.raises(SystemExit) as err:
+        mod.main(["--runs", "0"])
+    assert err.value.code == 2 and "--runs must be >= 1" in capsys.readouterr().err
