@@ -127,13 +127,12 @@ class SLDMPCConfig:
     (the ``offline`` and ``shielded`` modes and offline training), 0 online, where the guard's predicted
     rollouts keep pairs apart and the term cost success on the mixed family (README, "Decisions")."""
     barrier_heading: Literal["error", "pose"] | None = None
-    """The e_θ entry of ∇B in the policy's L̂∇B term: ``"error"`` (the paper's ∂B/∂e_θ with e_xy held fixed, which
-    also rotates the pose about the slot and so grows with the formation error: 2.3 m from its slot, it turned a
-    frozen policy into an obstacle) or ``"pose"`` (−∂B/∂θ at the robot's position: only the look-ahead point
-    turns). The horizon cost and its adjoint are the same in both. None (the default) is resolved when the
-    controller is built (:meth:`resolved`): ``"pose"`` for an explicit policy without the online guard (``offline``,
-    ``shielded``, offline training), ``"error"`` online, where the ``mixed`` sweep has not measured the change
-    (README, "Decisions")."""
+    """The e_θ entry of ∇B in the policy's L̂∇B term: ``"pose"`` (−∂B/∂θ at the robot's position: only the
+    look-ahead point turns) or ``"error"`` (the paper's ∂B/∂e_θ with e_xy held fixed, which also rotates the pose
+    about the slot and so grows with the formation error: 2.3 m from its slot, it turned a frozen policy into an
+    obstacle; 20 m from it, held up between two obstacles, it made the yaw rate chatter between its limits and
+    the robot stayed there). The horizon cost and its adjoint are the same in both. None (the default) means
+    ``"pose"`` in every mode (:meth:`resolved`); policy files written before the field existed load ``"error"``."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -241,14 +240,14 @@ class SLDMPCConfig:
 
     def resolved(self, mode: str) -> "SLDMPCConfig":
         """This config with the defaults that depend on the deployment mode filled in: for an explicit policy
-        acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1 and
-        ``barrier_heading`` ``"pose"``, online 0 and ``"error"``."""
+        acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1, online 0;
+        ``barrier_heading`` ``"pose"`` in every mode."""
         online = mode == "online"
         fill = {}
         if self.robot_braking is None:
             fill["robot_braking"] = 0.0 if online else 1.0
         if self.barrier_heading is None:
-            fill["barrier_heading"] = "error" if online else "pose"
+            fill["barrier_heading"] = "pose"
         return replace(self, **fill) if fill else self
 
     def to_dict(self) -> dict:

@@ -275,7 +275,9 @@ def _reproduce(out: Path, args) -> dict:
                         "descent, no relative features": {"obstacle_features": False},
                         "descent, γ_L = 0 (L̂ fixed)": {"learn_L": False},
                         "descent, no reset to u0": {"reset_to_initial": False},
-                        "ℓ = 0 (position barrier)": {"lookahead": 0.0}, "no guard": {"guard": False},
+                        "ℓ = 0 (position barrier)": {"lookahead": 0.0},
+                        "the paper's e_θ entry of ∇B (barrier_heading = error)": {"barrier_heading": "error"},
+                        "no guard": {"guard": False},
                         "paper learner, T_max = 3": {"learner": "paper", "sweeps": 3},
                         "paper learner, random init": {"learner": "paper", "init": "random"}}
             ab_jobs, ab_names = [], []

@@ -220,7 +220,7 @@ class TeamLearner:
         if self.cfg.barrier_policy:
             return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                                     self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons,
-                                    braking, self.cfg.barrier_heading or "error")
+                                    braking, self.cfg.barrier_heading or "pose")
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.

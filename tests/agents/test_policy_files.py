@@ -414,10 +414,12 @@ def test_cli_console_script_one_line_error(saved, tmp_path):
 
 def test_deployed_barrier_defaults_depend_on_the_mode(tmp_path):
     """None is resolved when the controller is built: the speed-aware pair term for an explicit policy without
-    the online guard, the position barrier online; a saved file records the number; bad values are refused."""
+    the online guard, the position barrier online, the heading derivative at the robot's position in every mode;
+    a saved file records the values; bad values are refused."""
     env = _env()
     online = SLDMPC.from_env(env).config
-    assert online.robot_braking == 0.0 and online.barrier_heading == "error"
+    assert online.robot_braking == 0.0 and online.barrier_heading == "pose"
+    assert SLDMPC.from_env(env, SLDMPCConfig(barrier_heading="error")).config.barrier_heading == "error"
     for mode in ("offline", "shielded"):
         cfg = SLDMPC.from_env(env, mode=mode).config
         assert cfg.robot_braking == 1.0 and cfg.barrier_heading == "pose"
