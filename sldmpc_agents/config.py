@@ -142,9 +142,14 @@ class SLDMPCConfig:
     plan_barrier_weight: float = 50.0
     """Guard: barrier weight μ of the conflict plan's cost (large: the plan is about getting apart first)."""
     plan_speed_margin: float = 1.0
-    """Guard: the conflict plan keeps each robot's predicted speed within [−margin, v_ref + margin] (v_ref: its
-    slot's reference speed). Descending on J̄_N with a large barrier weight otherwise gets apart by speeding
-    up: a robot accelerated to 4 m/s (v_ref 0.9) to outrun a conflict and then could not stop for an obstacle."""
+    """Guard: the conflict plan keeps each robot's predicted speed at most v_ref + margin (v_ref: its slot's
+    reference speed). Descending on J̄_N with a large barrier weight otherwise gets apart by speeding up: a
+    robot accelerated to 4 m/s (v_ref 0.9) to outrun a conflict and then could not stop for an obstacle."""
+    plan_reverse_speed: float = 0.0
+    """Guard: the conflict plan keeps each robot's predicted speed at least −this [m/s]: by default it brakes a
+    robot to a stop but does not back it up. Backing out of a conflict in a cluster took a robot where it was not
+    looking: on ``mixed`` seed 118 one was turned round and backed into the gap between two obstacles, and stayed
+    there for 25 s (with 1.0, the previous bound)."""
     yield_yaw_rate: float = 1.0
     """Yaw rate [rad/s] of a robot that yields to a robot in front of it (it brakes and steps aside to pass)."""
     detour: bool = True
@@ -209,6 +214,8 @@ class SLDMPCConfig:
         if self.robot_braking is not None and not (isinstance(self.robot_braking, (int, float))
                                                    and self.robot_braking >= 0):
             raise ValueError(f"SLDMPCConfig.robot_braking must be a number >= 0 or None, got {self.robot_braking!r}")
+        if not self.plan_reverse_speed >= 0:
+            raise ValueError(f"SLDMPCConfig.plan_reverse_speed must be >= 0, got {self.plan_reverse_speed!r}")
         if not 0 <= self.guard_robot_buffer < 1:
             raise ValueError(f"SLDMPCConfig.guard_robot_buffer must be in [0, 1), got {self.guard_robot_buffer!r}")
         for name in ("feature_range_obstacle", "feature_range_robot", "trust_radius", "trust_radius_max"):

@@ -150,15 +150,16 @@ class DescentLearner(TeamLearner):
 
     def _speed_band(self, u: np.ndarray, q: np.ndarray, ctx: StepContext, l: int) -> np.ndarray:
         """An open-loop plan's inputs at stage ``l`` with the acceleration limited so that the speed stays in
-        [−margin, v_ref + margin] (``plan_speed_margin``); a robot outside the band is brought back into it."""
-        vm = self.cfg.plan_speed_margin
-        if not np.isfinite(vm):
+        [−reverse, v_ref + margin] (``plan_reverse_speed``, ``plan_speed_margin``); a robot outside the band is
+        brought back into it."""
+        vm, vr = self.cfg.plan_speed_margin, self.cfg.plan_reverse_speed
+        if not (np.isfinite(vm) or np.isfinite(vr)):
             return u
         v_ref = ctx.plan[l, 3] if ctx.targets is None else ctx.targets[l, :, 1]
         amax, dt = self.model.u_max[0], self.model.dt
         v = q[:, 3]
         hi = np.clip((np.abs(v_ref) + vm - v) / dt, -amax, amax)
-        lo = np.clip((-vm - v) / dt, -amax, amax)
+        lo = np.clip((-vr - v) / dt, -amax, amax)
         u = u.copy()
         u[:, 0] = np.clip(u[:, 0], lo, hi)
         return u

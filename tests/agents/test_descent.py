@@ -106,13 +106,15 @@ def test_learning_lowers_the_closed_loop_cost_below_u0_on_the_paper_start():
     assert costs["descent"] < 0.95 * costs["none"]
 
 
-@pytest.mark.parametrize("v0", [0.5, 3.5])
-def test_conflict_plans_keep_the_speed_in_its_band(v0):
-    """An open-loop plan of full throttle (or full reverse) is predicted within [−margin, v_ref + margin]; a
-    robot already faster than the band is brought back into it at the deceleration limit."""
+@pytest.mark.parametrize("reverse", [0.0, 0.5])
+@pytest.mark.parametrize("v0", [0.5, 3.5, -1.0])
+def test_conflict_plans_keep_the_speed_in_its_band(v0, reverse):
+    """An open-loop plan of full throttle (or full reverse) is predicted within [−reverse, v_ref + margin]
+    (by default no reverse at all: the plan brakes to a stop); a robot outside the band is brought back into it
+    at the acceleration limit."""
     env = formation_env.parallel_env(formation_env.make_scenario(num_robots=3, obstacles=[]))
     env.reset(seed=0)
-    cfg = SLDMPCConfig(plan_speed_margin=0.5)
+    cfg = SLDMPCConfig(plan_speed_margin=0.5, plan_reverse_speed=reverse)
     ctrl = SLDMPC.from_env(env, cfg)
     ln = ctrl.learner
     pose = env.world.poses.copy()
@@ -126,12 +128,17 @@ def test_conflict_plans_keep_the_speed_in_its_band(v0):
         v = np.array([q[:, 3] for q in ro.q])
         expect = [v0]
         for _ in range(ln.horizon):
-            hi, lo = v_ref + 0.5, -0.5
+            hi, lo = v_ref + 0.5, -reverse
             a = np.clip(sign * amax, np.clip((lo - expect[-1]) / dt, -amax, amax),
                         np.clip((hi - expect[-1]) / dt, -amax, amax))
             expect.append(expect[-1] + dt * a)
         np.testing.assert_allclose(v, np.tile(np.array(expect)[:, None], (1, 3)), atol=1e-12)
-        assert v[-1].max() <= v_ref + 0.5 + 1e-9 and v[-1].min() >= -0.5 - 1e-9
+        assert v[-1].max() <= v_ref + 0.5 + 1e-9 and v[-1].min() >= min(-reverse, v0) - 1e-9
+        if v0 >= 0:
+            assert v.min() >= -reverse - 1e-9
+    assert SLDMPCConfig().plan_reverse_speed == 0.0
+    with pytest.raises(ValueError, match="plan_reverse_speed"):
+        SLDMPCConfig(plan_reverse_speed=-0.1)
 
 
 def test_guard_resolves_the_seed_11_conflict_without_halting():
