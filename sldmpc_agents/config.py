@@ -132,7 +132,9 @@ class SLDMPCConfig:
     about the slot and so grows with the formation error: 2.3 m from its slot, it turned a frozen policy into an
     obstacle; 20 m from it, held up between two obstacles, it made the yaw rate chatter between its limits and
     the robot stayed there). The horizon cost and its adjoint are the same in both. None (the default) means
-    ``"pose"`` in every mode (:meth:`resolved`); policy files written before the field existed load ``"error"``."""
+    ``"pose"`` in every mode (:meth:`resolved`), except with ``learner="paper"``, whose critic gradient (eq. 20)
+    uses the same ∇_x B and needs the exact entry: ``"error"``. Policy files written before the field existed
+    load ``"error"``."""
     guard_robot_buffer: float = 0.15
     """Descent learner and u⁰ reference: the guard requires predicted inter-robot margins s > this buffer
     rather than > 0 (0.15 ≈ 5 cm beyond r_c with the default radii), because the other robot's plan can
@@ -248,13 +250,14 @@ class SLDMPCConfig:
     def resolved(self, mode: str) -> "SLDMPCConfig":
         """This config with the defaults that depend on the deployment mode filled in: for an explicit policy
         acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1, online 0;
-        ``barrier_heading`` ``"pose"`` in every mode."""
+        ``barrier_heading`` ``"pose"`` in every mode (``"error"`` for ``learner="paper"``)."""
         online = mode == "online"
         fill = {}
         if self.robot_braking is None:
             fill["robot_braking"] = 0.0 if online else 1.0
         if self.barrier_heading is None:
-            fill["barrier_heading"] = "pose"
+            # the paper learner's critic gradient (eq. 20) needs the exact ∂B/∂e_θ
+            fill["barrier_heading"] = "error" if self.learner == "paper" else "pose"
         return replace(self, **fill) if fill else self
 
     def to_dict(self) -> dict:

@@ -212,6 +212,10 @@ class TeamLearner:
         """x_Ni (M, n): own error then in-neighbours' (received over graph links), zero-padded."""
         return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
 
+    # the paper's learner uses ∇_x B twice, in the policy and in the critic's ∇Ĵ (eq. 20), where only the exact
+    # derivative (the paper's e_θ entry) is right; SLDMPCConfig.resolved does the same for learner="paper"
+    default_heading = "error"
+
     def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
         # (None: a learner built without a controller, which resolves it per mode, is the online one)
         braking = (self.cfg.robot_braking or 0.0) if self.cfg.barrier_policy else 0.0
@@ -220,7 +224,7 @@ class TeamLearner:
         if self.cfg.barrier_policy:
             return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                                     self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons,
-                                    braking, self.cfg.barrier_heading or "pose")
+                                    braking, self.cfg.barrier_heading or self.default_heading)
         bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
                               self.cfg.delta)
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.
