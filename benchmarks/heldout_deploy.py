@@ -21,7 +21,6 @@ import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
-from functools import partial  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -64,9 +63,8 @@ def main(argv=None) -> None:
           "| min robot distance [m] | final ε_p worst [m] | runs with final ε_p > 0.10 m | J_cl mean |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():
-        col = partial(np.array, dtype=float)
-        c = col([r["collisions"] for r in rs])
-        eps = col([r["final_formation_error_m"] for r in rs])
+        c = np.array([r["collisions"] for r in rs], dtype=float)
+        eps = np.array([r["final_formation_error_m"] for r in rs], dtype=float)
         print(f"| {name} | {int(c.sum())} | {int((c > 0).sum())} | "
               f"{sum(r['obstacle_collisions'] for r in rs)} / {sum(r['robot_collisions'] for r in rs)} | "
               f"{min(r['min_obstacle_distance_m'] for r in rs):.3f} | {min(r['min_robot_distance_m'] for r in rs):.3f} | "

@@ -116,6 +116,11 @@ def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
 class TeamLearner:
     """All robots' SL-DMPC learners (see the module docstring)."""
 
+    # the e_θ entry of ∇_x B when the config leaves it None (a learner built without a controller): the paper's
+    # learner uses ∇_x B in the critic's ∇Ĵ too (eq. 20), where only the exact derivative is right;
+    # SLDMPCConfig.resolved makes the same choice for learner="paper"
+    default_heading = "error"
+
     def __init__(self, model, config: SLDMPCConfig, network: Network, weights: Weights | None = None,
                  rng: np.random.Generator | None = None) -> None:
         self.model = model
@@ -211,10 +216,6 @@ class TeamLearner:
     def _neigh(self, x: np.ndarray) -> np.ndarray:
         """x_Ni (M, n): own error then in-neighbours' (received over graph links), zero-padded."""
         return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
-
-    # the paper's learner uses ∇_x B twice, in the policy and in the critic's ∇Ĵ (eq. 20), where only the exact
-    # derivative (the paper's e_θ entry) is right; SLDMPCConfig.resolved does the same for learner="paper"
-    default_heading = "error"
 
     def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
         # (None: a learner built without a controller, which resolves it per mode, is the online one)
