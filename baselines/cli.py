@@ -77,6 +77,10 @@ def _positive_int(text: str) -> int:
     return _parse_number(text, int, 1, "a positive integer")
 
 
+def _nonnegative_int(text: str) -> int:
+    return _parse_number(text, int, 0, "a non-negative integer")
+
+
 def _positive_float(text: str) -> float:
     value = _parse_number(text, float, 0.0, "a positive number")
     if value == 0.0:
@@ -164,9 +168,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--out must name a .npz file, got {args.out!r}")
     formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
     out = _out_file(args.out)
-    written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force)
-    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}); "
-          f"wrote {written or out}")
+    written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force,
+                                 validation_episodes=args.validation_episodes)
+    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}, "
+          f"{args.validation_episodes} validation episodes); wrote {written or out}")
     return 0
 
 
@@ -338,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--scenario", required=True, help="built-in name or a .toml file")
     train.add_argument("--episodes", type=_positive_int, default=20, help="training episodes (default 20)")
     train.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
+    train.add_argument("--validation-episodes", type=_nonnegative_int, default=6, metavar="N",
+                       help="an episode's weight change is kept only if the frozen policy does better on N "
+                            "validation episodes (default 6; 0: keep every change)")
     train.add_argument("--out", required=True, metavar="FILE",
                        help="policy file to write (.npz; its JSON header goes beside it as .json)")
     train.add_argument("--force", action="store_true",

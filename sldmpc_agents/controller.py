@@ -18,7 +18,7 @@ import numpy as np
 
 import formation_env
 from formation_env.evaluation import observation_array, rollout
-from formation_env.metrics import closed_loop_cost
+from formation_env.metrics import closed_loop_cost, episode_metrics
 from formation_env.randomization import random_lane_obstacles  # re-exported: its home is formation_env
 from formation_env.report import atomic_paths
 
@@ -224,19 +224,36 @@ class SLDMPC:
 # ---------------------------------------------------------------------- offline training
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
                   randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None,
-                  obstacle_radius: tuple[float, float] = (0.2, 0.4)) -> SLDMPC:
+                  obstacle_radius: tuple[float, float] = (0.2, 0.4), validation_episodes: int = 6) -> SLDMPC:
     """Learn over ``episodes`` episodes on randomised starts (and obstacles), weights persisting.
 
     With the descent learner (the default) every step moves the weights along the exact closed-loop gradient
     of the predicted horizon cost (Adam, :meth:`DescentLearner.train_step`), behind the guard's shield; with
     ``learner="paper"`` the episodes are the paper's online learning. Obstacles (1-2 per episode) sit on random
     lanes with a radius drawn from ``obstacle_radius``. Training runs on the nominal plant (no imperfections)
-    unless ``training_overrides`` says otherwise; the returned controller is in ``offline`` mode (frozen
-    weights) and ready to deploy or save; ``training_history`` holds each episode's J_cl.
+    unless ``training_overrides`` says otherwise.
+
+    The horizon cost is myopic (N steps): a correction that lowers it step by step can still make the frozen
+    policy worse over an episode (on ``paper_real`` every one of ten deployments was dearer than u⁰ before this
+    check). So with ``validation_episodes`` > 0 an episode's weight change is kept only if the frozen policy it
+    gives does better on a fixed validation set: that many episodes drawn like the training ones (their own
+    seeds) but run on the scenario's own plant, imperfections included, frozen and without the guard, exactly
+    as deployed. "Better" is lexicographic: fewer constraint violations, then fewer runs that miss the
+    formation (final ε_p > 0.10 m), then a lower mean J_cl. The change is tried whole, then halved twice;
+    if none is better the previous weights are kept, so the validation score never rises (Theorem 1's
+    monotonicity, at the level of the deployed policy). u⁰'s score is the first incumbent.
+
+    The returned controller is in ``offline`` mode (frozen weights) and ready to deploy or save;
+    ``training_history`` holds each training episode's J_cl and ``validation_history`` one record per episode
+    (``accepted``, ``alpha``, ``cost``: the incumbent's mean validation J_cl after the episode, ``violations``,
+    ``misses``; the first record, episode 0, is u⁰'s); ``validation_cases`` the validation episodes' (reset
+    seed, obstacles).
     """
     base = formation_env.load_scenario(scenario)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if validation_episodes < 0:
+        raise ValueError(f"validation_episodes must be >= 0, got {validation_episodes}")
     rng = np.random.default_rng(seed)
     overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "delay": None, "drop_prob": 0.0,
                                                                   "noise_std": [0.0, 0.0, 0.0]},
@@ -248,11 +265,41 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     ctrl = SLDMPC.from_env(probe, config, mode="online", seed=seed)
     if ctrl.config.learner == "descent":
         ctrl.mode = "train"
+    train_mode = ctrl.mode
+    # the validation set: its own stream, so it does not shift the training episodes' draws
+    vrng = np.random.default_rng([seed, 1])
+    cases = [(int(vrng.integers(2**31)),
+              random_lane_obstacles(probe.model, vrng, radius=float(vrng.uniform(*obstacle_radius)))
+              if randomize_obstacles else None) for _ in range(validation_episodes)]
+    held = {k: v for k, v in overrides.items() if k not in ("imperfections", "integrator")}
+
+    def validate(w: Weights) -> dict:
+        ctrl.learner.w, ctrl.mode = w, "offline"
+        costs, violations, misses = [], 0, 0
+        for reset_seed, obst in cases:
+            env = formation_env.parallel_env(base, **held, **({} if obst is None else {"obstacles": obst}))
+            ctrl.set_model(env.model)
+            met = episode_metrics(rollout(env, ctrl, seed=reset_seed), env.model)
+            costs.append(met["closed_loop_cost"])
+            violations += met["constraint_violations"]
+            misses += not met["final_formation_error_m"] <= 0.10
+        ctrl.mode = train_mode
+        cost = float(np.mean(costs))
+        return {"violations": int(violations), "misses": int(misses), "cost": cost if np.isfinite(cost) else np.inf}
+
+    def key(score: dict) -> tuple:
+        return score["violations"], score["misses"], score["cost"]
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=episodes, desc="train sldmpc", unit="episode")
-    history = []
+    history, vhistory = [], []
+    best_w = ctrl.learner.w.copy()
+    best = validate(best_w) if cases else None
+    if best is not None:
+        vhistory.append({"episode": 0, "accepted": True, "alpha": None, **best})
+    ctrl.learner.w = best_w.copy()
     for ep in range(episodes):
         ep_over = dict(overrides)
         if randomize_obstacles:
@@ -261,8 +308,20 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
         ctrl.set_model(env.model)
         traj = rollout(env, ctrl, seed=int(rng.integers(2**31)))
         history.append(float(closed_loop_cost(traj)))
+        if best is not None:
+            trained = ctrl.learner.w.copy()
+            record = {"episode": ep + 1, "accepted": False, "alpha": None}
+            for alpha in (1.0, 0.5, 0.25):
+                cand = best_w.toward(trained, alpha)
+                score = validate(cand)
+                if key(score) < key(best):
+                    best_w, best = cand, score
+                    record.update(accepted=True, alpha=alpha)
+                    break
+            vhistory.append({**record, **best})
+            ctrl.learner.w = best_w.copy()     # the next episode learns from the kept weights
         if bar is not None:
-            bar.set_postfix(cost=f"{history[-1]:.0f}")
+            bar.set_postfix(cost=f"{history[-1]:.0f}", **({} if best is None else {"val": f"{best['cost']:.1f}"}))
             bar.update(1)
     if bar is not None:
         bar.close()
@@ -270,4 +329,6 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     ctrl.set_model(formation_env.parallel_env(base).model)
     ctrl.mode = "offline"
     ctrl.training_history = history
+    ctrl.validation_history = vhistory
+    ctrl.validation_cases = cases
     return ctrl

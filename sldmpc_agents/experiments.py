@@ -249,8 +249,10 @@ def _reproduce(out: Path, args) -> dict:
                                                 ("paper_real", "S2", 123, True)):
             policy = out / f"{scn}_policy.npz"
             ctrl = train_offline(scn, episodes=args.episodes, seed=train_seed, progress=True)
-            ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history})
+            ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history,
+                                     "validation_history": ctrl.validation_history})
             results[f"{key}_training_history"] = ctrl.training_history
+            results[f"{key}_validation_history"] = ctrl.validation_history
             layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),
                                         args.deploy_seeds)
             jobs = []
@@ -320,15 +322,26 @@ def plot_learning(results: dict, path: Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 3, figsize=(15, 3.8))
-    for key, label in (("offline_sim_training_history", "paper_sim (8 robots, 60 s)"),
-                       ("S2_training_history", "paper_real (2 robots, 20 s)")):
-        h = results.get(key)
+    fig, axes = plt.subplots(1, 4, figsize=(20, 3.8))
+    val, ax = axes[1], axes[[0, 2, 3]]
+    for i, (key, label) in enumerate((("offline_sim", "paper_sim (8 robots, 60 s)"),
+                                      ("S2", "paper_real (2 robots, 20 s)"))):
+        h = results.get(f"{key}_training_history")
         if h:
-            ax[0].plot(np.arange(1, len(h) + 1), h, "o-", label=label)
+            ax[0].plot(np.arange(1, len(h) + 1), h, "o-", color=f"C{i}", label=label)
+        v = results.get(f"{key}_validation_history")
+        if v:
+            ep = np.array([r["episode"] for r in v])
+            cost = np.array([r["cost"] for r in v])
+            acc = np.array([bool(r["accepted"]) for r in v])
+            val.step(ep, cost / cost[0], where="post", color=f"C{i}", label=label)
+            val.plot(ep[acc], cost[acc] / cost[0], "o", color=f"C{i}", ms=4)
     ax[0].set(xlabel="training episode (random start and obstacles)", ylabel="J_cl of the episode", yscale="log",
               title="offline training")
     ax[0].legend(fontsize=8)
+    val.set(xlabel="training episode (0: u⁰)", ylabel="mean validation J_cl / u⁰'s",
+            title="offline: the kept (frozen) policy on the validation set")
+    val.legend(fontsize=8, title="dots: episodes whose change was kept", title_fontsize=7)
     log = np.array(results.get("descent_log") or np.zeros((0, 3)))
     if len(log):
         t = log[:, 0] * 0.05
@@ -396,6 +409,18 @@ def _summary_rows(groups: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def _validation_lines(history: list[dict] | None) -> list[str]:
+    """What the validation check of offline training kept (see :func:`train_offline`)."""
+    if not history:
+        return []
+    kept = [r for r in history[1:] if r["accepted"]]
+    first, last = history[0], history[-1]
+    return ["", f"Validation during training ({len(history) - 1} episodes; a change is kept only if the frozen "
+            f"policy does better on the validation episodes): {len(kept)} kept; mean validation J_cl "
+            f"{first['cost']:.1f} (u⁰) -> {last['cost']:.1f} ({last['cost'] / first['cost']:.3f}); violations "
+            f"{first['violations']} -> {last['violations']}; formation misses {first['misses']} -> {last['misses']}."]
+
+
 def _write_markdown(path: Path, results: dict, args) -> None:
     lines = ["# SL-DMPC reproduction (spec §7 and the learning targets)", "",
              f"Command: `sldmpc reproduce --out {args.out} --seeds {args.seeds} --ablation-seeds "
@@ -411,6 +436,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               "deployed frozen on %d random starts with obstacle layouts training never saw" % (args.episodes,
                                                                                               args.deploy_seeds), ""]
     lines += _table(deployment_targets(dep)) + [""] + _summary_rows(dep)
+    lines += _validation_lines(results.get("offline_sim_validation_history"))
     s2 = results["S2"]
     tr = s2["trained, frozen"]
     coll = sum(r["collisions"] for r in tr)
@@ -425,6 +451,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
         ("AC12", "0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite",
          f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin}", ok)])
     lines += [""] + _summary_rows(s2)
+    lines += _validation_lines(results.get("S2_validation_history"))
     msgs = results["AC14_messages_per_agent"]
     rel = abs(msgs[128][1] - msgs[32][1]) / msgs[32][1]
     lines += ["", "## AC14: messages", "",

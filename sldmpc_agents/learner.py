@@ -59,6 +59,15 @@ class Weights:
             self.omega1[rows] = other.omega1[rows]
             self.barrier_weight[rows] = other.barrier_weight[rows]
 
+    def toward(self, other: "Weights", alpha: float) -> "Weights":
+        """The actor weights a fraction ``alpha`` of the way from these to ``other`` (critic: ``other``'s)."""
+        out = other.copy()
+        out.actor = self.actor + alpha * (other.actor - self.actor)
+        out.gain = self.gain + alpha * (other.gain - self.gain)
+        if self.obstacle is not None and other.obstacle is not None:
+            out.obstacle = self.obstacle + alpha * (other.obstacle - self.obstacle)
+        return out
+
     def max_abs(self) -> dict[str, float]:
         actor = max(np.abs(self.actor).max(), 0.0 if self.obstacle is None else np.abs(self.obstacle).max())
         return {"actor": float(actor), "gain": float(np.abs(self.gain).max()),

@@ -59,8 +59,9 @@ def _own_header(policy: Path, header: Path) -> bool:
 
 
 def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, force: bool = False,
-                 progress: bool = True) -> Path:
-    """``sldmpc train``: offline SL-DMPC training (spec §4.9), saved to ``out`` (.npz) and its ``.json`` header.
+                 progress: bool = True, validation_episodes: int = 6) -> Path:
+    """``sldmpc train``: offline SL-DMPC training (spec §4.9), saved to ``out`` (.npz) and its ``.json`` header
+    (with the training and validation histories of :func:`sldmpc_agents.controller.train_offline`).
 
     Raises:
         ControllerError: ``out.json`` exists and is not the header of ``out`` (another file would be lost),
@@ -72,8 +73,11 @@ def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, forc
         raise ControllerError(f"{str(header)!r} exists and is not the header of {str(out)!r}; the policy's JSON "
                               "header would overwrite it (pass --force, or choose another --out)")
     mod = _controller_module()
-    ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress)
-    return ctrl.save(out) or out
+    ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress,
+                             validation_episodes=validation_episodes)
+    extra = {"episodes": episodes, "training_history": ctrl.training_history,
+             "validation_history": ctrl.validation_history}
+    return ctrl.save(out, extra=extra) or out
 
 
 _CONFIG_HELP = "dict of SLDMPCConfig fields (ablations), ignored with a policy"

@@ -128,7 +128,8 @@ def test_same_seed_gives_identical_trajectories():
 
 @pytest.fixture(scope="module")
 def offline_policy():
-    ctrl = train_offline("paper_real", episodes=1, seed=0, progress=False, training_overrides={"duration": 3.0})
+    ctrl = train_offline("paper_real", episodes=1, seed=0, progress=False, training_overrides={"duration": 3.0},
+                         validation_episodes=0)
     return ctrl
 
 

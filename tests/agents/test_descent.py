@@ -179,7 +179,7 @@ def test_shield_keeps_the_frozen_weights_and_is_collision_free_where_the_frozen_
 
 
 def test_offline_training_is_seeded_and_returns_a_frozen_policy(tmp_path):
-    kw = dict(episodes=1, seed=5, progress=False, training_overrides={"duration": 3.0})
+    kw = dict(episodes=1, seed=5, progress=False, training_overrides={"duration": 3.0}, validation_episodes=0)
     a = train_offline("paper_real", **kw)
     b = train_offline("paper_real", **kw)
     assert a.mode == "offline" and len(a.training_history) == 1
@@ -191,6 +191,31 @@ def test_offline_training_is_seeded_and_returns_a_frozen_policy(tmp_path):
     env = formation_env.parallel_env("paper_real")
     back = SLDMPC.load(path, env)
     np.testing.assert_array_equal(back.weights.obstacle, a.weights.obstacle)
+
+
+def test_validated_training_keeps_only_changes_that_help_the_frozen_policy():
+    """Each episode's weight change is kept only if the frozen policy scores better on the validation
+    episodes (violations, then formation misses, then mean J_cl), so the recorded score never rises; the
+    recorded score is what the returned policy really gets when deployed on those episodes."""
+    ctrl = train_offline("paper_real", episodes=4, seed=2, progress=False, validation_episodes=2,
+                         training_overrides={"duration": 6.0})
+    hist = ctrl.validation_history
+    assert [r["episode"] for r in hist] == [0, 1, 2, 3, 4] and len(ctrl.validation_cases) == 2
+    keys = [(r["violations"], r["misses"], r["cost"]) for r in hist]
+    assert all(b <= a for a, b in zip(keys, keys[1:]))
+    for a, b, r in zip(keys, keys[1:], hist[1:]):
+        assert r["accepted"] == (b < a) and (r["alpha"] in (1.0, 0.5, 0.25)) == r["accepted"]
+    init = SLDMPC.from_env(formation_env.parallel_env("paper_real"), seed=2).weights
+    changed = np.abs(ctrl.weights.actor - init.actor).max() > 0
+    assert changed == any(r["accepted"] for r in hist[1:])
+    costs = []
+    for reset_seed, obst in ctrl.validation_cases:            # the scenario's own plant: delays, noise, RK4
+        env = formation_env.parallel_env("paper_real", initial={"kind": "random"}, duration=6.0, obstacles=obst)
+        ctrl.set_model(env.model)
+        costs.append(episode_metrics(rollout(env, ctrl, seed=reset_seed), env.model)["closed_loop_cost"])
+    assert np.mean(costs) == pytest.approx(hist[-1]["cost"], rel=1e-12)
+    with pytest.raises(ValueError, match="validation_episodes"):
+        train_offline("paper_real", episodes=1, validation_episodes=-1, progress=False)
 
 
 def test_fused_relative_features_equal_the_reference_and_vanish_far_away():
