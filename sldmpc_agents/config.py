@@ -171,6 +171,11 @@ class SLDMPCConfig:
     detour_reach: float = 4.0
     """Detour: a detouring robot's slot is drawn back to at most this many activation radii ahead of it (never
     nearer than the obstacle's far activation edge), so the shifted lane steers it round the obstacle."""
+    preview_distance: float = 2.5
+    """Lane preview (:meth:`sldmpc_agents.detour.Detour.preview`): a robot whose lane runs into an obstacle less
+    than this far [m] ahead of its slot shifts its slot sideways, ramped in over this distance (0: off)."""
+    preview_clearance: float = 0.15
+    """Lane preview: the shifted lane passes this far [m] outside the obstacle's constraint circle."""
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
     neighbor_release: float | None = 1.0
@@ -211,6 +216,9 @@ class SLDMPCConfig:
                                                       and self.neighbor_release > 0):
             raise ValueError(f"SLDMPCConfig.neighbor_release must be a positive number or None, "
                              f"got {self.neighbor_release!r}")
+        for name in ("preview_distance", "preview_clearance"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
+                raise ValueError(f"SLDMPCConfig.{name} must be a number >= 0, got {getattr(self, name)!r}")
         if not 0 <= self.detour_clearance <= 1:
             raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
         if self.robot_braking is not None and not (isinstance(self.robot_braking, (int, float))

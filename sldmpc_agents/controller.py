@@ -113,7 +113,7 @@ class SLDMPC:
             ff = self.model.target_inputs_window(self._k, max(len(plan) - 1, 1))
         ref_heading = np.broadcast_to(plan[:, None, 2], (len(plan), len(error))) if targets is None \
             else targets[..., 0]
-        error, slot_shift = self.detour.apply(ob.pose, error, ref_heading)
+        error, slot_shift = self.detour.apply(ob.pose, error, ref_heading, plan)
         # online only: the offline policy is trained and deployed on the paper's error (frozen, without the
         # guard, the release let a robot run into an obstacle: 223 robot-steps on one reproduce layout)
         release = None if self.mode != "online" else \

@@ -59,23 +59,91 @@ class Detour:
         self.flipped = np.zeros(m, dtype=bool)
         self.stats = {"detours": 0, "detour_flips": 0}
 
-    def apply(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray
+    def apply(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray, plan: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray | None]:
-        """One control step: update the detours (:meth:`shifts`) and return the errors (M, 4) the robots act on
-        and the :class:`~sldmpc_agents.learner.StepContext` ``slot_shift`` (N + 1, M, 2), or ``(error, None)``.
+        """One control step: update the detours (:meth:`shifts`) and the lane previews (:meth:`preview`) and return
+        the errors (M, 4) the robots act on and the :class:`~sldmpc_agents.learner.StepContext` ``slot_shift``
+        (N + 1, M, 2), or ``(error, None)``.
 
         ``ref_heading`` is each robot's reference heading per predicted stage, (N + 1, M); the shift turns with
-        it, and enters each robot's own error term η_i(p*_i − p_i) in the world frame.
+        it, and enters each robot's own error term η_i(p*_i − p_i) in the world frame. ``plan`` is the leader's
+        plan over the same stages, (N + 1, 4) (how far the slots advance; None: stage 0 only).
         """
         shift = self.shifts(pose, error, ref_heading[0])
-        if shift is None:
+        ahead = self.preview(pose, error, ref_heading[0], plan)
+        if shift is None and ahead is None:
             return error, None
         eta = self.model.graph.eta[:, None]
-        rot = ref_heading - ref_heading[0]
-        c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
-        slot_shift = eta * np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
-                                          axis=-1)
+        slot_shift = np.zeros(ref_heading.shape + (2,))
+        if shift is not None:
+            rot = ref_heading - ref_heading[0]
+            c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
+            slot_shift += np.concatenate((c * shift[:, :1] - s * shift[:, 1:], s * shift[:, :1] + c * shift[:, 1:]),
+                                         axis=-1)
+        if ahead is not None:
+            slot_shift += ahead[:len(slot_shift)]
+        slot_shift *= eta
         return shifted_error(error, pose[:, 2], slot_shift[0]), slot_shift
+
+    def preview(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray, plan: np.ndarray | None
+                ) -> np.ndarray | None:
+        """Lane previews: the world-frame shift (N + 1, M, 2) of each robot's slot per predicted stage that makes
+        its lane pass an obstacle lying on it, or None when no lane needs one.
+
+        A symmetric barrier cannot turn a robot whose lane runs straight through an obstacle: the barrier's
+        gradient points along the heading, so the policy only brakes, the horizon (1 s) is too short for the
+        learner to find the way round, and the guard then swerves at full yaw rate (``paper_sim`` seed 6: u at
+        both limits for 0.6 s, J_cl twice DMPC's). So a robot not on a detour whose lane (through its slot,
+        along its reference heading) passes within ``preview_clearance`` of an obstacle's constraint circle,
+        less than ``preview_distance`` ahead of its slot, shifts its slot sideways by what the lane lacks, on
+        the side away from the obstacle's centre (dead ahead: its turn preference, outward of the formation),
+        ramped in smoothly over ``preview_distance`` before the obstacle, held while beside it and ramped out
+        over ``preview_distance`` / 2 after it. A shift whose lane would meet another obstacle is not taken (the
+        stall detour and the guard handle clusters).
+        """
+        cfg, cons = self.cfg, self.model.constraints
+        if not (cfg.detour and cfg.preview_distance > 0) or cons.num_obstacles == 0:
+            return None
+        eta = self.model.graph.eta
+        p, th = pose[:, :2], pose[:, 2]
+        c, s = np.cos(th), np.sin(th)
+        exy = error[:, :2] / eta[:, None]
+        slot = p + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1)
+        t = np.stack((np.cos(ref_heading), np.sin(ref_heading)), axis=1)            # (M, 2)
+        n = np.stack((-t[:, 1], t[:, 0]), axis=1)
+        d = cons.obstacle_centers[None] - slot[:, None]                                # (M, K, 2)
+        along = (d * t[:, None]).sum(-1)
+        lat = (d * n[:, None]).sum(-1)
+        clear = cons.obstacle_constraint_radii[None] + cfg.preview_clearance           # (1, K)
+        span = cfg.preview_distance
+        on = (np.abs(lat) < clear) & (along > -clear - 0.5 * span) & (along < clear + span) & (self.obstacle < 0)[:, None]
+        if not on.any():
+            return None
+        rows = np.flatnonzero(on.any(axis=1))
+        k = np.where(on[rows], along[rows], np.inf).argmin(axis=1)                     # the nearest on the lane
+        a0, l0, dk = along[rows, k], lat[rows, k], clear[0, k]
+        pref = np.asarray(self.model.turn_preference, float)[rows]
+        side = np.where(np.abs(l0) > 0.05, -np.sign(l0), pref)                        # +1: shift along n
+        h = side * (dk - np.abs(l0))
+        # the shifted lane beside the obstacle must keep its clearance from every other obstacle
+        beside = slot[rows] + a0[:, None] * t[rows] + h[:, None] * n[rows]
+        gap = np.hypot(*(beside[:, None] - cons.obstacle_centers[None]).transpose(2, 0, 1)) - clear
+        gap[np.arange(len(rows)), k] = np.inf
+        ok = (gap > 0).all(axis=1)
+        if not ok.any():
+            return None
+        rows, a0, h, dk = rows[ok], a0[ok], h[ok], dk[ok]
+        if plan is None:
+            progress = np.zeros((1, 1))
+        else:                                                   # how far each slot advances along its lane
+            progress = ((plan[:, None, :2] - plan[0, :2]) * t[rows][None]).sum(-1)     # (N + 1, R)
+        a = a0[None] - progress
+        x = np.where(a > dk, 1.0 - (a - dk) / span, np.where(a < -dk, 1.0 + (a + dk) / (0.5 * span), 1.0))
+        x = np.clip(x, 0.0, 1.0)
+        ramp = x * x * (3.0 - 2.0 * x)                                                  # smoothstep: C¹
+        out = np.zeros((len(progress), len(p), 2))
+        out[:, rows] = (ramp * h[None])[..., None] * n[rows][None]
+        return out if out.any() else None
 
     def shifts(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray) -> np.ndarray | None:
         """Update the stall counters and detours from this step's poses (M, 4), errors (M, 4) and each robot's

@@ -341,7 +341,8 @@ def plot_learning(results: dict, path: Path) -> Path:
     ax[0].legend(fontsize=8)
     val.set(xlabel="training episode (0: u⁰)", ylabel="mean validation J_cl / u⁰'s",
             title="offline: the kept (frozen) policy on the validation set")
-    val.legend(fontsize=8, title="dots: episodes whose change was kept", title_fontsize=7)
+    if val.lines:
+        val.legend(fontsize=8, title="dots: episodes whose change was kept", title_fontsize=7)
     log = np.array(results.get("descent_log") or np.zeros((0, 3)))
     if len(log):
         t = log[:, 0] * 0.05

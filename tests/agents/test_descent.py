@@ -347,13 +347,14 @@ def test_the_stop_point_of_a_reversing_or_standing_robot():
 
 
 def test_without_the_terminal_stop_a_robot_is_driven_into_the_pocket_between_two_obstacles():
-    """The three-obstacle wall of test_detour with μ = 1 and the paper's e_θ entry of ∇B: without the terminal
-    condition the guard finds a robot 0.2 m from the pocket between two overlapping constraint circles at 1.4 m/s,
-    too late to stop, and it collides; with it nothing is hit or predicted to be violated. The default heading
-    steering (the derivative at the robot's position) does not drive the robot there in the first place."""
+    """The three-obstacle wall of test_detour with μ = 1, the paper's e_θ entry of ∇B and no lane preview:
+    without the terminal condition the guard finds a robot 0.2 m from the pocket between two overlapping
+    constraint circles at 1.4 m/s, too late to stop, and it collides; with it nothing is hit or predicted to be
+    violated. The default heading steering (the derivative at the robot's position) with the lane preview does
+    not drive the robot there in the first place."""
     scn = formation_env.make_scenario(num_robots=4, columns=2, duration=12.0,
                                       obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
-    paper = {"mu": 1.0, "barrier_heading": "error"}
+    paper = {"mu": 1.0, "barrier_heading": "error", "preview_distance": 0.0}
     off = run_episode(scn, "sldmpc", {"seed": 0, "config": paper}, seed=0).metrics
     on = run_episode(scn, "sldmpc", {"seed": 0, "config": {**paper, "terminal_stop": True}}, seed=0).metrics
     assert off["collisions"] > 0

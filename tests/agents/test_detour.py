@@ -111,3 +111,61 @@ def test_detours_in_closed_loop_keep_every_constraint():
     assert st["detours"] >= 1
     assert ep.metrics["collisions"] == 0 and ep.metrics["constraint_violations"] == 0
     assert st["predicted_violations_accepted"] == 0
+
+
+def _plan(n: int, dt: float, speed: float = 1.0) -> np.ndarray:
+    """A straight leader plan along +x, (n + 1, 4)."""
+    x = speed * dt * np.arange(n + 1)
+    return np.stack((x, np.zeros_like(x), np.zeros_like(x), np.full_like(x, speed)), axis=1)
+
+
+@pytest.mark.parametrize("lateral, side", [(0.0, None), (0.2, -1.0), (-0.2, 1.0)])
+def test_a_lane_running_into_an_obstacle_is_previewed_round_it_smoothly_on_the_side_away_from_its_centre(lateral,
+                                                                                                    side):
+    model = _model([(3.0, 1.0 + lateral, 0.25)])
+    cfg = SLDMPCConfig()
+    det = Detour(model, cfg)
+    cons = model.constraints
+    r_c = cons.obstacle_constraint_radii[0]
+    pose = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, -1.0, 0.0, 1.0]])     # both in their slots, moving
+    heading = np.zeros(2)
+    plan = _plan(40, model.dt)
+    # far away: nothing; robot 2's lane (y = -1) never meets the obstacle
+    far = pose + [[-5.0, 0, 0, 0], [-5.0, 0, 0, 0]]
+    assert det.preview(far, _error(model, far, far[:, :2]), heading, plan) is None
+    out = det.preview(pose, _error(model, pose, pose[:, :2]), heading, plan)
+    assert out is not None and out.shape == (41, 2, 2)
+    assert not out[:, 1].any() and not out[:, 0, 0].any()               # robot 2 untouched; lateral only
+    y = out[:, 0, 1]
+    expected_side = model.turn_preference[0] if side is None else side
+    assert np.all(np.sign(y[y != 0]) == expected_side)
+    assert np.all(np.diff(np.abs(y)) >= 0)                              # ramping in as the slot advances
+    # beside the obstacle the shifted lane passes preview_clearance outside its constraint circle
+    beside = pose.copy()
+    beside[0, 0] = 3.0
+    full = det.preview(beside, _error(model, beside, beside[:, :2]), heading, None)[0, 0, 1]
+    assert abs(1.0 + full - (1.0 + lateral)) == pytest.approx(r_c + cfg.preview_clearance)
+    # the errors the policy acts on are those of the shifted slot (stage 0), scaled by eta
+    e, shift = det.apply(beside, _error(model, beside, beside[:, :2]), np.zeros((1, 2)))
+    np.testing.assert_allclose(shift[0, 0], model.graph.eta[0] * np.array([0.0, full]))
+    assert e[0, 1] == pytest.approx(model.graph.eta[0] * full)
+    # past the obstacle the shift ramps out, and is gone preview_distance / 2 after it
+    gone = pose.copy()
+    gone[0, 0] = 3.0 + r_c + cfg.preview_clearance + 0.5 * cfg.preview_distance + 0.01
+    assert det.preview(gone, _error(model, gone, gone[:, :2]), heading, None) is None
+    assert Detour(model, SLDMPCConfig(preview_distance=0.0)).preview(pose, _error(model, pose, pose[:, :2]),
+                                                                     heading, plan) is None
+
+
+def test_a_preview_that_would_meet_another_obstacle_is_not_taken():
+    # a second obstacle where the shifted lane would pass: the shift is left to the stall detour and the guard
+    model = _model([(3.0, 1.0, 0.25), (3.0, 1.0 + 0.75, 0.25), (3.0, 1.0 - 0.75, 0.25)])
+    det = Detour(model, SLDMPCConfig())
+    pose = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, -3.0, 0.0, 1.0]])
+    assert det.preview(pose, _error(model, pose, pose[:, :2]), np.zeros(2), _plan(20, model.dt)) is None
+
+
+def test_preview_parameters_are_checked():
+    for name in ("preview_distance", "preview_clearance"):
+        with pytest.raises(ValueError, match=name):
+            SLDMPCConfig(**{name: -1.0})
