@@ -11,8 +11,11 @@ __all__ = ["SLDMPCConfig"]
 
 # fields that may be None (JSON null): the feature they set is off, or (robot_braking, barrier_heading) its value
 # depends on the deployment mode (SLDMPCConfig.resolved)
-_OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading"})
-_OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking"})   # (barrier_heading: a string or None)
+PREVIEW_DISTANCE = 2.5
+"""The online lane preview's distance [m] (``SLDMPCConfig.preview_distance``)."""
+
+_OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading", "preview_distance"})
+_OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking", "preview_distance"})   # (barrier_heading: a string or None)
 
 
 @dataclass(frozen=True)
@@ -171,9 +174,13 @@ class SLDMPCConfig:
     detour_reach: float = 4.0
     """Detour: a detouring robot's slot is drawn back to at most this many activation radii ahead of it (never
     nearer than the obstacle's far activation edge), so the shifted lane steers it round the obstacle."""
-    preview_distance: float = 2.5
+    preview_distance: float | None = None
     """Lane preview (:meth:`sldmpc_agents.detour.Detour.preview`): a robot whose lane runs into an obstacle less
-    than this far [m] ahead of its slot shifts its slot sideways, ramped in over this distance (0: off)."""
+    than this far [m] ahead of its slot shifts its slot sideways, ramped in over this distance (0: off). None
+    (the default) is resolved when the controller is built (:meth:`resolved`): ``PREVIEW_DISTANCE`` (2.5 m)
+    online, 0 where the explicit policy acts without the online guard (``offline``, ``shielded``, offline
+    training): frozen, the barrier already pushes the robot wide of the obstacle and the shifted slot only adds to
+    the detour (u⁰'s mean validation J_cl 186 against 177 on ``paper_sim``, 57 against 39 on ``paper_real``)."""
     preview_clearance: float = 0.15
     """Lane preview: the shifted lane passes this far [m] outside the obstacle's constraint circle."""
     detour_timeout: float = 15.0
@@ -217,6 +224,8 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.neighbor_release must be a positive number or None, "
                              f"got {self.neighbor_release!r}")
         for name in ("preview_distance", "preview_clearance"):
+            if name == "preview_distance" and self.preview_distance is None:
+                continue
             if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
                 raise ValueError(f"SLDMPCConfig.{name} must be a number >= 0, got {getattr(self, name)!r}")
         if not 0 <= self.detour_clearance <= 1:
@@ -258,9 +267,12 @@ class SLDMPCConfig:
     def resolved(self, mode: str) -> "SLDMPCConfig":
         """This config with the defaults that depend on the deployment mode filled in: for an explicit policy
         acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1, online 0;
-        ``barrier_heading`` ``"pose"`` in every mode (``"error"`` for ``learner="paper"``)."""
+        ``barrier_heading`` ``"pose"`` in every mode (``"error"`` for ``learner="paper"``); ``preview_distance``
+        ``PREVIEW_DISTANCE`` online, 0 otherwise."""
         online = mode == "online"
         fill = {}
+        if self.preview_distance is None:
+            fill["preview_distance"] = PREVIEW_DISTANCE if online else 0.0
         if self.robot_braking is None:
             fill["robot_braking"] = 0.0 if online else 1.0
         if self.barrier_heading is None:

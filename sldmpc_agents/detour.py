@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .config import PREVIEW_DISTANCE
 from .learner import shifted_error
 
 __all__ = ["Detour"]
@@ -99,10 +100,12 @@ class Detour:
         the side away from the obstacle's centre (dead ahead: its turn preference, outward of the formation),
         ramped in smoothly over ``preview_distance`` before the obstacle, held while beside it and ramped out
         over ``preview_distance`` / 2 after it. A shift whose lane would meet another obstacle is not taken (the
-        stall detour and the guard handle clusters).
+        stall detour and the guard handle clusters). Online only by default (``SLDMPCConfig.preview_distance``).
         """
         cfg, cons = self.cfg, self.model.constraints
-        if not (cfg.detour and cfg.preview_distance > 0) or cons.num_obstacles == 0:
+        # (None: a detour built without a controller, which resolves it per mode, is the online one)
+        span = PREVIEW_DISTANCE if cfg.preview_distance is None else cfg.preview_distance
+        if not (cfg.detour and span > 0) or cons.num_obstacles == 0:
             return None
         eta = self.model.graph.eta
         p, th = pose[:, :2], pose[:, 2]
@@ -115,7 +118,6 @@ class Detour:
         along = (d * t[:, None]).sum(-1)
         lat = (d * n[:, None]).sum(-1)
         clear = cons.obstacle_constraint_radii[None] + cfg.preview_clearance           # (1, K)
-        span = cfg.preview_distance
         on = (np.abs(lat) < clear) & (along > -clear - 0.5 * span) & (along < clear + span) & (self.obstacle < 0)[:, None]
         if not on.any():
             return None

@@ -111,14 +111,15 @@ def _zip_directory(path: Path) -> tuple[int, int]:
 
 
 # what a policy file written before a field existed was trained with (see config_from_meta)
-_PREDATED = {"robot_braking": 0.0, "barrier_heading": "error"}
+_PREDATED = {"robot_braking": 0.0, "barrier_heading": "error", "preview_distance": 0.0}
 
 
 def config_from_meta(data) -> SLDMPCConfig:
     """The :class:`SLDMPCConfig` of a file's ``meta["config"]`` (see :meth:`SLDMPCConfig.from_dict`).
 
     Fields a file predates take the value that reproduces the policy it was trained as, not today's default:
-    ``robot_braking`` 0 (the position-only pair barrier), ``barrier_heading`` ``"error"``."""
+    ``robot_braking`` 0 (the position-only pair barrier), ``barrier_heading`` ``"error"``, ``preview_distance``
+    0 (no lane preview)."""
     if isinstance(data, dict):
         data = {**_PREDATED, **data}
     try:

@@ -123,7 +123,9 @@ def _plan(n: int, dt: float, speed: float = 1.0) -> np.ndarray:
 def test_a_lane_running_into_an_obstacle_is_previewed_round_it_smoothly_on_the_side_away_from_its_centre(lateral,
                                                                                                     side):
     model = _model([(3.0, 1.0 + lateral, 0.25)])
-    cfg = SLDMPCConfig()
+    cfg = SLDMPCConfig().resolved("online")
+    assert Detour(model, SLDMPCConfig().resolved("offline")).preview(
+        np.array([[0.0, 1.0, 0.0, 1.0], [0.0, -1.0, 0.0, 1.0]]), np.zeros((2, 4)), np.zeros(2), None) is None
     det = Detour(model, cfg)
     cons = model.constraints
     r_c = cons.obstacle_constraint_radii[0]

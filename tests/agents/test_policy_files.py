@@ -23,6 +23,7 @@ from baselines.shaped_ac import ShapedACController
 from formation_env.evaluation import rollout
 from sldmpc_agents import policy_file
 from sldmpc_agents.controller import SLDMPC, SLDMPCConfig
+from sldmpc_agents.config import PREVIEW_DISTANCE
 
 WEIGHTS = ("actor", "gain", "omega0", "omega1", "barrier_weight", "obstacle")
 
@@ -107,9 +108,13 @@ def test_file_without_obstacle_weights_loads_with_zero_obstacle_weights(saved, t
 
 def test_file_written_before_the_speed_aware_pair_term_keeps_the_position_barrier(saved, tmp_path):
     meta = dict(saved[3])
-    meta["config"] = {k: v for k, v in meta["config"].items() if k not in ("robot_braking", "barrier_heading")}
+    meta["config"] = {k: v for k, v in meta["config"].items()
+                      if k not in ("robot_braking", "barrier_heading", "preview_distance")}
     loaded = SLDMPC.load(with_meta(saved, tmp_path / "old.npz", meta=meta), _env())
     assert loaded.config.robot_braking == 0.0 and loaded.config.barrier_heading == "error"
+    assert loaded.config.preview_distance == 0.0
+    assert SLDMPC.load(with_meta(saved, tmp_path / "old.npz", meta=meta), _env(), mode="online").config \
+        .preview_distance == 0.0                                           # what it was trained and deployed with
     # a file that has the field keeps its value
     loaded = SLDMPC.load(with_config(saved, tmp_path / "new.npz", robot_braking=0.7), _env())
     assert loaded.config.robot_braking == 0.7
@@ -425,6 +430,13 @@ def test_deployed_barrier_defaults_depend_on_the_mode(tmp_path):
         assert cfg.robot_braking == 1.0 and cfg.barrier_heading == "pose"
     assert SLDMPC.from_env(env, SLDMPCConfig(barrier_heading="error"), mode="offline").config.barrier_heading == "error"
     assert SLDMPC.from_env(env, SLDMPCConfig(robot_braking=0.3), mode="offline").config.robot_braking == 0.3
+    # the lane preview: online only, unless asked for
+    assert online.preview_distance == PREVIEW_DISTANCE > 0
+    assert SLDMPC.from_env(env, mode="offline").config.preview_distance == 0.0
+    assert SLDMPC.from_env(env, SLDMPCConfig(preview_distance=1.0), mode="shielded").config.preview_distance == 1.0
+    assert SLDMPCConfig.from_dict({"preview_distance": None}).preview_distance is None
+    with pytest.raises(ValueError, match="preview_distance"):
+        SLDMPCConfig.from_dict({"preview_distance": "far"})
     path = SLDMPC.from_env(env, mode="offline").save(tmp_path / "p.npz")
     meta = json.loads(str(np.load(path, allow_pickle=False)["meta"]))
     assert meta["config"]["robot_braking"] == 1.0
