@@ -118,7 +118,8 @@ class Detour:
         along = (d * t[:, None]).sum(-1)
         lat = (d * n[:, None]).sum(-1)
         clear = cons.obstacle_constraint_radii[None] + cfg.preview_clearance           # (1, K)
-        on = (np.abs(lat) < clear) & (along > -clear - 0.5 * span) & (along < clear + span) & (self.obstacle < 0)[:, None]
+        on = (np.abs(lat) < clear) & (along > -clear - 0.5 * span) & (along < clear + span)
+        on &= (self.obstacle < 0)[:, None]                                              # not on a stall detour
         if not on.any():
             return None
         rows = np.flatnonzero(on.any(axis=1))

@@ -335,7 +335,7 @@ def plot_learning(results: dict, path: Path) -> Path:
             cost = np.array([r["cost"] for r in v])
             acc = np.array([bool(r["accepted"]) for r in v])
             val.step(ep, cost / cost[0], where="post", color=f"C{i}", label=label)
-            val.plot(ep[acc], cost[acc] / cost[0], "o", color=f"C{i}", ms=4)
+            val.plot(ep[acc], cost[acc] / cost[0], "o", color=f"C{i}", ms=6, mfc="white", zorder=3)
     ax[0].set(xlabel="training episode (random start and obstacles)", ylabel="J_cl of the episode", yscale="log",
               title="offline training")
     ax[0].legend(fontsize=8)
