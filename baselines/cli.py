@@ -69,16 +69,15 @@ def _parse_number(text: str, kind: type, minimum: float, what: str):
     return value
 
 
-def _seed(text: str) -> int:
+def _nonnegative_int(text: str) -> int:
     return _parse_number(text, int, 0, "a non-negative integer")
+
+
+_seed = _nonnegative_int
 
 
 def _positive_int(text: str) -> int:
     return _parse_number(text, int, 1, "a positive integer")
-
-
-def _nonnegative_int(text: str) -> int:
-    return _parse_number(text, int, 0, "a non-negative integer")
 
 
 def _positive_float(text: str) -> float:

@@ -15,7 +15,8 @@ PREVIEW_DISTANCE = 2.5
 """The online lane preview's distance [m] (``SLDMPCConfig.preview_distance``)."""
 
 _OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading", "preview_distance"})
-_OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking", "preview_distance"})   # (barrier_heading: a string or None)
+# (barrier_heading: a string or None)
+_OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking", "preview_distance"})
 
 
 @dataclass(frozen=True)
@@ -224,10 +225,9 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.neighbor_release must be a positive number or None, "
                              f"got {self.neighbor_release!r}")
         for name in ("preview_distance", "preview_clearance"):
-            if name == "preview_distance" and self.preview_distance is None:
-                continue
-            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) >= 0):
-                raise ValueError(f"SLDMPCConfig.{name} must be a number >= 0, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and value >= 0):
+                raise ValueError(f"SLDMPCConfig.{name} must be a number >= 0, got {value!r}")
         if not 0 <= self.detour_clearance <= 1:
             raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
         if self.robot_braking is not None and not (isinstance(self.robot_braking, (int, float))

@@ -30,7 +30,7 @@ from .network import Network
 from .release import NeighborRelease
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
-__all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline"]
+__all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline", "training_record"]
 
 MODES = ("online", "offline", "shielded")
 Mode = Literal["online", "offline", "shielded"]
@@ -332,3 +332,9 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     ctrl.validation_history = vhistory
     ctrl.validation_cases = cases
     return ctrl
+
+
+def training_record(ctrl: SLDMPC) -> dict:
+    """What a policy file's header keeps of :func:`train_offline`: the episode count and both histories."""
+    return {"episodes": len(ctrl.training_history), "training_history": ctrl.training_history,
+            "validation_history": ctrl.validation_history}

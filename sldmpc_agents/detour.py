@@ -86,6 +86,13 @@ class Detour:
         slot_shift *= eta
         return shifted_error(error, pose[:, 2], slot_shift[0]), slot_shift
 
+    def _slot(self, pose: np.ndarray, error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where each robot's slot is (M, 2), from its own error (exact when its neighbours sit in their slots),
+        and the error's position part in the robot's frame, unscaled by η (M, 2)."""
+        exy = error[:, :2] / self.model.graph.eta[:, None]
+        c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+        return pose[:, :2] + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1), exy
+
     def preview(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray, plan: np.ndarray | None
                 ) -> np.ndarray | None:
         """Lane previews: the world-frame shift (N + 1, M, 2) of each robot's slot per predicted stage that makes
@@ -107,11 +114,8 @@ class Detour:
         span = PREVIEW_DISTANCE if cfg.preview_distance is None else cfg.preview_distance
         if not (cfg.detour and span > 0) or cons.num_obstacles == 0:
             return None
-        eta = self.model.graph.eta
-        p, th = pose[:, :2], pose[:, 2]
-        c, s = np.cos(th), np.sin(th)
-        exy = error[:, :2] / eta[:, None]
-        slot = p + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1)
+        p = pose[:, :2]
+        slot, _ = self._slot(pose, error)
         t = np.stack((np.cos(ref_heading), np.sin(ref_heading)), axis=1)            # (M, 2)
         n = np.stack((-t[:, 1], t[:, 0]), axis=1)
         d = cons.obstacle_centers[None] - slot[:, None]                                # (M, K, 2)
@@ -155,12 +159,8 @@ class Detour:
         cfg, cons = self.cfg, self.model.constraints
         if not cfg.detour or cons.num_obstacles == 0:
             return None
-        eta = self.model.graph.eta
         p, th, v = pose[:, :2], pose[:, 2], pose[:, 3]
-        c, s = np.cos(th), np.sin(th)
-        exy = error[:, :2] / eta[:, None]
-        # where the robot's slot is, from its own error (exact when its neighbours sit in their slots)
-        slot = p + np.stack((c * exy[:, 0] - s * exy[:, 1], s * exy[:, 0] + c * exy[:, 1]), axis=1)
+        slot, exy = self._slot(pose, error)
         # not advancing along the reference: standing, creeping, turned round or circling
         progress = v * np.cos(th - ref_heading)
         slow = (progress < cfg.stall_speed) & ((np.hypot(exy[:, 0], exy[:, 1]) > cfg.stall_error)

@@ -36,7 +36,7 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
-from .controller import SLDMPC, train_offline
+from .controller import SLDMPC, train_offline, training_record
 
 __all__ = ["acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
            "run_episode"]
@@ -249,8 +249,7 @@ def _reproduce(out: Path, args) -> dict:
                                                 ("paper_real", "S2", 123, True)):
             policy = out / f"{scn}_policy.npz"
             ctrl = train_offline(scn, episodes=args.episodes, seed=train_seed, progress=True)
-            ctrl.save(policy, extra={"episodes": args.episodes, "training_history": ctrl.training_history,
-                                     "validation_history": ctrl.validation_history})
+            ctrl.save(policy, extra=training_record(ctrl))
             results[f"{key}_training_history"] = ctrl.training_history
             results[f"{key}_validation_history"] = ctrl.validation_history
             layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),

@@ -75,9 +75,7 @@ def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, forc
     mod = _controller_module()
     ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress,
                              validation_episodes=validation_episodes)
-    extra = {"episodes": episodes, "training_history": ctrl.training_history,
-             "validation_history": ctrl.validation_history}
-    return ctrl.save(out, extra=extra) or out
+    return ctrl.save(out, extra=mod.training_record(ctrl)) or out
 
 
 _CONFIG_HELP = "dict of SLDMPCConfig fields (ablations), ignored with a policy"

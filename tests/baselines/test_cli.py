@@ -192,6 +192,7 @@ def fake_sldmpc(monkeypatch):
 
     mod = types.ModuleType("sldmpc_agents.controller")
     mod.SLDMPC, mod.SLDMPCConfig, mod.train_offline = FakeSLDMPC, FakeConfig, train_offline
+    mod.training_record = lambda ctrl: {"episodes": len(ctrl.training_history)}
     monkeypatch.setitem(sys.modules, "sldmpc_agents.controller", mod)
     return calls
 
