@@ -30,7 +30,7 @@ from .network import Network
 from .release import NeighborRelease
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
-__all__ = ["SLDMPC", "SLDMPCConfig", "random_lane_obstacles", "train_offline", "training_record"]
+__all__ = ["SLDMPC", "SLDMPCConfig", "VALIDATION_MARGIN", "random_lane_obstacles", "train_offline", "training_record"]
 
 MODES = ("online", "offline", "shielded")
 Mode = Literal["online", "offline", "shielded"]
@@ -222,9 +222,14 @@ class SLDMPC:
 
 
 # ---------------------------------------------------------------------- offline training
+VALIDATION_MARGIN = 0.1
+"""[m] How close to a constraint a validation run of :func:`train_offline` may come before it counts as violating."""
+
+
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
                   randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None,
-                  obstacle_radius: tuple[float, float] = (0.2, 0.4), validation_episodes: int = 6) -> SLDMPC:
+                  obstacle_radius: tuple[float, float] = (0.2, 0.4), validation_episodes: int = 6,
+                  validation_margin: float = VALIDATION_MARGIN, gain_search: int = 5) -> SLDMPC:
     """Learn over ``episodes`` episodes on randomised starts (and obstacles), weights persisting.
 
     With the descent learner (the default) every step moves the weights along the exact closed-loop gradient
@@ -239,21 +244,33 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     gives does better on a fixed validation set: that many episodes drawn like the training ones (their own
     seeds) but run on the scenario's own plant, imperfections included, frozen and without the guard, exactly
     as deployed. "Better" is lexicographic: fewer constraint violations, then fewer runs that miss the
-    formation (final ε_p > 0.10 m), then a lower mean J_cl. The change is tried whole, then halved twice;
-    if none is better the previous weights are kept, so the validation score never rises (Theorem 1's
-    monotonicity, at the level of the deployed policy). u⁰'s score is the first incumbent.
+    formation (final ε_p > 0.10 m), then a lower mean J_cl. A run counts as violating when any robot comes
+    within ``validation_margin`` of a constraint (obstacle or robot), so that what is kept has room to spare
+    on layouts it has not seen. The change is tried whole, then halved twice; if none is better the previous
+    weights are kept, so the validation score never rises (Theorem 1's monotonicity, at the level of the
+    deployed policy). u⁰'s score is the first incumbent.
+
+    Before the episodes, a validated line search on the scale of the barrier gain L̂ (``gain_search`` halvings
+    at most, stopped at the first that is not better): u⁰'s L̂ is chosen to be safe behind the online guard,
+    and frozen it holds every robot about a metre off an obstacle (min distance 0.98 m against r_o = 0.5 m
+    on paper_real's held-out layouts); the per-step gradient moves L̂ far too slowly to find that out
+    (``gain_step_scale``), and the validation set measures it directly.
 
     The returned controller is in ``offline`` mode (frozen weights) and ready to deploy or save;
     ``training_history`` holds each training episode's J_cl and ``validation_history`` one record per episode
     (``accepted``, ``alpha``, ``cost``: the incumbent's mean validation J_cl after the episode, ``violations``,
-    ``misses``; the first record, episode 0, is u⁰'s); ``validation_cases`` the validation episodes' (reset
-    seed, obstacles).
+    ``misses``; the first record, episode 0, is u⁰'s, then one record per tried L̂ scale, episode 0 too, with
+    ``gain_scale``); ``validation_cases`` the validation episodes' (reset seed, obstacles).
     """
     base = formation_env.load_scenario(scenario)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if validation_episodes < 0:
         raise ValueError(f"validation_episodes must be >= 0, got {validation_episodes}")
+    if not validation_margin >= 0:
+        raise ValueError(f"validation_margin must be >= 0 [m], got {validation_margin}")
+    if gain_search < 0:
+        raise ValueError(f"gain_search must be >= 0, got {gain_search}")
     rng = np.random.default_rng(seed)
     overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "delay": None, "drop_prob": 0.0,
                                                                   "noise_std": [0.0, 0.0, 0.0]},
@@ -281,7 +298,11 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
             ctrl.set_model(env.model)
             met = episode_metrics(rollout(env, ctrl, seed=reset_seed), env.model)
             costs.append(met["closed_loop_cost"])
-            violations += met["constraint_violations"]
+            cons = env.model.constraints
+            close = [o["min_distance_m"] is not None and o["min_distance_m"] < r + validation_margin
+                     for o, r in zip(met["obstacles"], cons.obstacle_constraint_radii)]
+            close.append(met["min_robot_distance_m"] < cons.robot_constraint_radius + validation_margin)
+            violations += max(met["constraint_violations"], int(any(close)))
             misses += not met["final_formation_error_m"] <= 0.10
         ctrl.mode = train_mode
         cost = float(np.mean(costs))
@@ -299,6 +320,18 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     best = validate(best_w) if cases else None
     if best is not None:
         vhistory.append({"episode": 0, "accepted": True, "alpha": None, **best})
+        scale = 1.0
+        for _ in range(gain_search):
+            cand = best_w.copy()
+            cand.gain *= 0.5
+            score = validate(cand)
+            better = key(score) < key(best)
+            scale *= 0.5
+            vhistory.append({"episode": 0, "accepted": better, "alpha": None, "gain_scale": scale,
+                             "tried": score, **(score if better else best)})
+            if not better:
+                break
+            best_w, best = cand, score
     ctrl.learner.w = best_w.copy()
     for ep in range(episodes):
         ep_over = dict(overrides)

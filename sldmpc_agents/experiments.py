@@ -36,7 +36,7 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
-from .controller import SLDMPC, train_offline, training_record
+from .controller import SLDMPC, VALIDATION_MARGIN, train_offline, training_record
 
 __all__ = ["acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
            "run_episode"]
@@ -75,8 +75,15 @@ def _fmt(v, nd=3):
     return str(v)
 
 
-def acceptance_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
-    """Spec §7 AC1-AC9 over the S1 runs' metrics: rows (id, check, measured, passed)."""
+def _worst(runs: list[dict] | None, key: str) -> float | None:
+    return max((r[key] for r in runs or () if r.get(key) is not None), default=None)
+
+
+def acceptance_s1(runs: list[dict], reference: list[dict] | None = None) -> list[tuple[str, str, str, bool]]:
+    """Spec §7 AC1-AC9 over the S1 runs' metrics: rows (id, check, measured, passed). With ``reference`` (DMPC's
+    runs on the same starts), AC6's row also shows the reference's worst formation error during avoidance: the
+    threshold is absolute, and on some random starts the formation is not yet formed when the first obstacle
+    comes into reach."""
     def col(key):
         return [r.get(key) for r in runs]
     n = len(runs)
@@ -97,7 +104,10 @@ def acceptance_s1(runs: list[dict]) -> list[tuple[str, str, str, bool]]:
                  f"{ok5}/{n}; worst {_fmt(max((v for v in between if v is not None), default=None))} m", ok5 >= n - 1))
     during = col("max_formation_error_during_avoidance_m")
     worst6 = max((v for v in during if v is not None), default=None)
-    rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m", worst6 is not None and worst6 <= 1.0))
+    ref6 = "" if reference is None else \
+        f" (DMPC, same starts: {_fmt(_worst(reference, 'max_formation_error_during_avoidance_m'))} m)"
+    rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m{ref6}",
+                 worst6 is not None and worst6 <= 1.0))
     after = col("formation_error_after_obstacles_m")
     ok7 = sum(1 for v in after if v is not None and v <= 0.15)
     rows.append(("AC7", "ε_p ≤ 0.15 m from 10 s after the last obstacle (all runs but one)",
@@ -202,6 +212,9 @@ def _unseen_obstacles(model, rng, n: int) -> list[list[tuple]]:
     return out
 
 
+DMPC_REFERENCE = "dmpc (reference)"
+
+
 def _pool_map(pool, jobs, desc, partial=None):
     """Run ``jobs`` on ``pool`` (a process pool or a run backend); ``partial(rows)`` is called with the rows
     finished so far (None for the others) after each one, so a long stage can be saved as it goes."""
@@ -254,20 +267,22 @@ def _reproduce(out: Path, args) -> dict:
             results[f"{key}_validation_history"] = ctrl.validation_history
             layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),
                                         args.deploy_seeds)
-            jobs = []
-            for name, mode, pol, ctl in (("trained, frozen", "offline", str(policy), "sldmpc"),
-                                          ("trained, shielded", "shielded", str(policy), "sldmpc"),
-                                          ("u0, frozen", "offline", None, "sldmpc")):
-                for s, obst in enumerate(layouts):
-                    jobs.append((scn, s, {}, mode, pol, {"obstacles": obst}, ctl))
+            groups = [(name, [(scn, s, {}, mode, pol, {"obstacles": obst}, ctl) for s, obst in enumerate(layouts)])
+                      for name, mode, pol, ctl in (("trained, frozen", "offline", str(policy), "sldmpc"),
+                                                   ("trained, shielded", "shielded", str(policy), "sldmpc"),
+                                                   ("u0, frozen", "offline", None, "sldmpc"),
+                                                   # the numerical optimum's formation error on the same layouts
+                                                   # (J_cl and AC12 need a yardstick)
+                                                   (DMPC_REFERENCE, "online", None, "dmpc"))]
             if imperfect:   # what the message delay costs: the trained policy without it
-                jobs += [(scn, s, {}, "offline", str(policy), {"obstacles": o, "imperfections": {"delay_max": 0}},
-                          "sldmpc") for s, o in enumerate(layouts)]
-            res = _pool_map(pool, jobs, f"{scn} deployed", lambda rows: save(f"{key} (running)", rows))
-            k = len(layouts)
-            results[key] = {"trained, frozen": res[:k], "trained, shielded": res[k:2 * k], "u0, frozen": res[2 * k:3 * k]}
-            if imperfect:
-                results[key]["trained, frozen, no message delay"] = res[3 * k:]
+                groups.append(("trained, frozen, no message delay",
+                               [(scn, s, {}, "offline", str(policy), {"obstacles": o, "imperfections": {"delay_max": 0}},
+                                 "sldmpc") for s, o in enumerate(layouts)]))
+            res = _pool_map(pool, [j for _, js in groups for j in js], f"{scn} deployed",
+                            lambda rows: save(f"{key} (running)", rows))
+            results[key], i = {}, 0
+            for name, js in groups:
+                results[key][name], i = res[i:i + len(js)], i + len(js)
         if not args.skip_ablations:
             variants = {"descent (defaults)": {}, "paper-literal learner (eqs. 14-21)": {"learner": "paper"},
                         "u0 only (no learning, same guard)": {"learner": "none"},
@@ -338,7 +353,7 @@ def plot_learning(results: dict, path: Path) -> Path:
     ax[0].set(xlabel="training episode (random start and obstacles)", ylabel="J_cl of the episode", yscale="log",
               title="offline training")
     ax[0].legend(fontsize=8)
-    val.set(xlabel="training episode (0: u⁰)", ylabel="mean validation J_cl / u⁰'s",
+    val.set(xlabel="training episode (0: u⁰, then its L̂ scale search)", ylabel="mean validation J_cl / u⁰'s",
             title="offline: the kept (frozen) policy on the validation set")
     if val.lines:
         val.legend(fontsize=8, title="dots: episodes whose change was kept", title_fontsize=7)
@@ -383,9 +398,10 @@ def deployment_targets(dep: dict[str, list[dict]]) -> list[tuple[str, str, str, 
     coll = sum(r["collisions"] for r in tr)
     worst = max(r["final_formation_error_m"] for r in tr)
     j, j0 = _mean(tr), _mean(u0)
+    ref = f"; DMPC {_mean(dep[DMPC_REFERENCE]):.1f}" if dep.get(DMPC_REFERENCE) else ""
     return [("D1", "0 collisions", f"{coll} robot-steps (u⁰ frozen: {sum(r['collisions'] for r in u0)})", coll == 0),
             ("D2", "final ε_p ≤ 0.10 m in every run", f"worst {worst:.3f} m", worst <= 0.10),
-            ("D3", "mean J_cl ≤ u⁰ deployed the same way", f"{j:.1f} vs {j0:.1f}", j <= j0)]
+            ("D3", "mean J_cl ≤ u⁰ deployed the same way", f"{j:.1f} vs {j0:.1f}{ref}", j <= j0)]
 
 
 def _table(rows) -> list[str]:
@@ -413,12 +429,19 @@ def _validation_lines(history: list[dict] | None) -> list[str]:
     """What the validation check of offline training kept (see :func:`train_offline`)."""
     if not history:
         return []
-    kept = [r for r in history[1:] if r["accepted"]]
+    search = [r for r in history if r.get("gain_scale") is not None]
+    episodes = [r for r in history[1:] if r.get("gain_scale") is None]
+    kept = [r for r in episodes if r["accepted"]]
     first, last = history[0], history[-1]
-    return ["", f"Validation during training ({len(history) - 1} episodes; a change is kept only if the frozen "
-            f"policy does better on the validation episodes): {len(kept)} kept; mean validation J_cl "
-            f"{first['cost']:.1f} (u⁰) -> {last['cost']:.1f} ({last['cost'] / first['cost']:.3f}); violations "
-            f"{first['violations']} -> {last['violations']}; formation misses {first['misses']} -> {last['misses']}."]
+    scale = min((r["gain_scale"] for r in search if r["accepted"]), default=1.0)
+    after = ([r for r in search if r["accepted"]] or [first])[-1]
+    lines = ["", f"Validation during training: a line search on the scale of L̂ kept ×{scale:g} (mean validation "
+             f"J_cl {first['cost']:.1f} -> {after['cost']:.1f}); then {len(episodes)} episodes, a change kept only "
+             f"if the frozen policy does better on the validation episodes: {len(kept)} kept; mean validation "
+             f"J_cl {first['cost']:.1f} (u⁰) -> {last['cost']:.1f} ({last['cost'] / first['cost']:.3f}); "
+             f"violations (within {VALIDATION_MARGIN:g} m of a constraint) {first['violations']} -> {last['violations']}; "
+             f"formation misses {first['misses']} -> {last['misses']}."]
+    return lines
 
 
 def _write_markdown(path: Path, results: dict, args) -> None:
@@ -428,7 +451,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
              "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
              "Learning (the same starts for SL-DMPC, its initial policy u⁰ behind the same guard, and DMPC):", ""]
     lines += _table(learning_targets(results["S1"], results["S1_u0"], results["S1_dmpc"]))
-    lines += ["", "Spec §7 acceptance checks:", ""] + _table(acceptance_s1(results["S1"]))
+    lines += ["", "Spec §7 acceptance checks:", ""] + _table(acceptance_s1(results["S1"], results["S1_dmpc"]))
     lines += [""] + _summary_rows({"sldmpc (descent)": results["S1"], "sldmpc-u0": results["S1_u0"],
                                    "dmpc (SQP, p_max = 1)": results["S1_dmpc"]})
     dep = results["offline_sim"]
@@ -441,6 +464,9 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     tr = s2["trained, frozen"]
     coll = sum(r["collisions"] for r in tr)
     during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in tr)
+    ref = s2.get(DMPC_REFERENCE)
+    ref12 = "" if ref is None else \
+        f" (DMPC, same layouts: {_fmt(_worst(ref, 'max_formation_error_during_avoidance_m'))} m)"
     after = [r.get("formation_error_after_obstacles_m") for r in tr]
     after_v = max((a for a in after if a is not None), default=None)
     fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in tr)
@@ -449,7 +475,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               "plant, %d seeds, unseen obstacle positions" % (args.episodes, args.deploy_seeds), ""]
     lines += _table(deployment_targets(s2) + [
         ("AC12", "0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite",
-         f"collisions {coll}; worst during {during:.3f} m; worst after {_fmt(after_v)} m; finite={fin}", ok)])
+         f"collisions {coll}; worst during {during:.3f} m{ref12}; worst after {_fmt(after_v)} m; finite={fin}", ok)])
     lines += [""] + _summary_rows(s2)
     lines += _validation_lines(results.get("S2_validation_history"))
     msgs = results["AC14_messages_per_agent"]

@@ -200,14 +200,29 @@ def test_validated_training_keeps_only_changes_that_help_the_frozen_policy():
     ctrl = train_offline("paper_real", episodes=4, seed=2, progress=False, validation_episodes=2,
                          training_overrides={"duration": 6.0})
     hist = ctrl.validation_history
-    assert [r["episode"] for r in hist] == [0, 1, 2, 3, 4] and len(ctrl.validation_cases) == 2
-    keys = [(r["violations"], r["misses"], r["cost"]) for r in hist]
+    search = [r for r in hist if r.get("gain_scale") is not None]
+    episodes = [r for r in hist if r.get("gain_scale") is None]
+    assert [r["episode"] for r in episodes] == [0, 1, 2, 3, 4] and len(ctrl.validation_cases) == 2
+    # first u⁰, then the L̂ scale search (halvings until one is not better, at most 5), then the episodes
+    assert hist[1:1 + len(search)] == search and 1 <= len(search) <= 5
+    assert [r["gain_scale"] for r in search] == [0.5 ** (k + 1) for k in range(len(search))]
+    acc = [r["accepted"] for r in search]
+    assert acc == sorted(acc, reverse=True) and (len(search) == 5 or not acc[-1])
+    key = lambda r: (r["violations"], r["misses"], r["cost"])       # noqa: E731
+    keys = [key(r) for r in hist]
     assert all(b <= a for a, b in zip(keys, keys[1:]))
     for a, b, r in zip(keys, keys[1:], hist[1:]):
-        assert r["accepted"] == (b < a) and (r["alpha"] in (1.0, 0.5, 0.25)) == r["accepted"]
+        assert r["accepted"] == (b < a)
+        if "tried" in r:
+            assert r["accepted"] == (key(r["tried"]) < a)
+        else:
+            assert (r["alpha"] in (1.0, 0.5, 0.25)) == r["accepted"]
     init = SLDMPC.from_env(formation_env.parallel_env("paper_real"), seed=2).weights
     changed = np.abs(ctrl.weights.actor - init.actor).max() > 0
-    assert changed == any(r["accepted"] for r in hist[1:])
+    assert changed == any(r["accepted"] for r in episodes[1:])
+    if not changed:                  # then L̂ is u⁰'s at the scale the search kept
+        scale = min((r["gain_scale"] for r in search if r["accepted"]), default=1.0)
+        np.testing.assert_allclose(ctrl.weights.gain, init.gain * scale)
     costs = []
     for reset_seed, obst in ctrl.validation_cases:            # the scenario's own plant: delays, noise, RK4
         env = formation_env.parallel_env("paper_real", initial={"kind": "random"}, duration=6.0, obstacles=obst)
@@ -216,6 +231,10 @@ def test_validated_training_keeps_only_changes_that_help_the_frozen_policy():
     assert np.mean(costs) == pytest.approx(hist[-1]["cost"], rel=1e-12)
     with pytest.raises(ValueError, match="validation_episodes"):
         train_offline("paper_real", episodes=1, validation_episodes=-1, progress=False)
+    with pytest.raises(ValueError, match="validation_margin"):
+        train_offline("paper_real", episodes=1, validation_margin=-0.1, progress=False)
+    with pytest.raises(ValueError, match="gain_search"):
+        train_offline("paper_real", episodes=1, gain_search=-1, progress=False)
 
 
 def test_fused_relative_features_equal_the_reference_and_vanish_far_away():

@@ -49,6 +49,10 @@ def test_thresholds_of_the_formation_checks():
     two_bad = _checks([_run(formation_error_between_obstacles_m=0.2)] * 2 + [_run()] * 9)
     assert not two_bad["AC5"][3]
     assert not _checks([_run(max_formation_error_during_avoidance_m=1.2)])["AC6"][3]
+    # the reference (DMPC on the same starts) is shown beside the measurement, it does not change the verdict
+    ref = {ac[0]: ac for ac in acceptance_s1([_run(max_formation_error_during_avoidance_m=1.2)],
+                                             [_run(max_formation_error_during_avoidance_m=1.3), _run()])}
+    assert not ref["AC6"][3] and ref["AC6"][2] == "worst 1.200 m (DMPC, same starts: 1.300 m)"
     assert not _checks([_run(final_heading_error_rad=0.06)])["AC8"][3]
     big = _run()
     big["controller_stats"] = {**big["controller_stats"], "max_abs_critic": 2e3}
@@ -76,6 +80,9 @@ def test_deployment_targets_need_no_collision_and_no_worse_than_u0():
     assert [r[3] for r in ok] == [True, True, True] and "u⁰ frozen: 10" in ok[0][2]
     worse = deployment_targets({"trained, frozen": [_cost(110.0)], "u0, frozen": [_cost(100.0)]})
     assert not worse[2][3]
+    ref = deployment_targets({"trained, frozen": [_cost(90.0)], "u0, frozen": [_cost(100.0)],
+                              experiments.DMPC_REFERENCE: [_cost(40.0), _cost(60.0)]})
+    assert ref[2][3] and ref[2][2] == "90.0 vs 100.0; DMPC 50.0"
 
 
 def test_learning_curve_figure_is_written(tmp_path):
