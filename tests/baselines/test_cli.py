@@ -181,11 +181,12 @@ def fake_sldmpc(monkeypatch):
             calls.append(("save", str(path)))
             return path
 
-    def train_offline(scenario, episodes=20, *, seed=0, config=None, progress=True, validation_episodes=6):
+    def train_offline(scenario, episodes=20, *, seed=0, config=None, progress=True, validation_episodes=6,
+                      gain_search=5):
         import formation_env
 
         calls.append(("train_offline", scenario, episodes, seed, type(config).__name__, progress,
-                      validation_episodes))
+                      validation_episodes, gain_search))
         ctrl = FakeSLDMPC(formation_env.parallel_env(scenario).model)
         ctrl.training_history, ctrl.validation_history = [1.0] * episodes, []
         return ctrl
@@ -215,12 +216,14 @@ def test_run_sldmpc_modes_and_policy(tmp_path, capsys, fake_sldmpc):
 def test_train_calls_train_offline_and_saves(tmp_path, capsys, fake_sldmpc):
     out = tmp_path / "pol" / "s2.npz"
     assert cli.main(["train", "--scenario", "paper_real", "--episodes", "3", "--seed", "4", "--out", str(out)]) == 0
-    assert fake_sldmpc == [("train_offline", "paper_real", 3, 4, "FakeConfig", True, 6), ("save", str(out))]
+    assert fake_sldmpc == [("train_offline", "paper_real", 3, 4, "FakeConfig", True, 6, 5), ("save", str(out))]
     assert str(out) in capsys.readouterr().out
     fake_sldmpc.clear()
     assert cli.main(["train", "--scenario", "paper_real", "--episodes", "2", "--validation-episodes", "0",
-                     "--out", str(out)]) == 0
-    assert fake_sldmpc[0] == ("train_offline", "paper_real", 2, 0, "FakeConfig", True, 0)
+                     "--gain-search", "0", "--out", str(out)]) == 0
+    assert fake_sldmpc[0] == ("train_offline", "paper_real", 2, 0, "FakeConfig", True, 0, 0)
+    assert cli.main(["train", "--scenario", "paper_real", "--gain-search", "-2", "--out", str(out)]) == 2
+    assert "--gain-search" in capsys.readouterr().err
     assert cli.main(["train", "--scenario", "paper_real", "--validation-episodes", "-1", "--out", str(out)]) == 2
     assert "--validation-episodes" in capsys.readouterr().err
 
