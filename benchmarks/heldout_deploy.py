@@ -4,7 +4,8 @@
 chosen on those layouts is judged on them too. This script draws another set — the same generator
 (``experiments._unseen_obstacles``: 1-2 obstacles of radius 0.2-0.4 m on random lanes, half exactly on a robot's
 slot path) with another seed, and random starts from another seed range — and deploys, frozen (no learning, no
-guard), each given policy file and u⁰, printing collisions, final formation error and J_cl per controller.
+guard), each given policy file and u⁰, printing collisions, constraint violations, the formation error during
+avoidance (AC12's measure), the final formation error and J_cl per controller.
 
     python benchmarks/heldout_deploy.py --scenario paper_sim --policy runs/reproduce/paper_sim_policy.npz \
         [--layout-seed 7] [--start-offset 100] [--runs 20] [--workers 2] [--config '{"barrier_heading": "error"}']
@@ -32,7 +33,8 @@ def _run(job):
     scenario, seed, config, policy, obstacles = job
     r = run_episode(scenario, seed, config, "offline", policy, {"obstacles": obstacles})
     return {k: r[k] for k in ("collisions", "obstacle_collisions", "robot_collisions", "final_formation_error_m",
-                              "closed_loop_cost", "min_obstacle_distance_m", "min_robot_distance_m")}
+                              "closed_loop_cost", "min_obstacle_distance_m", "min_robot_distance_m", "constraint_violations",
+                              "max_formation_error_during_avoidance_m")}
 
 
 def main(argv=None) -> None:
@@ -59,15 +61,19 @@ def main(argv=None) -> None:
             rows[name] = list((pool.map if pool is not None else map)(_run, jobs))
     print(f"{args.scenario}: {args.runs} frozen runs, layouts of generator seed {args.layout_seed}, random starts "
           f"{args.start_offset}-{args.start_offset + args.runs - 1}\n")
-    print("| controller | collisions [robot-steps] | runs with contact | obstacle / robot | min obstacle distance [m] "
-          "| min robot distance [m] | final ε_p worst [m] | runs with final ε_p > 0.10 m | J_cl mean |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| controller | collisions [robot-steps] | runs with contact | obstacle / robot | violations [robot-steps] "
+          "| min obstacle distance [m] | min robot distance [m] | max ε_p during avoidance [m] | final ε_p worst [m] "
+          "| runs with final ε_p > 0.10 m | J_cl mean |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, rs in rows.items():
         c = np.array([r["collisions"] for r in rs], dtype=float)
         eps = np.array([r["final_formation_error_m"] for r in rs], dtype=float)
         print(f"| {name} | {int(c.sum())} | {int((c > 0).sum())} | "
               f"{sum(r['obstacle_collisions'] for r in rs)} / {sum(r['robot_collisions'] for r in rs)} | "
-              f"{min(r['min_obstacle_distance_m'] for r in rs):.3f} | {min(r['min_robot_distance_m'] for r in rs):.3f} | "
+              f"{sum(r['constraint_violations'] for r in rs)} | "
+              f"{min(r['min_obstacle_distance_m'] or np.inf for r in rs):.3f} | "
+              f"{min(r['min_robot_distance_m'] for r in rs):.3f} | "
+              f"{max(r['max_formation_error_during_avoidance_m'] or 0.0 for r in rs):.3f} | "
               f"{eps.max():.3f} | {int((eps > 0.10).sum())} | {np.mean([r['closed_loop_cost'] for r in rs]):.1f} |")
 
 
