@@ -33,8 +33,8 @@ def _run(job):
     scenario, seed, config, policy, obstacles = job
     r = run_episode(scenario, seed, config, "offline", policy, {"obstacles": obstacles})
     return {k: r[k] for k in ("collisions", "obstacle_collisions", "robot_collisions", "final_formation_error_m",
-                              "closed_loop_cost", "min_obstacle_distance_m", "min_robot_distance_m", "constraint_violations",
-                              "max_formation_error_during_avoidance_m")}
+                              "closed_loop_cost", "min_obstacle_distance_m", "min_robot_distance_m",
+                              "constraint_violations", "max_formation_error_during_avoidance_m")}
 
 
 def main(argv=None) -> None:

@@ -276,8 +276,9 @@ def _reproduce(out: Path, args) -> dict:
                                                    (DMPC_REFERENCE, "online", None, "dmpc"))]
             if imperfect:   # what the message delay costs: the trained policy without it
                 groups.append(("trained, frozen, no message delay",
-                               [(scn, s, {}, "offline", str(policy), {"obstacles": o, "imperfections": {"delay_max": 0}},
-                                 "sldmpc") for s, o in enumerate(layouts)]))
+                               [(scn, s, {}, "offline", str(policy),
+                                 {"obstacles": o, "imperfections": {"delay_max": 0}}, "sldmpc")
+                                for s, o in enumerate(layouts)]))
             res = _pool_map(pool, [j for _, js in groups for j in js], f"{scn} deployed",
                             lambda rows: save(f"{key} (running)", rows))
             results[key], i = {}, 0
