@@ -30,7 +30,8 @@ from .network import Network
 from .release import NeighborRelease
 from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
 
-__all__ = ["SLDMPC", "SLDMPCConfig", "VALIDATION_MARGIN", "random_lane_obstacles", "train_offline", "training_record"]
+__all__ = ["SLDMPC", "SLDMPCConfig", "VALIDATION_MARGIN", "random_lane_obstacles", "train_offline",
+           "training_record"]
 
 MODES = ("online", "offline", "shielded")
 Mode = Literal["online", "offline", "shielded"]
