@@ -8,7 +8,10 @@ guard), each given policy file and u⁰, printing collisions, constraint violati
 avoidance (AC12's measure), the final formation error and J_cl per controller.
 
     python benchmarks/heldout_deploy.py --scenario paper_sim --policy runs/reproduce/paper_sim_policy.npz \
-        [--layout-seed 7] [--start-offset 100] [--runs 20] [--workers 2] [--config '{"barrier_heading": "error"}']
+        [--layout-seed 7] [--start-offset 100] [--runs 20] [--workers 2] [--config '{"barrier_heading": "error"}'] \
+        [--radius 0.15]
+
+``--radius`` gives every obstacle that radius [m] (sizes training never drew: it draws 0.2-0.4 m by default).
 
 ``--config`` sets SLDMPCConfig fields of u⁰ (a policy file carries its own).
 """
@@ -46,20 +49,26 @@ def main(argv=None) -> None:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--config", type=json.loads, default={}, help="SLDMPCConfig fields for u⁰, as JSON")
+    ap.add_argument("--radius", type=float, default=None, help="every obstacle's radius [m] (default: as drawn)")
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be >= 1")
     if args.workers < 1:
         ap.error("--workers must be >= 1")
+    if args.radius is not None and not 0 < args.radius <= 5:
+        ap.error(f"--radius must be in (0, 5] m, got {args.radius}")
     layouts = _unseen_obstacles(formation_env.parallel_env(args.scenario).model,
                                 np.random.default_rng(args.layout_seed), args.runs)
+    if args.radius is not None:
+        layouts = [[(x, y, args.radius) for x, y, _ in layout] for layout in layouts]
     rows = {}
     # (--workers 1: in this process, no pool)
     with ProcessPoolExecutor(args.workers) if args.workers > 1 else contextlib.nullcontext() as pool:
         for name, policy, cfg in [("u0, frozen", None, args.config)] + [(p, p, {}) for p in args.policy]:
             jobs = [(args.scenario, args.start_offset + s, cfg, policy, layouts[s]) for s in range(args.runs)]
             rows[name] = list((pool.map if pool is not None else map)(_run, jobs))
-    print(f"{args.scenario}: {args.runs} frozen runs, layouts of generator seed {args.layout_seed}, random starts "
+    print(f"{args.scenario}: {args.runs} frozen runs, layouts of generator seed {args.layout_seed}"
+          f"{'' if args.radius is None else f' (every obstacle of radius {args.radius:g} m)'}, random starts "
           f"{args.start_offset}-{args.start_offset + args.runs - 1}\n")
     print("| controller | collisions [robot-steps] | runs with contact | obstacle / robot | violations [robot-steps] "
           "| min obstacle distance [m] | min robot distance [m] | max ε_p during avoidance [m] | final ε_p worst [m] "

@@ -135,3 +135,8 @@ def test_heldout_deploy_reports_frozen_runs_and_refuses_bad_counts(capsys):
     with pytest.raises(SystemExit) as err:
         mod.main(["--runs", "0"])
     assert err.value.code == 2 and "--runs must be >= 1" in capsys.readouterr().err
+    mod.main(["--scenario", "paper_real", "--runs", "1", "--workers", "1", "--radius", "0.15"])
+    assert "(every obstacle of radius 0.15 m)" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as err:
+        mod.main(["--radius", "0"])
+    assert err.value.code == 2 and "--radius must be in (0, 5] m" in capsys.readouterr().err
