@@ -11,7 +11,7 @@ avoidance (AC12's measure), the final formation error and J_cl per controller.
         [--layout-seed 7] [--start-offset 100] [--runs 20] [--workers 2] [--config '{"barrier_heading": "error"}'] \
         [--radius 0.15]
 
-``--radius`` gives every obstacle that radius [m] (sizes training never drew: it draws 0.2-0.4 m by default).
+``--radius`` gives every obstacle that radius [m] (e.g. one outside ``train_offline``'s 0.1-0.6 m).
 
 ``--config`` sets SLDMPCConfig fields of u⁰ (a policy file carries its own).
 """

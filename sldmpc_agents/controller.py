@@ -223,13 +223,15 @@ class SLDMPC:
 
 
 # ---------------------------------------------------------------------- offline training
-VALIDATION_MARGIN = 0.1
+VALIDATION_MARGIN = 0.15
 """[m] How close to a constraint a validation run of :func:`train_offline` may come before it counts as violating."""
+TRAINING_RADII = (0.1, 0.6)
+"""[m] The range of obstacle radii :func:`train_offline` draws (training and validation episodes)."""
 
 
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
                   randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None,
-                  obstacle_radius: tuple[float, float] = (0.2, 0.4), validation_episodes: int = 6,
+                  obstacle_radius: tuple[float, float] = TRAINING_RADII, validation_episodes: int = 6,
                   validation_margin: float = VALIDATION_MARGIN, gain_search: int = 5) -> SLDMPC:
     """Learn over ``episodes`` episodes on randomised starts (and obstacles), weights persisting.
 
@@ -247,7 +249,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     as deployed. "Better" is lexicographic: fewer constraint violations, then fewer runs that miss the
     formation (final ε_p > 0.10 m), then a lower mean J_cl. A run counts as violating when any robot comes
     within ``validation_margin`` of a constraint (obstacle or robot), so that what is kept has room to spare
-    on layouts it has not seen. The change is tried whole, then halved twice; if none is better the previous
+    on layouts it has not seen (0.1 m was not enough: a policy kept with it came 0.03 m inside the constraint of
+    obstacles smaller than any training drew). The change is tried whole, then halved twice; if none is better the previous
     weights are kept, so the validation score never rises (Theorem 1's monotonicity, at the level of the
     deployed policy). u⁰'s score is the first incumbent.
 

@@ -36,7 +36,7 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
-from .controller import SLDMPC, VALIDATION_MARGIN, train_offline, training_record
+from .controller import SLDMPC, TRAINING_RADII, VALIDATION_MARGIN, train_offline, training_record
 
 __all__ = ["acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
            "run_episode"]
@@ -456,9 +456,9 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     lines += [""] + _summary_rows({"sldmpc (descent)": results["S1"], "sldmpc-u0": results["S1_u0"],
                                    "dmpc (SQP, p_max = 1)": results["S1_dmpc"]})
     dep = results["offline_sim"]
-    lines += ["", "## Offline on `paper_sim`: trained (%d episodes, random starts, lane obstacles of radius 0.2-0.4 m), "
-              "deployed frozen on %d random starts with obstacle layouts training never saw" % (args.episodes,
-                                                                                              args.deploy_seeds), ""]
+    lines += ["", f"## Offline on `paper_sim`: trained ({args.episodes} episodes, random starts, lane obstacles of "
+              f"radius {TRAINING_RADII[0]:g}-{TRAINING_RADII[1]:g} m), deployed frozen on {args.deploy_seeds} random "
+              "starts with obstacle layouts training never saw", ""]
     lines += _table(deployment_targets(dep)) + [""] + _summary_rows(dep)
     lines += _validation_lines(results.get("offline_sim_validation_history"))
     s2 = results["S2"]
