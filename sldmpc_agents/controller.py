@@ -249,10 +249,10 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     as deployed. "Better" is lexicographic: fewer constraint violations, then fewer runs that miss the
     formation (final ε_p > 0.10 m), then a lower mean J_cl. A run counts as violating when any robot comes
     within ``validation_margin`` of a constraint (obstacle or robot), so that what is kept has room to spare
-    on layouts it has not seen (0.1 m was not enough: a policy kept with it came 0.03 m inside the constraint of
-    obstacles smaller than any training drew). The change is tried whole, then halved twice; if none is better the previous
-    weights are kept, so the validation score never rises (Theorem 1's monotonicity, at the level of the
-    deployed policy). u⁰'s score is the first incumbent.
+    on layouts it has not seen (0.1 m was not enough: a policy kept with it came 0.03 m inside the constraint
+    of obstacles smaller than any training drew). The change is tried whole, then halved twice; if none is
+    better the previous weights are kept, so the validation score never rises (Theorem 1's monotonicity, at
+    the level of the deployed policy). u⁰'s score is the first incumbent.
 
     Before the episodes, a validated line search on the scale of the barrier gain L̂ (``gain_search`` halvings
     at most, stopped at the first that is not better): u⁰'s L̂ is chosen to be safe behind the online guard,

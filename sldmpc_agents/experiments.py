@@ -102,8 +102,7 @@ def acceptance_s1(runs: list[dict], reference: list[dict] | None = None) -> list
     ok5 = sum(1 for v in between if v is not None and v <= 0.15)
     rows.append(("AC5", "ε_p ≤ 0.15 m between obstacles (all runs but one)",
                  f"{ok5}/{n}; worst {_fmt(max((v for v in between if v is not None), default=None))} m", ok5 >= n - 1))
-    during = col("max_formation_error_during_avoidance_m")
-    worst6 = max((v for v in during if v is not None), default=None)
+    worst6 = _worst(runs, "max_formation_error_during_avoidance_m")
     ref6 = "" if reference is None else \
         f" (DMPC, same starts: {_fmt(_worst(reference, 'max_formation_error_during_avoidance_m'))} m)"
     rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m{ref6}",
@@ -430,19 +429,18 @@ def _validation_lines(history: list[dict] | None) -> list[str]:
     """What the validation check of offline training kept (see :func:`train_offline`)."""
     if not history:
         return []
-    search = [r for r in history if r.get("gain_scale") is not None]
     episodes = [r for r in history[1:] if r.get("gain_scale") is None]
     kept = [r for r in episodes if r["accepted"]]
     first, last = history[0], history[-1]
-    scale = min((r["gain_scale"] for r in search if r["accepted"]), default=1.0)
-    after = ([r for r in search if r["accepted"]] or [first])[-1]
-    lines = ["", f"Validation during training: a line search on the scale of L̂ kept ×{scale:g} (mean validation "
-             f"J_cl {first['cost']:.1f} -> {after['cost']:.1f}); then {len(episodes)} episodes, a change kept only "
+    # the last kept L̂ scale (its record holds the score after the search), or u⁰
+    after = ([r for r in history if r.get("gain_scale") is not None and r["accepted"]] or [first])[-1]
+    return ["", f"Validation during training: a line search on the scale of L̂ kept ×{after.get('gain_scale', 1):g} "
+             f"(mean validation J_cl {first['cost']:.1f} -> {after['cost']:.1f}); then {len(episodes)} episodes, a change kept only "
              f"if the frozen policy does better on the validation episodes: {len(kept)} kept; mean validation "
              f"J_cl {first['cost']:.1f} (u⁰) -> {last['cost']:.1f} ({last['cost'] / first['cost']:.3f}); "
-             f"violations (within {VALIDATION_MARGIN:g} m of a constraint) {first['violations']} -> {last['violations']}; "
+             f"violations (within {VALIDATION_MARGIN:g} m of a constraint) {first['violations']} -> "
+             f"{last['violations']}; "
              f"formation misses {first['misses']} -> {last['misses']}."]
-    return lines
 
 
 def _write_markdown(path: Path, results: dict, args) -> None:
@@ -468,8 +466,7 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     ref = s2.get(DMPC_REFERENCE)
     ref12 = "" if ref is None else \
         f" (DMPC, same layouts: {_fmt(_worst(ref, 'max_formation_error_during_avoidance_m'))} m)"
-    after = [r.get("formation_error_after_obstacles_m") for r in tr]
-    after_v = max((a for a in after if a is not None), default=None)
+    after_v = _worst(tr, "formation_error_after_obstacles_m")
     fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in tr)
     ok = coll == 0 and during <= 0.5 and (after_v is None or after_v <= 0.15) and fin
     lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed frozen with delay 0-2 steps, noise, RK4 "
