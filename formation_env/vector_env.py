@@ -48,7 +48,8 @@ class FormationVectorEnv(VectorEnv):
     arrays (each with its ``_name`` mask, Gymnasium's vector convention): ``stage_cost`` (raw Σ_i r_i of
     eq. 5), ``cost`` (safety violations counted as FormationEnv's ``info["cost"]``, summed over robots),
     ``collision`` (any robot in contact), ``formation_error`` (largest slot error ``||δ_i||`` [m]),
-    ``step``; and ``robot_cost`` (K, M) and ``robot_stage_cost`` (K, M) per robot.
+    ``step``; and ``robot_cost`` (K, M), ``robot_stage_cost`` (K, M) and ``robot_slot_error`` (K, M, each
+    robot's ``||δ_i||`` [m], the per-robot reward of :mod:`baselines.marl_ppo`) per robot.
 
     ## Episode end and autoreset
 
@@ -319,7 +320,8 @@ class FormationVectorEnv(VectorEnv):
         trunc = (self._k >= mdl.num_steps) & ~term
         self._mask = np.ones(kn, dtype=bool)
         info = {"cost": n_viol.sum(axis=1), "collision": collision.any(axis=1),
-                "formation_error": slot_err.max(axis=1), "step": self._k.copy(), "robot_cost": n_viol}
+                "formation_error": slot_err.max(axis=1), "step": self._k.copy(), "robot_cost": n_viol,
+                "robot_slot_error": slot_err}
         for key in list(info):
             info["_" + key] = self._mask
         return obs, term, trunc, info
