@@ -11,6 +11,7 @@ Examples::
     sldmpc run --scenario paper_real --controller sldmpc --mode offline --policy policies/s2.npz --out runs/s2
     sldmpc train-ppo --scenario paper_sim --timesteps 500000 --out policies/ppo.zip --tensorboard runs/tb
     sldmpc train-ppo --scenario paper_sim --lagrangian --timesteps 2000000 --out policies/ppo_lag.zip
+    sldmpc train-ppo --algo ppo-lag --scenario paper_sim --out runs/rl/ppo-lag      # 20M robot-steps x seeds 0-4
     sldmpc run --scenario paper_sim --controller ppo-lag --policy policies/ppo_lag.zip --video mp4 --out runs/lag
     sldmpc run --scenario paper_sim --controller ppo --policy policies/ppo.zip --out runs/s1_ppo
     sldmpc compare --scenario paper_sim --controllers sldmpc,dmpc,cbf,ppo,shaped-ac,lqr --seeds 0-9 \\
@@ -174,9 +175,84 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_marl(args: argparse.Namespace) -> int:
+    """``train-ppo --algo A``: baselines.marl_ppo, one run per seed into ``OUT/seed<s>`` (each resumable)."""
+    import json
+    import os
+
+    import formation_env
+    from baselines.compare import parse_seeds
+
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    formation_env.load_scenario(args.scenario)  # fail fast, before importing torch
+    if args.lagrangian or args.vector:
+        raise UsageError("--algo replaces --vector / --lagrangian (the previous SB3 rows); give one of them")
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UsageError(f"--seeds: {err}") from None
+    if Path(args.out).suffix:
+        raise UsageError(f"--algo trains into a folder (one seed<s>/ per seed), got the file name {args.out!r}")
+    out = Path(args.out)
+    report.prepare_out_dir(out, "--out folder")
+    from baselines.marl_ppo import TUNED_CONFIG, load_config, train
+
+    overrides = {k: v for k, v in (("total_robot_steps", args.timesteps), ("num_envs", args.num_envs),
+                                   ("n_steps", args.n_steps)) if v is not None}
+    cfg_file = TUNED_CONFIG if args.config is None else Path(args.config)
+    if args.config is not None and not cfg_file.is_file():
+        raise UsageError(f"--config {args.config!r} does not exist")
+    summary = {}
+    for seed in seeds:
+        try:
+            cfg = load_config(args.algo, cfg_file, scenario=str(args.scenario), seed=seed, **overrides)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        try:
+            rec = train(cfg, out / f"seed{seed}", resume=not args.no_resume, tensorboard=True, progress=True)
+        except ValueError as err:       # e.g. a checkpoint of another configuration in the folder
+            raise UsageError(str(err)) from None
+        last = rec["curve"][-1] if rec["curve"] else {}
+        summary[seed] = {"robot_steps": rec["robot_steps"], "wall_time_s": rec["wall_time_s"],
+                         "final_eps_p": last.get("final_eps_p"), "ep_cost": last.get("ep_cost")}
+        print(f"{args.algo} seed {seed}: {rec['robot_steps']} robot-steps in {rec['wall_time_s']:.0f} s; "
+              f"wrote {out / f'seed{seed}'}/policy.pt (run it with --controller {args.algo})")
+    (out / "summary.json").write_text(json.dumps({"algo": args.algo, "scenario": str(args.scenario),
+                                                  "seeds": summary}, indent=1))
+    return 0
+
+
+def _cmd_tune_ppo(args: argparse.Namespace) -> int:
+    """``tune-ppo``: the Optuna search of baselines.rl_search; the best configuration into --write-config."""
+    import os
+
+    import formation_env
+
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    formation_env.load_scenario(args.scenario)
+    out = Path(args.out)
+    report.prepare_out_dir(out, "--out folder")
+    from baselines.marl_ppo import TUNED_CONFIG
+    from baselines.rl_search import run_search
+
+    target = TUNED_CONFIG if args.write_config is None else Path(args.write_config)
+    res = run_search(args.algo, out, trials=args.trials, trial_steps=args.trial_steps, space=args.space,
+                     seed=args.seed, scenario=str(args.scenario), write_config=None if args.dry else target)
+    print(f"{args.algo}: best objective {res['best_value']:.4f} after {res['trials']} trials "
+          f"({res['completed']} completed) of {args.trial_steps} robot-steps; best {res['best_params']}"
+          + ("" if args.dry else f"; wrote it to {target}"))
+    return 0
+
+
 def _cmd_train_ppo(args: argparse.Namespace) -> int:
     import formation_env
 
+    if args.algo is not None:
+        return _cmd_train_marl(args)
+    if args.timesteps is None:
+        args.timesteps = 200_000
     if Path(args.out).suffix != ".zip":
         raise UsageError(f"--out must name a .zip file (a Stable-Baselines3 model), got {args.out!r}")
     formation_env.load_scenario(args.scenario)  # fail fast, before importing torch
@@ -358,10 +434,25 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Train the shared-parameter shaped-cost PPO baseline (spec §5.3) and save "
                                       "the Stable-Baselines3 model.")
     tppo.add_argument("--scenario", required=True, help="built-in name or a .toml file")
-    tppo.add_argument("--timesteps", type=_positive_int, default=200_000, metavar="T",
+    tppo.add_argument("--timesteps", type=_positive_int, default=None, metavar="T",
                       help="training budget in robot-steps, exactly what SB3's learn(total_timesteps) counts "
                            "(one per robot per env step: every robot is a slot of the shared policy; "
-                           "rounded up to whole rollouts by SB3) (default 200000)")
+                           "rounded up to whole rollouts by SB3) (default 200000; with --algo the tuned "
+                           "configuration's, 20000000, rounded up to whole rollouts)")
+    tppo.add_argument("--algo", choices=("ippo", "mappo", "ppo-lag", "mappo-lag"), default=None,
+                      help="multi-robot PPO of baselines.marl_ppo on the native vector env: IPPO, MAPPO "
+                           "(centralised critic) or their PPO-Lagrangian variants (cost critic, λ toward a cost "
+                           "limit); --out is then a folder, one resumable run per seed")
+    tppo.add_argument("--seeds", default="0-4", help="with --algo: the seeds to train, e.g. 0-4 (default)")
+    tppo.add_argument("--config", default=None, metavar="FILE",
+                      help="with --algo: the configuration JSON (default baselines/configs/marl_ppo_tuned.json, "
+                           "the Optuna search's best)")
+    tppo.add_argument("--num-envs", type=_positive_int, default=None, metavar="K",
+                      help="with --algo: scenario copies in the vector env (default the configuration's, 64)")
+    tppo.add_argument("--n-steps", type=_positive_int, default=None, metavar="N",
+                      help="with --algo: env steps per copy per rollout (default the configuration's, 64)")
+    tppo.add_argument("--no-resume", action="store_true",
+                      help="with --algo: start afresh even if a checkpoint exists in the seed's folder")
     kind = tppo.add_mutually_exclusive_group()
     kind.add_argument("--vector", action="store_true",
                       help="plain PPO on the native vector env (RL view, baselines.rl_ppo): a model for "
@@ -369,12 +460,30 @@ def build_parser() -> argparse.ArgumentParser:
     kind.add_argument("--lagrangian", action="store_true",
                       help="PPO-Lagrangian on the native vector env (λ on info['cost'] adapted toward a cost "
                            "limit): a model for --controller ppo-lag")
-    tppo.add_argument("--out", required=True, metavar="FILE", help="model file to write (.zip)")
+    tppo.add_argument("--out", required=True, metavar="FILE",
+                      help="model file to write (.zip); with --algo a folder")
     tppo.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
     tppo.add_argument("--shaping", choices=("ipf", "apf"), default="ipf", help="penalty (default ipf)")
     tppo.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K", help="penalty weight (default 100)")
     tppo.add_argument("--tensorboard", default=None, metavar="DIR", help="write TensorBoard logs to DIR")
     tppo.set_defaults(func=_cmd_train_ppo)
+
+    tune = sub.add_parser("tune-ppo", help="Optuna search of the multi-robot PPO baselines' hyper-parameters",
+                          description="Search the hyper-parameters of `train-ppo --algo A` (baselines.rl_search: "
+                                      "named space, TPE, median pruning, a resumable study in OUT/study.db) and "
+                                      "write the best configuration to the tuned file train-ppo reads.")
+    tune.add_argument("--algo", required=True, choices=("ippo", "mappo", "ppo-lag", "mappo-lag"))
+    tune.add_argument("--scenario", default="paper_sim", help="built-in name or a .toml file (default paper_sim)")
+    tune.add_argument("--trials", type=_positive_int, default=50, help="trials to run now (default 50)")
+    tune.add_argument("--trial-steps", type=_positive_int, default=2_000_000, metavar="T",
+                      help="robot-steps per trial (default 2000000)")
+    tune.add_argument("--space", default="ppo-v1", help="named search space (default ppo-v1)")
+    tune.add_argument("--seed", type=_seed, default=0, help="sampler and training seed (default 0)")
+    tune.add_argument("--out", required=True, metavar="DIR", help="folder of the study (study.db, best.json)")
+    tune.add_argument("--write-config", default=None, metavar="FILE",
+                      help="the tuned file to update (default baselines/configs/marl_ppo_tuned.json)")
+    tune.add_argument("--dry", action="store_true", help="do not write the tuned file")
+    tune.set_defaults(func=_cmd_tune_ppo)
 
     # the comparison's own default (imported here: baselines.compare pulls in the plotting stack)
     from baselines.compare import DEFAULT_CONTROLLERS

@@ -58,7 +58,7 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -119,7 +119,7 @@ class PPOConfig:
     num_envs: int = 64
     n_steps: int = 64
     epochs: int = 5
-    minibatch_size: int = 4096
+    minibatch_size: int = 1024
     lr: float = 3e-4
     lr_decay: bool = True
     gamma: float = 0.99
@@ -602,8 +602,13 @@ class Trainer:
         return stats
 
     # -------------------------------------------------------------- loop
-    def run(self) -> dict[str, Any]:
-        """Train until the budget is spent (from wherever the state is); returns the training record."""
+    def run(self, callback: Callable[[dict[str, Any]], None] | None = None, save: bool = True) -> dict[str, Any]:
+        """Train until the budget is spent (from wherever the state is); returns the training record.
+
+        Args:
+            callback: called with each update's curve row (e.g. Optuna's pruning; it may raise to stop).
+            save: write checkpoints, ``policy.pt`` and ``policy.json`` (off for search trials).
+        """
         from tqdm.auto import tqdm
 
         writer = None
@@ -634,12 +639,16 @@ class Trainer:
                 bar.update(self.rollout_steps)
                 bar.set_postfix(eps_p=f"{row['eps_p_mean']:.3f}", cost=f"{row['cost_per_robot_step']:.4f}",
                                 sps=f"{row['robot_steps_per_s']:.0f}")
-                if self.updates % self.cfg.checkpoint_every == 0:
+                if save and self.updates % self.cfg.checkpoint_every == 0:
                     self.save_checkpoint()
+                if callback is not None:
+                    callback(row)
         finally:
             bar.close()
             if writer is not None:
                 writer.close()
+        if not save:
+            return self.record()
         self.save_checkpoint()
         return self.save_policy()
 
@@ -647,7 +656,7 @@ class Trainer:
         rec = list(self.recent)
         mean = (lambda key: float(np.mean([e[key] for e in rec])) if rec else None)
         return {"robot_steps": self.steps, "stage": self.stage, **roll,
-                "ep_cost": mean("ep_cost"), "final_eps_p": mean("final_eps_p"), "ep_collided": mean("collided"),
+                "ep_cost": mean("ep_cost"), "ep_len": mean("ep_len"), "final_eps_p": mean("final_eps_p"), "ep_collided": mean("collided"),
                 **upd, "robot_steps_per_s": self.rollout_steps / dt}
 
     # -------------------------------------------------------------- persistence

@@ -1,6 +1,6 @@
 """The baselines' entries in the controller registry (entry points in ``pyproject.toml``, group
 ``safe_formation.controllers``): ``lqr``, ``dmpc``, ``dmpc-p3``, ``cbf``, ``ppo``, ``ppo-vec``, ``ppo-lag``,
-``shaped-ac``.
+``ippo``, ``mappo``, ``mappo-lag``, ``shaped-ac``.
 
 Each factory imports its module (and its heavy dependency: CasADi, OSQP, torch) only when it is called.
 """
@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 from formation_env.registry import ControllerError, ControllerSpec
 
-__all__ = ["CBF", "DMPC", "DMPC_P3", "LQR", "PPO", "PPO_LAG", "PPO_VEC", "SHAPED_AC"]
+__all__ = ["CBF", "DMPC", "DMPC_P3", "IPPO", "LQR", "MAPPO", "MAPPO_LAG", "PPO", "PPO_LAG", "PPO_VEC", "SHAPED_AC"]
 
 DMPC_MODES = ("sqp-p1", "sqp-p3", "ipopt-p1", "ipopt-p3")
 
@@ -88,9 +88,40 @@ def build_ppo_vec(env, options: Mapping[str, Any]):
     return _build_rl_ppo(env, options, "ppo-vec")
 
 
+def _build_marl(env, options: Mapping[str, Any], name: str):
+    import torch
+
+    from baselines.marl_policy import MARLPolicyController
+    torch.set_num_threads(1)
+    policy = options["policy"]
+    try:
+        return MARLPolicyController(policy, env, name=name)
+    except (ValueError, KeyError, OSError) as err:
+        raise ControllerError(f"cannot load {name} policy {str(policy)!r}: {err}") from None
+
+
 def build_ppo_lag(env, options: Mapping[str, Any]):
-    """PPO-Lagrangian trained on the native vector env, deterministic; one torch thread."""
+    """PPO-Lagrangian, deterministic; one torch thread. A ``.pt`` file is :mod:`baselines.marl_ppo`'s
+    (separate cost critic, ``sldmpc train-ppo --algo ppo-lag``); a ``.zip`` the previous SB3 reward-penalty
+    model (``--lagrangian``)."""
+    if str(options.get("policy", "")).endswith(".pt"):
+        return _build_marl(env, options, "ppo-lag")
     return _build_rl_ppo(env, options, "ppo-lag")
+
+
+def build_ippo(env, options: Mapping[str, Any]):
+    """IPPO (parameter-shared PPO, local critic) from ``sldmpc train-ppo --algo ippo``, deterministic."""
+    return _build_marl(env, options, "ippo")
+
+
+def build_mappo(env, options: Mapping[str, Any]):
+    """MAPPO (centralised critic) from ``sldmpc train-ppo --algo mappo``, deterministic."""
+    return _build_marl(env, options, "mappo")
+
+
+def build_mappo_lag(env, options: Mapping[str, Any]):
+    """MAPPO-Lagrangian from ``sldmpc train-ppo --algo mappo-lag``, deterministic."""
+    return _build_marl(env, options, "mappo-lag")
 
 
 def build_shaped_ac(env, options: Mapping[str, Any]):
@@ -139,12 +170,24 @@ PPO_VEC = ControllerSpec("ppo-vec", build_ppo_vec, policy="required", label=lamb
                          help="PPO trained on the native vector env (parameter sharing); needs --policy MODEL.zip "
                               "from `sldmpc train-ppo --vector`", trainer=train_rl_ppo_model)
 PPO_LAG = ControllerSpec("ppo-lag", build_ppo_lag, policy="required", label=lambda ctrl, options: "deterministic",
-                         policy_hint="MODEL.zip from `sldmpc train-ppo --lagrangian`",
-                         help="PPO-Lagrangian (λ on info['cost'] toward a cost limit); needs --policy MODEL.zip "
-                              "from `sldmpc train-ppo --lagrangian`",
+                         policy_hint="POLICY.pt from `sldmpc train-ppo --algo ppo-lag` (or MODEL.zip from "
+                                     "`--lagrangian`)",
+                         help="PPO-Lagrangian (cost critic, λ toward a cost limit); needs --policy POLICY.pt from "
+                              "`sldmpc train-ppo --algo ppo-lag` (or the previous MODEL.zip of `--lagrangian`)",
                          trainer=lambda *a, **k: train_rl_ppo_model(*a, lagrangian=True, **k))
 SHAPED_AC = ControllerSpec("shaped-ac", build_shaped_ac, modes=("ipf", "apf"), learner=True,
                            options={"kappa": "penalty weight κ (default 100)"},
                            label=lambda ctrl, options: ctrl.label,
                            help="SL-DMPC's learner without the barrier structure, penalty in the cost "
                                 "(--mode ipf or apf, κ = 100)")
+_MARL = "a .pt policy from `sldmpc train-ppo --algo {0}` (OUT/seed<s>/policy.pt)"
+IPPO = ControllerSpec("ippo", build_ippo, policy="required", label=lambda ctrl, options: "deterministic",
+                      policy_hint=_MARL.format("ippo"),
+                      help="IPPO: parameter-shared PPO on each robot's local observation; needs --policy POLICY.pt")
+MAPPO = ControllerSpec("mappo", build_mappo, policy="required", label=lambda ctrl, options: "deterministic",
+                       policy_hint=_MARL.format("mappo"),
+                       help="MAPPO: IPPO's actor trained with a centralised critic; needs --policy POLICY.pt")
+MAPPO_LAG = ControllerSpec("mappo-lag", build_mappo_lag, policy="required",
+                           label=lambda ctrl, options: "deterministic", policy_hint=_MARL.format("mappo-lag"),
+                           help="MAPPO-Lagrangian: centralised reward and cost critics, λ toward a cost limit; "
+                                "needs --policy POLICY.pt")

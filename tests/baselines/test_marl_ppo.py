@@ -147,3 +147,42 @@ def test_config_validation_and_tuned_file(tmp_path):
     assert load_config("mappo", f).lr == PPOConfig().lr
     assert load_config("ippo", f, lr=0.002).lr == 0.002
     assert PPOConfig().total_robot_steps >= 20_000_000
+
+
+# ------------------------------------------------------------------ command line, search, statistics
+def test_cli_trains_seeds_into_folders_and_resumes(tmp_path, capsys):
+    from baselines.cli import main
+
+    out = tmp_path / "ippo"
+    args = ["train-ppo", "--algo", "ippo", "--scenario", "paper_sim", "--timesteps", "256", "--num-envs", "2",
+            "--n-steps", "16", "--seeds", "0,1", "--out", str(out)]
+    assert main(args) == 0
+    for s in (0, 1):
+        assert (out / f"seed{s}" / "policy.pt").is_file() and (out / f"seed{s}" / "checkpoint.pt").is_file()
+    before = (out / "seed0" / "policy.pt").read_bytes()
+    assert main(args) == 0                          # resumes: the budget is spent, nothing more is trained
+    assert (out / "seed0" / "policy.pt").read_bytes() == before
+    assert "seed 1: 256 robot-steps" in capsys.readouterr().out
+    assert main(["train-ppo", "--algo", "ippo", "--scenario", "paper_sim", "--out", str(tmp_path / "x.zip")]) == 2
+    assert "folder" in capsys.readouterr().err
+
+
+def test_search_writes_the_best_configuration(tmp_path):
+    pytest.importorskip("optuna")
+    from baselines.rl_search import run_search
+
+    target = tmp_path / "tuned.json"
+    res = run_search("ippo", tmp_path / "study", trials=2, trial_steps=512, write_config=target, progress=False)
+    assert res["trials"] == 2
+    data = __import__("json").loads(target.read_text())
+    cfg = load_config("ippo", target, **{k: v for k, v in TINY.items() if k != "hidden"})
+    assert cfg.lr == data["ippo"]["lr"] == res["best_params"]["lr"]
+
+
+def test_iqm_interval():
+    from baselines.rl_stats import iqm, iqm_interval
+
+    assert iqm([1, 2, 3, 4, 100]) == pytest.approx(3.0)
+    point, lo, hi = iqm_interval([0.1, 0.2, 0.3, 0.4, 0.5])
+    assert point == pytest.approx(0.3) and 0.1 <= lo <= point <= hi <= 0.5
+    assert iqm_interval([0.7]) == (0.7, 0.7, 0.7)
