@@ -13,15 +13,22 @@ every robot of every copy is one sample of one parameter-shared Gaussian policy 
   episodes, d = :attr:`PPOConfig.cost_limit`; the actor maximises the surrogate of
   ``(A_r - λ A_c) / (1 + λ)`` with A_r, A_c the standardised reward and cost advantages.
 
-**Reward and cost, kept apart.** Per robot and step, reward ``r_i = 1 - log(1 + ||δ_i|| / d0) / log(1 + D / d0)``
-clipped to [0, 1], with ``||δ_i||`` the robot's slot error after the step (info ``robot_slot_error``),
-``d0 = slot_scale`` (5 cm) and ``D`` the lost-formation bound: its slope ``1 / ((d0 + ||δ||) log(1 + D/d0))``
-is 17x larger at 1 cm than at 1 m, so precision keeps paying down to centimetres (the team reward
-``1 - min(Σ r / (100 M), 1)`` of the RL view is flat there). It is never negative, so ending an episode by
-losing the formation never pays. The safety cost c_i is the env's ``info["robot_cost"]`` (violated obstacle and
-inter-robot constraints of the robot), never mixed into r_i: IPPO / MAPPO ignore it, the Lagrangian variants
-learn it with their own critic. Observations are normalised by running mean and variance (frozen into the saved
-policy), rewards and costs by the running standard deviation of their discounted returns.
+**Reward and cost, kept apart.** Per robot and step, reward ``r_i = 1 - log(1 + ρ_i / d0) / log(1 + D / d0)``
+clipped to [0, 1], with ``d0 = slot_scale`` (5 cm), ``D`` the lost-formation bound (10 m) and ρ_i [m] the error
+the robot observes: the position part ``||(e_i,x, e_i,y)||`` of its own formation error e_i (eq. 23: relative to
+its in-neighbours and, if pinned, the leader), taken from the state the step reached (``reward_error =
+"formation"``, the default); ``reward_error = "slot"`` uses the slot error ``||δ_i||`` instead (info
+``robot_slot_error``, the evaluation's quantity, which a non-pinned robot cannot observe). The log keeps a
+gradient down to centimetres: its slope ``1 / ((d0 + ρ) log(1 + D/d0))`` is 17x larger at 1 cm than at 1 m (the
+team reward ``1 - min(Σ r / (100 M), 1)`` of the RL view is flat there). Measured, IPPO on obstacle-free
+paper_sim with random starts (32 copies, seed 0): the observed-error reward brought the rollouts' mean ε_p from
+3.0 m to 0.15 m within 0.7M robot-steps, the slot-error reward only to 1.6-2.0 m. e = 0 for all robots iff the
+formation holds (the graph has a spanning tree from the pinned robots), so both rewards have the same optimum.
+The reward is never negative, so ending an episode by losing the formation never pays. The safety cost c_i is
+the env's ``info["robot_cost"]`` (violated obstacle and inter-robot constraints of the robot), never mixed into
+r_i: IPPO / MAPPO ignore it, the Lagrangian variants learn it with their own critic. Observations are
+normalised by running mean and variance (frozen into the saved policy), rewards and costs by the running
+standard deviation of their discounted returns.
 
 **Curriculum** (:attr:`PPOConfig.curriculum`): stages of the budget, each ``"<obstacles>/<start>"``:
 ``no-obstacles`` removes the scenario's obstacles, ``scenario`` keeps the scenario's own start (paper_sim's fixed
@@ -104,7 +111,9 @@ class PPOConfig:
         hidden: width of the two hidden layers of every network. activation: ``"relu"`` or ``"tanh"``; ReLU
             (the default of MAPPO's reference code) because tanh took 19x longer per element with one torch
             thread here and dominated the update. init_log_std: initial log σ of actions.
-        slot_scale: d0 of the reward [m]. cost_limit: d, the per-robot episode cost the Lagrangian aims at
+        slot_scale: d0 of the reward [m]. reward_error: the error the reward measures, ``"slot"`` (the robot's
+            slot error ``||δ_i||``, the evaluation's quantity) or ``"formation"`` (the position part of the robot's
+            own formation error e_i of eq. 23, which its observation holds: reward and input then agree). cost_limit: d, the per-robot episode cost the Lagrangian aims at
             (violated constraints summed over the episode's steps; an episode of paper_sim is 1200 steps).
         lambda_init, lambda_lr: the Lagrange multiplier's start and Adam step (OmniSafe's defaults).
         cost_window: completed copy-episodes whose mean robot episode cost is J_c.
@@ -130,8 +139,9 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden: int = 64
     activation: str = "relu"
-    init_log_std: float = -0.5
+    init_log_std: float = -1.0
     slot_scale: float = 0.05
+    reward_error: str = "formation"
     cost_limit: float = 2.0
     lambda_init: float = 0.001
     lambda_lr: float = 0.035
@@ -159,6 +169,8 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got {v!r}")
         if self.gamma > 1 or self.gae_lambda > 1:
             raise ValueError(f"PPOConfig.gamma and gae_lambda must be <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.reward_error not in ("slot", "formation"):
+            raise ValueError(f"PPOConfig.reward_error must be 'slot' or 'formation', got {self.reward_error!r}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"PPOConfig.activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -501,7 +513,7 @@ class Trainer:
             buf["val"][t], buf["cval"][t] = self._values(nobs)
             obs, _, term, trunc, info = self.vec.step(np.clip(a.numpy(), -1, 1).reshape(k, 2 * m))
             ended = term | trunc
-            rew = slot_reward(info["robot_slot_error"], cfg.slot_scale, self.rl.max_formation_error)
+            rew = slot_reward(self._reward_error(obs, ended, info), cfg.slot_scale, self.rl.max_formation_error)
             cost = np.asarray(info["robot_cost"], float)
             raw_rew += rew.sum()
             raw_cost += cost.sum()
@@ -523,6 +535,17 @@ class Trainer:
         buf["stats"] = {"reward_per_robot_step": raw_rew / n_rs, "cost_per_robot_step": raw_cost / n_rs,
                         "eps_p_mean": slot_sq / (t_len * k)}
         return buf
+
+    def _reward_error(self, obs: np.ndarray, ended: np.ndarray, info: dict) -> np.ndarray:
+        """(K, M) error [m] of the state each step reached (the ended copies' last state, not their reset)."""
+        if self.cfg.reward_error == "slot":
+            return info["robot_slot_error"]
+        o = obs.reshape(self.cfg.num_envs, self.num_robots, self.n_feat)
+        if ended.any():
+            o = o.copy()
+            for c in np.flatnonzero(ended):
+                o[c] = info["final_obs"][c].reshape(self.num_robots, self.n_feat)
+        return np.hypot(o[..., 0], o[..., 1]) * self.rl.position_scale
 
     def _track_episodes(self, cost: np.ndarray, ended: np.ndarray, info: dict) -> None:
         self.ep_cost += cost
