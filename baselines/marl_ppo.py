@@ -35,17 +35,23 @@ standard deviation of their discounted returns.
 disordered start), ``random`` draws random starts around the slots. Default: 10% obstacle-free from the fixed
 start, 20% with obstacles from it, 70% with obstacles from random starts.
 
-**Why this loop and not SB3.** Measured on the project's 2-core machine, one torch thread
-(``benchmarks/rl_throughput.py``; numbers in the README): SB3's PPO through
-:class:`baselines.sb3_vec_env.NativeVecEnv` builds one info dict per robot per step and runs its per-slot
-buffer code in Python, which made it the slower of the two at the same batch; this loop keeps the whole
-rollout as (T, K M) arrays. OmniSafe 0.5.0 is not used because it does not install with the project's pins
+**Why this loop and not SB3.** Not speed: measured on the project's 2-core machine (shared, one torch thread,
+``benchmarks/rl_throughput.py``, K = 64 copies x 8 robots, n_steps 64, 5 epochs, minibatch 1024, ReLU 64x64),
+this loop trains IPPO at 4,391 robot-steps/s and stock SB3 PPO through :class:`baselines.sb3_vec_env.NativeVecEnv`
+at 4,259 (1.03x; MAPPO-Lagrangian with its two critics at 3,260); the update dominates both (the vector env alone
+steps 81,209 robot-steps/s at K = 64, its fastest batch: 30,692 at 16, 56,722 at 128, 63,894 at 256). The
+algorithms decide it: SB3's PPO has one critic on the policy's own input, so neither MAPPO's centralised critic
+nor PPO-Lagrangian's separate cost critic and multiplier fit without rewriting its rollout buffer and ``train``;
+this loop has them in one place and keeps the rollout as (T, K M) arrays.
+OmniSafe 0.5.0 is not used because it does not install with the project's pins
 (``pip install --dry-run omnisafe==0.5.0``): it needs safety-gymnasium, which pins ``gymnasium==0.28.1`` (we pin
 1.4.0) and ``pygame`` (we use pygame-ce; here pip even tries to build pygame from source and fails), and
 ``pandas==2.0.3``. Its PPOLag (``configs/on-policy/PPOLag.yaml``) is the reference for the algorithm and its
 defaults: λ init 0.001, Adam with lr 0.035, separate reward and cost critics, GAE (0.95) on both, standardised
 advantages, observation normalisation, a KL early stop at 0.02, linear learning-rate decay. Where this differs:
-the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs) and the cost limit's units.
+the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs), ReLU instead of tanh
+(:attr:`PPOConfig.activation`), a gradient-norm clip of 0.5 (CleanRL's) instead of 40, and the cost limit, whose
+units are ours: d = 2 violated-constraint robot-steps per robot and 60 s episode.
 
 **Checkpoints and resume.** Every ``checkpoint_every`` updates (and at the end) the whole training state is
 written atomically to ``OUT/checkpoint.pt``: networks, optimisers, normalisers, λ and its optimiser, the
@@ -465,7 +471,8 @@ class Trainer:
         if scn.imperfections.active:
             # the vector env simulates perfect sensing only: train without the radio's imperfections (stated
             # in the training record; evaluation runs the scenario as given)
-            overrides["imperfections"] = {}
+            overrides["imperfections"] = {"delay_max": 0, "delay": None, "drop_prob": 0.0,
+                                          "noise_std": [0.0, 0.0, 0.0]}
         if self.vec is not None:
             self.vec.close()
         self.vec = FormationVectorEnv(self.cfg.num_envs, scn, rl=self.rl, autoreset_mode=AutoresetMode.SAME_STEP,
@@ -733,7 +740,11 @@ class Trainer:
         """The training record: configuration, budget, wall time, machine, the curve."""
         import os
 
+        import formation_env as fe
+
+        perfect = fe.load_scenario(self.cfg.scenario).imperfections.active
         return {"algo": self.cfg.algo, "config": self.cfg.to_dict(), "robot_steps": self.steps,
+                "trained_without_scenario_imperfections": perfect,
                 "updates": self.updates, "wall_time_s": self.wall,
                 "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                             "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

@@ -4,9 +4,9 @@ Three figures, interleaved over ``--repeats`` (medians):
 
 1. the native vector env alone (zero actions) at K = 16, 64, 128, 256 copies of ``paper_sim``: which batch is fastest;
 2. the compact PPO loop of :mod:`baselines.marl_ppo` (IPPO and MAPPO-Lagrangian), K copies, n_steps 64, 5 epochs,
-   minibatch 4096: rollout + update;
+   minibatch 1024: rollout + update;
 3. stock SB3 PPO through :class:`baselines.sb3_vec_env.NativeVecEnv` (``per_robot=True``) with the same K,
-   n_steps, epochs and minibatch: SB3's ``learn`` over the same number of robot-steps.
+   n_steps, epochs, minibatch and ReLU layers: SB3's ``learn`` over the same number of robot-steps.
 
 Usage::
 
@@ -45,7 +45,7 @@ def loop_rate(algo: str, k: int, updates: int) -> float:
 
     with tempfile.TemporaryDirectory() as tmp:
         per = 64 * k * 8
-        cfg = PPOConfig(algo=algo, num_envs=k, n_steps=64, epochs=5, minibatch_size=4096,
+        cfg = PPOConfig(algo=algo, num_envs=k, n_steps=64, epochs=5, minibatch_size=1024,
                         total_robot_steps=per * updates, curriculum=(("obstacles/random", 1.0),),
                         checkpoint_every=10_000)
         tr = Trainer(cfg, tmp, tensorboard=False)
@@ -62,8 +62,8 @@ def sb3_rate(k: int, updates: int) -> float:
     from baselines.sb3_vec_env import NativeVecEnv
 
     venv = NativeVecEnv(per_robot=True, num_copies=k, scenario="paper_sim", initial={"kind": "random"})
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=4096, n_epochs=5, seed=0, device="cpu",
-                policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}})
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=1024, n_epochs=5, seed=0, device="cpu",
+                policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.ReLU})
     n = 64 * venv.num_envs * updates
     t0 = time.perf_counter()
     model.learn(total_timesteps=n)
@@ -88,7 +88,7 @@ def main() -> None:
     print(f"vector env alone (paper_sim, random starts, zero actions), median of {args.repeats}:")
     for k, v in env.items():
         print(f"  K = {k:4d}: {statistics.median(v):10.0f} robot-steps/s")
-    print(f"training, K = {args.copies} copies x 8 robots, n_steps 64, 5 epochs, minibatch 4096, "
+    print(f"training, K = {args.copies} copies x 8 robots, n_steps 64, 5 epochs, minibatch 1024, "
           f"{args.updates} updates, median of {args.repeats}:")
     for name, v in runs.items():
         print(f"  {name:28s}: {statistics.median(v):10.0f} robot-steps/s  (runs: {', '.join(f'{x:.0f}' for x in v)})")
