@@ -61,7 +61,8 @@ def objective_value(curve: list[dict[str, Any]], cfg: PPOConfig) -> float:
 
 def run_search(algo: str, out: str | Path, *, trials: int = 50, trial_steps: int = 2_000_000,
                space: str = "ppo-v1", seed: int = 0, scenario: str = "paper_sim",
-               write_config: str | Path | None = TUNED_CONFIG, progress: bool = True) -> dict[str, Any]:
+               write_config: str | Path | None = TUNED_CONFIG, progress: bool = True,
+               fixed: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run (or continue) the study ``<algo>-<space>`` in ``out/study.db``; write the best into ``write_config``.
 
     Args:
@@ -70,6 +71,7 @@ def run_search(algo: str, out: str | Path, *, trials: int = 50, trial_steps: int
         trial_steps: robot-steps per trial (the curriculum is scaled to it).
         space: a key of :data:`SEARCH_SPACES`.
         write_config: the JSON file to update with the best configuration (None: do not write).
+        fixed: :class:`~baselines.marl_ppo.PPOConfig` fields held fixed in every trial (e.g. ``num_envs``).
 
     Returns:
         ``{"best_value", "best_params", "trials", ...}``.
@@ -87,8 +89,8 @@ def run_search(algo: str, out: str | Path, *, trials: int = 50, trial_steps: int
 
     def objective(trial) -> float:
         params = SEARCH_SPACES[space](trial)
-        cfg = load_config(algo, None, scenario=scenario, seed=seed, total_robot_steps=trial_steps,
-                          checkpoint_every=10**9, **params)
+        cfg = load_config(algo, None, **{**(fixed or {}), "scenario": scenario, "seed": seed,
+                                         "total_robot_steps": trial_steps, "checkpoint_every": 10**9, **params})
         tr = Trainer(cfg, out / f"trial{trial.number}", tensorboard=False)
 
         def report(row: dict[str, Any]) -> None:

@@ -172,7 +172,8 @@ def test_search_writes_the_best_configuration(tmp_path):
     from baselines.rl_search import run_search
 
     target = tmp_path / "tuned.json"
-    res = run_search("ippo", tmp_path / "study", trials=2, trial_steps=512, write_config=target, progress=False)
+    res = run_search("ippo", tmp_path / "study", trials=2, trial_steps=512, write_config=target, progress=False,
+                     fixed={"num_envs": 1})
     assert res["trials"] == 2
     data = __import__("json").loads(target.read_text())
     cfg = load_config("ippo", target, **{k: v for k, v in TINY.items() if k != "hidden"})
