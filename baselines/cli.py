@@ -328,6 +328,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         policies[name] = str(_existing_file(path, f"--policy file of {name!r}"))
         if name in names:
             registry.build(name, formation_env.parallel_env(scn), {"policy": policies[name]})
+    _published_rl_policies(args, names, policies, scn)
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy), policies=policies)
@@ -342,6 +343,22 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             print(line)
     print(f"wrote {out}/{{{', '.join(result.files)}}} and {len(result.metrics)} run directories")
     return 0
+
+
+def _published_rl_policies(args: argparse.Namespace, names: list[str], policies: dict[str, str], scn) -> None:
+    """The RL baselines' published policies (``policies/<name>_<scenario>.pt``): added to the default controllers
+    when they exist, and the policy of a named RL baseline given no ``--policy``."""
+    from baselines.compare import DEFAULT_CONTROLLERS, RL_BASELINES, published_policy
+
+    if args.controllers == ",".join(DEFAULT_CONTROLLERS):
+        names.extend(n for n in RL_BASELINES if published_policy(n, scn.name) is not None and n not in names)
+    for name in names:
+        if name in RL_BASELINES and name not in policies:
+            path = published_policy(name, scn.name)
+            if path is None:
+                raise UsageError(f"controller {name!r} needs --policy {name}=FILE (no published "
+                                 f"policies/{name}_{scn.name}.pt)")
+            policies[name] = str(path)
 
 
 def _backend(args: argparse.Namespace):

@@ -77,6 +77,18 @@ __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", 
            "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
 
 DEFAULT_CONTROLLERS = ("sldmpc", "sldmpc-u0", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
+
+RL_BASELINES = ("ippo", "mappo", "ppo-lag", "mappo-lag")
+"""The multi-robot PPO baselines (:mod:`baselines.marl_ppo`); ``sldmpc compare`` adds to its default
+controllers those with a published policy for the scenario (:func:`published_policy`)."""
+
+POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
+
+
+def published_policy(name: str, scenario_name: str) -> Path | None:
+    """``policies/<name>_<scenario>.pt`` (a published, evaluated checkpoint with its ``.json`` record), if any."""
+    path = POLICIES_DIR / f"{name}_{scenario_name}.pt"
+    return path if name in RL_BASELINES and path.is_file() else None
 """The ``sldmpc compare`` default."""
 
 

@@ -80,7 +80,7 @@ from torch import nn
 from formation_env.rl import RLConfig
 
 __all__ = ["ALGOS", "PPOConfig", "RunningMeanStd", "Trainer", "gae", "lagrange_step", "load_config",
-           "slot_reward", "train"]
+           "policy_from_checkpoint", "slot_reward", "train"]
 
 ALGOS: dict[str, dict[str, bool]] = {
     "ippo": {"central": False, "lagrangian": False},
@@ -775,3 +775,12 @@ def train(config: PPOConfig, out: str | Path, *, resume: bool = True, tensorboar
     if resume and ck.is_file():
         tr.load_checkpoint(ck)
     return tr.run()
+
+
+def policy_from_checkpoint(out: str | Path) -> dict[str, Any]:
+    """Write ``out/policy.pt`` and ``out/policy.json`` from ``out/checkpoint.pt`` (a run stopped before its end;
+    the record's ``robot_steps`` says how far it got). Returns the record."""
+    st = torch.load(Path(out) / "checkpoint.pt", weights_only=False)   # our own file
+    tr = Trainer(PPOConfig.from_dict(st["config"]), out, tensorboard=False)
+    tr.load_checkpoint(Path(out) / "checkpoint.pt")
+    return tr.save_policy()

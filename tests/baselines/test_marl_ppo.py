@@ -187,3 +187,22 @@ def test_iqm_interval():
     point, lo, hi = iqm_interval([0.1, 0.2, 0.3, 0.4, 0.5])
     assert point == pytest.approx(0.3) and 0.1 <= lo <= point <= hi <= 0.5
     assert iqm_interval([0.7]) == (0.7, 0.7, 0.7)
+
+
+def test_compare_uses_published_rl_policies(tmp_path, monkeypatch):
+    import baselines.compare as cmp
+    from baselines.cli import main
+
+    train(tiny("ippo", updates=1), tmp_path / "run", tensorboard=False)
+    pol = tmp_path / "policies"
+    pol.mkdir()
+    (pol / "ippo_paper_sim.pt").write_bytes((tmp_path / "run" / "policy.pt").read_bytes())
+    monkeypatch.setattr(cmp, "POLICIES_DIR", pol)
+    assert cmp.published_policy("ippo", "paper_sim") == pol / "ippo_paper_sim.pt"
+    assert cmp.published_policy("mappo", "paper_sim") is None
+    out = tmp_path / "cmp"
+    assert main(["compare", "--scenario", "paper_sim", "--controllers", "ippo", "--seeds", "0", "--start", "random",
+                 "--steps", "5", "--workers", "1", "--out", str(out)]) == 0
+    assert "ippo" in (out / "results.md").read_text()
+    assert main(["compare", "--scenario", "paper_sim", "--controllers", "mappo", "--seeds", "0", "--steps", "5",
+                 "--out", str(tmp_path / "cmp2")]) == 2
