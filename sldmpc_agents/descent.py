@@ -15,7 +15,8 @@ in pose coordinates (A_i, B_i the Jacobians of the Euler prediction). The cost o
 positions of the robots it listens to (eq. 23) and an inter-robot barrier on both robots of the pair, so the
 parts of ∂c/∂q_i that belong to neighbours arrive as messages: j sends R(θ_j) ∂c_j/∂e_j,xy back along each
 reverse graph link, and the negative pair-barrier gradient back along each collision link (both counted in
-the network audit). Nothing is differentiated by a framework: every term is vectorised numpy.
+the network audit). Nothing is differentiated by a framework: the rollout, the adjoint pass and the weight step
+are the compiled kernels of :mod:`sldmpc_agents.kernels`; this class decides what to try and keeps what holds.
 
 The update: each robot turns its gradient into a target change of its inputs, Δu(l) = −∂J̄_N/∂u(l) / (2R)
 (the Newton step of the input cost), clipped to its trust radius and zeroed where an input is saturated; it
@@ -28,37 +29,13 @@ worse. Otherwise the previous weights are kept. Every step logs J̄_N before and
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from .barrier import obstacle_margins
-from .learner import StepContext, TeamLearner, Weights, _ff
+from .kernels import adjoint as kadj
+from .kernels import rollout as kroll
+from .learner import _NONE1B, _NONE3, Rollout, StepContext, TeamLearner, Weights, _c
 
 __all__ = ["DescentLearner", "Rollout"]
-
-
-@dataclass
-class Rollout:
-    """One predicted horizon: the team cost, the margins, and (when recorded) what the adjoint pass needs.
-
-    Attributes:
-        cost: (M,) each robot's share of J̄_N. margins: (M,) each robot's smallest margin s over stages 1..N.
-        stages: per stage l = 0..N: (q, x, barrier values); per l < N also (u, ũ, σ_a).
-    """
-
-    cost: np.ndarray
-    margins: np.ndarray
-    q: list | None = None
-    x: list | None = None
-    bars: list | None = None
-    u: list | None = None
-    pre: list | None = None
-    sig: list | None = None
-
-    @property
-    def total(self) -> float:
-        return float(self.cost.sum())
 
 
 class DescentLearner(TeamLearner):
@@ -92,207 +69,75 @@ class DescentLearner(TeamLearner):
                 sequence: np.ndarray | None = None, mu: float | None = None) -> Rollout:
         """Predict the horizon with weights ``w`` (default: the current ones) and cost it; ``perturb``
         (N, M, 2) is added to the policy's unsaturated output at each stage (for gradient checks);
-        ``sequence`` (N, M, 2) replaces the policy by these inputs (an open-loop plan)."""
-        w = self.w if w is None else w
+        ``sequence`` (N, M, 2) replaces the policy by these inputs (an open-loop plan, within the speed band of
+        :meth:`_speed_band`)."""
         self.stats["forward_rollouts"] += 1
-        mu = self.cfg.mu if mu is None else mu
-        r, nhor = self.r, self.horizon
-        q, x = ctx.pose, ctx.error
-        xn, bar = self._stage0(ctx)
-        cost = np.zeros(self.m)
-        worst = np.full(self.m, np.inf)
-        out = Rollout(cost, worst)
-        if record:
-            out.q, out.x, out.bars, out.u, out.pre, out.sig = [q], [x], [bar], [], [], []
-        for l in range(nhor):
-            rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
-            if sequence is not None:
-                u = pre = self._speed_band(sequence[l], q, ctx, l)
-                sig = None
-            else:
-                u, sig, pre = self._actor(xn, bar.grad_x, rho, w, backup, q, bar.features, raw=True,
-                                          ff=_ff(ctx, l))
-            if perturb is not None:
-                pre = pre + perturb[l]
-                u = self.model.saturate(pre)
-            du = u if ctx.feedforward is None else u - _ff(ctx, l)   # slot reference: ||u - u*||_R
-            cost += (du * du) @ r
-            if l:
-                cost += (x * x * self.state_weight).sum(1) + mu * bar.value
-            if record:
-                out.u.append(u)
-                out.pre.append(pre)
-                out.sig.append(sig)
-            q, x = self._predict(q, u, ctx, l)
-            xn = self._neigh(x)
-            bar = self._barrier(q, x, ctx.plan[l + 1])
-            np.minimum(worst, bar.min_s, out=worst)
-            if record:
-                out.q.append(q)
-                out.x.append(x)
-                out.bars.append(bar)
-        px = np.matmul(self.P, x[:, :, None])[:, :, 0]
-        cost += (x * px).sum(1) + mu * bar.value
-        if self.cfg.terminal_stop:
-            np.minimum(worst, self.stop_margin(q), out=worst)
-        return out
+        return self.kernel_rollout(ctx, w, record, backup, perturb, sequence, mu=mu)
 
     def stop_margin(self, q: np.ndarray) -> np.ndarray:
         """(M,) the smallest obstacle margin s at the point where each robot would stand after braking at full
         deceleration, heading held, from the pose q (M, 4) (the horizon's last predicted one): the terminal
         condition of ``SLDMPCConfig.terminal_stop``. Obstacles only: they stay where they are, while a
         neighbour's last predicted state is its plan, not a commitment."""
-        cons = self._step_cons
-        if cons.num_obstacles == 0:
-            return np.full(len(q), np.inf)
-        v = q[:, 3]
-        reach = v * np.abs(v) / (2.0 * self.model.u_max[0])     # signed: a robot reversing stops behind
-        pb = q[:, :2] + reach[:, None] * np.stack((np.cos(q[:, 2]), np.sin(q[:, 2])), axis=1)
-        return obstacle_margins(cons, pb).min(axis=1)
-
-    def _speed_band(self, u: np.ndarray, q: np.ndarray, ctx: StepContext, l: int) -> np.ndarray:
-        """An open-loop plan's inputs at stage ``l`` with the acceleration limited so that the speed stays in
-        [−reverse, v_ref + margin] (``plan_reverse_speed``, ``plan_speed_margin``); a robot outside the band is
-        brought back into it."""
-        vm, vr = self.cfg.plan_speed_margin, self.cfg.plan_reverse_speed
-        if not (np.isfinite(vm) or np.isfinite(vr)):
-            return u
-        v_ref = ctx.plan[l, 3] if ctx.targets is None else ctx.targets[l, :, 1]
-        amax, dt = self.model.u_max[0], self.model.dt
-        v = q[:, 3]
-        hi = np.clip((np.abs(v_ref) + vm - v) / dt, -amax, amax)
-        lo = np.clip((-vr - v) / dt, -amax, amax)
-        u = u.copy()
-        u[:, 0] = np.clip(u[:, 0], lo, hi)
-        return u
+        out = np.full(len(q), np.inf)
+        oc, r_o, rho_o = self._barrier_args()[:3]
+        kroll.stop_margins(_c(q), float(self.model.u_max[0]), oc, r_o, rho_o, out)
+        return out
 
     def sequence_cost(self, ctx: StepContext, u_seq: np.ndarray) -> float:
         """J̄_N of an open-loop input sequence (N, M, 2) (already within the limits): the function whose
         gradient :meth:`gradient` returns (for tests)."""
-        mu, r, nhor = self.cfg.mu, self.r, self.horizon
-        q, x = ctx.pose, ctx.error
-        total = 0.0
-        bar = None
-        for l in range(nhor):
-            u = u_seq[l]
-            du = u if ctx.feedforward is None else u - _ff(ctx, l)
-            total += float(((du * du) @ r).sum())
-            if l:
-                total += float((x * x * self.state_weight).sum() + mu * bar.value.sum())
-            q, x = self._predict(q, u, ctx, l)
-            self._neigh(x)
-            bar = self._barrier(q, x, ctx.plan[l + 1])
-        px = np.matmul(self.P, x[:, :, None])[:, :, 0]
-        return total + float((x * px).sum() + mu * bar.value.sum())
+        return self.kernel_rollout(ctx, sequence=u_seq, band=False).total
 
     # ------------------------------------------------------------------ adjoint
-    def _state_gradient(self, q: np.ndarray, x: np.ndarray, bar, terminal: bool,
-                        gx_extra: np.ndarray | None = None, mu: float | None = None) -> np.ndarray:
-        """∂c/∂q_i (M, 4) of one stage's team cost c = Σ_j (state term of x_j + μ B_j), with the neighbours'
-        parts received over reverse graph and collision links; ``gx_extra`` (M, 4) adds further sensitivities
-        of the cost to each x_j (the policy's feedback) to be mapped the same way."""
-        gx = 2.0 * (np.matmul(self.P, x[:, :, None])[:, :, 0] if terminal else self.state_weight * x)
-        if gx_extra is not None:
-            gx = gx + gx_extra
-        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
-        geps = np.empty((self.m, 2))                       # ∂c_i/∂ε_i in the world frame: R(θ_i) ∂c/∂e_xy
-        geps[:, 0] = c * gx[:, 0] - s * gx[:, 1]
-        geps[:, 1] = s * gx[:, 0] + c * gx[:, 1]
-        g = np.empty((self.m, 4))
-        g[:, :2] = -self._eta_col * geps
-        if self.nb > 1:
-            g[:, :2] += self.net.reverse_sum(geps)
-        g[:, 2] = gx[:, 0] * x[:, 1] - gx[:, 1] * x[:, 0] - gx[:, 2]
-        g[:, 3] = -gx[:, 3]
-        if bar.grad_pos is not None:
-            mu = self.cfg.mu if mu is None else mu
-            g[:, :2] += mu * bar.grad_pos
-            g[:, 2] += mu * bar.grad_theta
-            if bar.grad_speed is not None:
-                g[:, 3] += mu * bar.grad_speed
-            if bar.pair_grad is not None:       # the terms of the robots that sense i, sent back to it
-                g[:, :bar.pair_grad.shape[-1]] += mu * self.net.collision_reverse_sum(bar.pair_grad)
-        return g
-
     def gradient(self, ctx: StepContext, ro: Rollout, w: Weights | None = None,
                  closed_loop: bool = False, mu: float | None = None) -> np.ndarray:
-        """∂J̄_N/∂u_i(l) (N, M, 2) of a recorded rollout.
+        """∂J̄_N/∂u_i(l) (N, M, 2) of a recorded rollout (the compiled :func:`sldmpc_agents.kernels.adjoint.gradient`).
 
         ``closed_loop=False``: the inputs held as an open-loop sequence. ``closed_loop=True``: the gradient with
         respect to the *unsaturated* policy output ũ_i(l) when the later inputs follow the policy, i.e. the
         costates also carry the policy's feedback through the formation errors x_Ni (eq. 19's W_aᵀσ_a term;
         each robot sends the blocks of its neighbours back along the reverse links). Zero on saturated inputs.
         The feedback through L̂∇B and the relative features is not differentiated (it needs the barrier's
-        Hessian); the line search keeps every accepted step a descent step regardless.
+        Hessian); the line search keeps every accepted step a decrease regardless.
         """
         w = self.w if w is None else w
         self.stats["gradients"] = self.stats.get("gradients", 0) + 1
-        dt, nhor, sx = self.model.dt, self.horizon, self.cfg.scale_x
-        lam = self._state_gradient(ro.q[nhor], ro.x[nhor], ro.bars[nhor], terminal=True, mu=mu)
-        grad = np.empty((nhor, self.m, 2))
-        two_r = 2.0 * self.r
-        umax = self.model.u_max
-        n = self.n
-        for l in range(nhor - 1, -1, -1):
-            du = ro.u[l] if ctx.feedforward is None else ro.u[l] - _ff(ctx, l)
-            grad[l, :, 0] = two_r[0] * du[:, 0] + dt * lam[:, 3]
-            grad[l, :, 1] = two_r[1] * du[:, 1] + dt * lam[:, 2]
+        mu = self.cfg.mu if mu is None else mu
+        net, nhor = self.net, self.horizon
+        use_barrier = bool(self.cfg.barrier_policy)
+        kp = 4 if self._braking else 2
+        # the messages of the backward pass: costate parts along reverse graph links (and, closed loop, the
+        # policy's feedback blocks), pair-barrier derivatives back along the collision links where active
+        e = self.model.graph.num_edges
+        if self.nb > 1:
+            net._count("reverse", nhor * e, 2)
             if closed_loop:
-                grad[l] *= np.abs(ro.pre[l]) < umax
-            if l == 0:
-                break
-            extra = None
-            if closed_loop:
-                rho = (nhor - l) / nhor if self.cfg.stage_features else 1.0
-                z = ro.sig[l][:, :n]
-                wa = w.actor[:, :n] + rho * w.actor[:, n:]                      # (M, n, 2)
-                fb = (1.0 - z * z) / sx * np.matmul(wa, grad[l][:, :, None])[:, :, 0]   # ∂J/∂x_Ni via u_i
-                extra = fb[:, :4]
-                if self.nb > 1:
-                    extra = extra + self.net.scatter_sum(fb[:, 4:].reshape(self.m, self.nb - 1, 4))
-            q = ro.q[l]
-            c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
-            lam_th = lam[:, 2] + dt * q[:, 3] * (c * lam[:, 1] - s * lam[:, 0])
-            lam_v = lam[:, 3] + dt * (c * lam[:, 0] + s * lam[:, 1])
-            lam = lam.copy()
-            lam[:, 2], lam[:, 3] = lam_th, lam_v
-            lam += self._state_gradient(q, ro.x[l], ro.bars[l], terminal=False, gx_extra=extra, mu=mu)
-        return grad
+                net._count("reverse", (nhor - 1) * e, 4)
+        if use_barrier and net.max_partners:
+            act = ro.active
+            net._count("collision_reverse", int(act[1:].sum()) * net._num_partner_links, kp)
+        b = ro.barrier
+        ff = ctx.feedforward
+        return kadj.gradient(ro.q, ro.x, ro.u, ro.pre, ro.sig, b[3], b[4], b[5], b[6], ro.active, use_barrier, kp,
+                             _NONE3 if ff is None else _c(ff), ff is not None, self._nbr, net.partner_index,
+                             self._eta, self._p_term, self._state_weight, self._rw, self._umax, float(self.model.dt),
+                             float(self.cfg.scale_x), w.actor, bool(closed_loop), bool(self.cfg.stage_features),
+                             float(mu))
 
     # ------------------------------------------------------------------ the update
     def _direction(self, ro: Rollout, grad: np.ndarray, frozen: np.ndarray | None = None
                    ) -> tuple[Weights, np.ndarray, float]:
         """Weight step (as a Weights of increments), its first-order input change (N, M, 2) and the predicted
-        change of J̄_N; ``frozen`` (M,) robots do not move."""
-        umax = self.model.u_max
-        pre = np.array(ro.pre)                                              # (N, M, 2)
-        free = np.abs(pre) < umax                                           # saturated inputs do not move
-        g = np.where(free, grad, 0.0)
-        target = np.clip(-g / (2.0 * self.r), -self.trust[None, :, None], self.trust[None, :, None])
-        sig = np.array(ro.sig)                                              # (N, M, 2n)
-        gx = np.array([b.grad_x for b in ro.bars[:-1]])                     # (N, M, 4)
-        d_actor = np.einsum("lmf,lmu->mfu", sig, target)
-        d_gain = self.cfg.gain_step_scale * np.einsum("lmu,lmf->muf", target, gx) if self.cfg.learn_L \
-            else np.zeros_like(self.w.gain)
-        pred = np.einsum("lmf,mfu->lmu", sig, d_actor) + np.einsum("muf,lmf->lmu", d_gain, gx)
-        d_obs = np.zeros_like(self.w.obstacle)
-        if self._features:
-            phi = np.array([b.features for b in ro.bars[:-1]])              # (N, M, F)
-            d_obs = np.einsum("lmf,lmu->mfu", phi, target)
-            pred += np.einsum("lmf,mfu->lmu", phi, d_obs)
-        pred = np.where(free, pred, 0.0)
-        # per robot, the multiple of the step that best reproduces the target, within the trust radius
-        num = (pred * target).sum(axis=(0, 2))
-        den = (pred * pred).sum(axis=(0, 2))
-        scale = np.where(den > 0, np.maximum(num, 0.0) / np.where(den > 0, den, 1.0), 0.0)
-        peak = np.abs(pred).max(axis=(0, 2)) * scale
-        scale *= np.minimum(1.0, self.trust / np.maximum(peak, 1e-12))
-        if frozen is not None:
-            scale = np.where(frozen, 0.0, scale)
-        step = Weights(d_actor * scale[:, None, None], d_gain * scale[:, None, None], np.zeros(0), np.zeros(0),
-                       np.zeros(0), d_obs * scale[:, None, None])
-        pred *= scale[None, :, None]
-        return step, pred, float((g * pred).sum())
+        change of J̄_N; ``frozen`` (M,) robots do not move (the compiled
+        :func:`sldmpc_agents.kernels.adjoint.direction`)."""
+        b = ro.barrier
+        d_actor, d_gain, d_obs, pred, dj = kadj.direction(
+            ro.pre, grad, ro.sig, b[1][:-1], b[7][:-1], bool(self._features), bool(self.cfg.learn_L),
+            float(self.cfg.gain_step_scale), self._umax, self._rw, np.ascontiguousarray(self.trust, dtype=float),
+            _NONE1B if frozen is None else np.ascontiguousarray(frozen, dtype=np.bool_), frozen is not None)
+        step = Weights(d_actor, d_gain, np.zeros(0), np.zeros(0), np.zeros(0), d_obs)
+        return step, pred, float(dj)
 
     def _candidate(self, step: Weights, alpha: float) -> Weights:
         w = self.w.copy()
@@ -341,9 +186,7 @@ class DescentLearner(TeamLearner):
             # Away from constraints the learned correction buys little and biases the formation's slow mode (a
             # chain settles slowly into its slots); robots with nothing in feature range (without features:
             # no active barrier) over the horizon run u⁰.
-            near = np.zeros(len(ro.cost), dtype=bool)
-            for b in ro.bars:
-                near |= b.features.any(axis=1) if b.features is not None else b.value > 0
+            near = ro.barrier[7].any(axis=(0, 2)) if self._features else (ro.barrier[0] > 0).any(axis=0)
             far = ~near
             if far.any() and not self._at_initial(far):
                 self.w.restore_rows(self.initial, far, actor_only=True)
@@ -403,12 +246,10 @@ class DescentLearner(TeamLearner):
     # ------------------------------------------------------------------ offline training
     def weight_gradient(self, ro: Rollout, grad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The chain rule from ∂J̄_N/∂ũ (N, M, 2) to the actor weights: (∂/∂W_a, ∂/∂L̂, ∂/∂W_o)."""
-        sig = np.array(ro.sig)
-        gx = np.array([b.grad_x for b in ro.bars[:-1]])
+        sig, gx, phi = ro.sig, ro.barrier[1][:-1], ro.barrier[7][:-1]
         g_a = np.einsum("lmf,lmu->mfu", sig, grad)
         g_l = np.einsum("lmu,lmf->muf", grad, gx) if self.cfg.learn_L else np.zeros_like(self.w.gain)
-        g_o = np.einsum("lmf,lmu->mfu", np.array([b.features for b in ro.bars[:-1]]), grad) if self._features \
-            else np.zeros_like(self.w.obstacle)
+        g_o = np.einsum("lmf,lmu->mfu", phi, grad) if self._features else np.zeros_like(self.w.obstacle)
         return g_a, g_l, g_o
 
     def train_step(self, ctx: StepContext) -> None:

@@ -19,50 +19,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["NUM_FEATURES", "relative_features", "relative_terms"]
+from .kernels.barrier import NUM_FEATURES
 
-NUM_FEATURES = 10
-"""F: 5 obstacle terms then 5 robot terms."""
-
-
-def relative_terms(diff: np.ndarray, w: np.ndarray, radius, span: float, mask: np.ndarray | None,
-                   cos: np.ndarray, sin: np.ndarray) -> np.ndarray | None:
-    """Σ_t a·[1, b_x, b_y, b_x b_y, b_x²] (M, 5) of one kind of constraint, or None when none is in range.
-
-    Args:
-        diff: (M, T, 2) world-frame vectors from the centres to the robot (p − c).
-        w: (M, T) their squared lengths.
-        radius: constraint radius (scalar or (T,)). span: the feature range beyond it [m].
-        mask: (M, T) validity of padded slots, or None.
-        cos, sin: (M,) the robots' headings.
-    """
-    reach = (np.asarray(radius) + span) ** 2
-    if not (w < reach).any():
-        return None
-    dist = np.sqrt(w)
-    t = np.clip((dist - radius) / span, 0.0, 1.0)
-    a = (1.0 - t) ** 2
-    if mask is not None:
-        a = a * mask
-    inv = -a / np.maximum(dist, 1e-9)                          # towards the centre, scaled by a
-    wx, wy = diff[..., 0] * inv, diff[..., 1] * inv
-    c, s = cos[:, None], sin[:, None]
-    bx = c * wx + s * wy                                       # a·b in the body frame
-    by = c * wy - s * wx
-    safe = np.where(a > 0, a, 1.0)
-    out = np.empty((diff.shape[0], 5))
-    out[:, 0] = a.sum(axis=1)
-    out[:, 1] = bx.sum(axis=1)
-    out[:, 2] = by.sum(axis=1)
-    out[:, 3] = (bx * by / safe).sum(axis=1)
-    out[:, 4] = (bx * bx / safe).sum(axis=1)
-    return out
+__all__ = ["NUM_FEATURES", "relative_features"]
 
 
 def relative_features(q: np.ndarray, obstacle_centers: np.ndarray, obstacle_radii: np.ndarray,
                       partners: np.ndarray, partner_mask: np.ndarray, obstacle_range: float,
                       robot_radius: float, robot_range: float) -> np.ndarray:
-    """φ (M, F) for robots at poses q (M, 4) (see the module docstring), from scratch.
+    """φ (M, F) for robots at poses q (M, 4) (see the module docstring), from scratch (the compiled barrier
+    kernel computes them with the barrier's distances; this is its face for given data).
 
     Args:
         obstacle_centers, obstacle_radii: (K, 2), (K,) the obstacles and their constraint radii r_o.
@@ -70,15 +36,16 @@ def relative_features(q: np.ndarray, obstacle_centers: np.ndarray, obstacle_radi
         obstacle_range, robot_range: how far beyond the constraint radius a feature starts [m].
         robot_radius: the inter-robot constraint radius r_c.
     """
+    from .barrier import received_rows, stage_buffers
+    from .kernels.barrier import stage_barrier
+
+    q = np.ascontiguousarray(q, dtype=float)
     m = q.shape[0]
-    c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
-    out = np.zeros((m, NUM_FEATURES))
-    for col, centers, radius, span, mask in ((0, obstacle_centers[None], obstacle_radii, obstacle_range, None),
-                                              (5, partners, robot_radius, robot_range, partner_mask)):
-        if centers.shape[1] == 0:
-            continue
-        diff = q[:, None, :2] - centers
-        part = relative_terms(diff, (diff * diff).sum(-1), radius, span, mask, c, s)
-        if part is not None:
-            out[:, col:col + 5] = part
-    return out
+    rows, index = received_rows(q, np.asarray(partners, dtype=float), partner_mask)
+    out = stage_buffers(m, index.shape[1])
+    radii = np.ascontiguousarray(obstacle_radii, dtype=float).reshape(-1)
+    # activation radii do not enter the features: any value beyond the constraint radius
+    stage_barrier(rows, np.zeros((m, 4)), np.ones(m), index, np.ascontiguousarray(obstacle_centers, dtype=float)
+                  .reshape(-1, 2), radii, radii + 1.0, float(robot_radius), float(robot_radius) + 1.0, 0.0, 0.05,
+                  True, float(obstacle_range), float(robot_range), 0.0, 0.0, True, *out)
+    return out[-1]

@@ -19,12 +19,19 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .barrier import BarrierValues, evaluate_barrier, shaped_penalty
+from .barrier import BarrierValues, barrier_arrays, shaped_penalty, stage_buffers, values_from
 from .config import SLDMPCConfig
 from .features import NUM_FEATURES
+from .kernels import barrier as kbar
+from .kernels import prediction as kpred
+from .kernels import rollout as kroll
 from .network import Network
 
-__all__ = ["Weights", "TeamLearner", "StepContext"]
+__all__ = ["Rollout", "Weights", "TeamLearner", "StepContext"]
+
+_NONE3 = np.zeros((1, 1, 2))
+_NONE1 = np.zeros(1)
+_NONE1B = np.zeros(1, dtype=np.bool_)
 
 
 @dataclass
@@ -107,6 +114,44 @@ class StepContext:
     slot_shift: np.ndarray | None = None
 
 
+@dataclass
+class Rollout:
+    """One predicted horizon (:func:`sldmpc_agents.kernels.rollout.rollout`): the team cost, the margins and,
+    when recorded, every stage.
+
+    Attributes:
+        cost: (M,) each robot's share of J̄_N. margins: (M,) each robot's smallest margin s over stages 1..N.
+        q, x: (N + 1, M, 4) predicted poses and errors; u, pre, sig: (N, M, 2) inputs, unsaturated policy outputs
+            and (N, M, 2n) actor features (zeros for an open-loop plan).
+        barrier: the stage-stacked barrier outputs (value (N+1, M), grad_x (N+1, M, 4), min_s, grad_pos,
+            grad_theta, grad_speed, pair_grad (N+1, M, C, 4), features (N+1, M, F)); active: (N + 1,) whether any
+            barrier term is active at the stage. features_used: whether the policy uses the relative features.
+    """
+
+    cost: np.ndarray
+    margins: np.ndarray
+    q: np.ndarray | None = None
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    pre: np.ndarray | None = None
+    sig: np.ndarray | None = None
+    barrier: tuple | None = None
+    active: np.ndarray | None = None
+    features_used: bool = False
+
+    @property
+    def total(self) -> float:
+        return float(self.cost.sum())
+
+    @property
+    def bars(self) -> list[BarrierValues]:
+        """The barrier of each stage as :class:`BarrierValues` (views of ``barrier``)."""
+        if self.barrier is None:
+            return []
+        return [values_from(tuple(a[l] for a in self.barrier), self.active[l], self.features_used)
+                for l in range(len(self.active))]
+
+
 def shifted_error(error: np.ndarray, heading: np.ndarray, shift: np.ndarray) -> np.ndarray:
     """``error`` (M, 4) with a world-frame shift (M, 2) of each robot's own error term added in its body frame
     (``heading``: (M,) robot headings): a :class:`StepContext` ``slot_shift`` stage applied to an error. A copy."""
@@ -153,9 +198,12 @@ class TeamLearner:
         valid = np.concatenate((np.ones((m, 1)), network.neighbor_mask), axis=1)      # (M, nb)
         self.valid = np.repeat(valid, 4, axis=1)                                      # (M, n)
         self.rng = np.random.default_rng() if rng is None else rng
-        # fused Euler prediction (see _predict) unless the model predicts otherwise or clips speeds
-        self._fast = model.prediction_integrator == "euler" and model.speed_limits == (None, None)
         self._eta_col = model.graph.eta[:, None]
+        self._nbr = np.ascontiguousarray(network.neighbor_index, dtype=np.int64)
+        self._eta = np.ascontiguousarray(model.graph.eta, dtype=float)
+        self._pin = np.ascontiguousarray(model.graph.pinning, dtype=float)
+        self._offsets = np.ascontiguousarray(model.offsets, dtype=float)
+        self._model_arrays(model)
         self.initial = self._initial_weights()
         self.w = self.initial.copy() if weights is None else weights.copy()
         if self.w.obstacle is None:
@@ -167,6 +215,8 @@ class TeamLearner:
         self._feature_ranges = (config.feature_range_obstacle, config.feature_range_robot) if self._features \
             else None
         self._terminal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._state_weight = np.ascontiguousarray(model.graph.num_users[:, None] * model.q_weights[None], dtype=float)
+        self._p_term = np.ascontiguousarray(self.P, dtype=float)
         self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
         self._step_weights: Weights | None = None      # weights for this step only (the deployment shield)
         self._plan_u: np.ndarray | None = None         # inputs of a conflict plan for this step only
@@ -179,6 +229,39 @@ class TeamLearner:
         self.model = model
         self._subsets = {}
         self._step_cons = model.constraints
+        self._model_arrays(model)
+
+    def _model_arrays(self, model) -> None:
+        """The model's data as the kernels take it (float64, contiguous)."""
+        self._umax = np.ascontiguousarray(model.u_max, dtype=float)
+        self._rw = np.ascontiguousarray(model.r_weights, dtype=float)
+        lo, hi = model.speed_limits
+        self._speed = (lo is not None, float(lo or 0.0), hi is not None, float(hi or 0.0))
+        self._semi = model.prediction_integrator == "semi_implicit"
+        self._bargs_for = None
+
+    def _barrier_args(self) -> tuple:
+        """The barrier kernel's settings for the obstacles of this step (``_step_cons``), cached per subset."""
+        cons = self._step_cons
+        if self._bargs_for is not cons:
+            cfg = self.cfg
+            oc, r_o, rho_o = barrier_arrays(cons, cfg.lookahead)
+            if cfg.barrier_policy:
+                braking = cfg.robot_braking or 0.0
+                fr = self._feature_ranges or (1.0, 1.0)
+                extra = (self._features, float(fr[0]), float(fr[1]), float(self._robot_buffer),
+                         float(braking) / (2.0 * float(self.model.u_max[0])),
+                         (cfg.barrier_heading or self.default_heading) == "pose")
+            else:   # the shaped-cost ablation: the barrier's margins only (its penalty is the stage cost)
+                extra = (False, 1.0, 1.0, 0.0, 0.0, False)
+            self._bargs = (oc, r_o, rho_o, float(cons.robot_constraint_radius), float(cons.robot_activation_radius),
+                           float(cfg.lookahead), float(cfg.delta)) + extra
+            self._bargs_for = cons
+        return self._bargs
+
+    @property
+    def _braking(self) -> bool:
+        return bool(self.cfg.barrier_policy and (self.cfg.robot_braking or 0.0) > 0)
 
     # ------------------------------------------------------------------ initialisation (spec §4.6)
     def initial_gain(self) -> np.ndarray:
@@ -227,104 +310,121 @@ class TeamLearner:
         return np.concatenate((x, self.net.gather("graph", x).reshape(self.m, -1)), axis=1)
 
     def _barrier(self, q: np.ndarray, x: np.ndarray, qr: np.ndarray) -> BarrierValues:
-        # (None: a learner built without a controller, which resolves it per mode, is the online one)
-        braking = (self.cfg.robot_braking or 0.0) if self.cfg.barrier_policy else 0.0
-        # the speed-aware pair term needs the partners' headings and speeds, so they send their poses
-        partners = self.net.gather("collision", q if braking > 0 else q[:, :2])
+        """B_i, ∇_x B_i, margins and features of every robot at one stage (the compiled kernel); the partners'
+        predicted positions (poses, with the speed-aware pair term) arrive over the collision links."""
+        net = self.net
+        net._count("collision", net._num_partner_links, 4 if self._braking else 2)
+        q = np.ascontiguousarray(q, dtype=float)
+        out = stage_buffers(self.m, net.max_partners)
+        active = kbar.stage_barrier(q, np.ascontiguousarray(x, dtype=float), self._eta, net.partner_index,
+                                    *self._barrier_args(), *out)
+        bv = values_from(out, active, self._features)
         if self.cfg.barrier_policy:
-            return evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                                    self.cfg.delta, self._feature_ranges, self._robot_buffer, self._step_cons,
-                                    braking, self.cfg.barrier_heading or self.default_heading)
-        bv = evaluate_barrier(self.model, q, x, qr, partners, self.net.partner_mask, self.cfg.lookahead,
-                              self.cfg.delta)
+            return bv
         # Shaped-cost ablation: no barrier in the policy or critic; the penalty goes into the stage cost.
-        pen = shaped_penalty(self.model, q, partners, self.net.partner_mask, self.cfg.lookahead, self.cfg.shaping,
-                             self.cfg.shaping_kappa)
-        return BarrierValues(pen, np.zeros_like(bv.grad_x), bv.min_s)
+        pen = shaped_penalty(self.model, q, q[net._partner_safe, :2] * net.partner_mask[..., None], net.partner_mask,
+                             self.cfg.lookahead, self.cfg.shaping, self.cfg.shaping_kappa)
+        return BarrierValues(pen, np.zeros_like(bv.grad_x), bv.min_s, active=False)
 
-    def _actor(self, xn: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
-               backup: tuple[np.ndarray, np.ndarray] | None = None, q: np.ndarray | None = None,
+    def _actor(self, x: np.ndarray, grad_x: np.ndarray, rho: float, w: Weights,
+               backup: tuple[np.ndarray, ...] | None = None, q: np.ndarray | None = None,
                features: np.ndarray | None = None, raw: bool = False, ff: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """u = sat(W_aᵀ σ_a + L̂ ∇B + W_oᵀ φ) (eq. 19 plus the relative features) and σ_a. ``backup = (alpha
-        (M,), brake (M,) bool)`` scales the formation term of some robots and makes others brake (the guard's
-        last resorts; needs the poses q). ``raw`` also returns the unsaturated ũ: (u, σ_a, ũ)."""
-        z = np.tanh(xn / self.cfg.scale_x)
-        sig = np.concatenate((z, rho * z), axis=1)                                   # (M, 2n)
-        learned = np.matmul(sig[:, None, :], w.actor)[:, 0, :]
-        if backup is not None:
-            learned *= backup[0][:, None]
-        pre = learned + np.matmul(w.gain, grad_x[:, :, None])[:, :, 0]
-        if features is not None:
-            pre += np.matmul(features[:, None, :], w.obstacle)[:, 0, :]
-        if ff is not None:       # slot reference: the input that keeps the robot in its slot, a constant
-            pre = pre + ff
-        u = self.model.saturate(pre)
-        if backup is not None and backup[1].any():
-            brake = backup[1]
-            # stop as fast as the limits allow, heading held: a safe manoeuvre among static obstacles and
-            # robots that also brake or move away
-            u[brake, 0] = np.clip(-q[brake, 3] / self.model.dt, -self.model.u_max[0], self.model.u_max[0])
-            # (a third entry: a yaw rate while braking, the side step of a robot that yields to one in front)
-            u[brake, 1] = backup[2][brake] if len(backup) > 2 else 0.0
+               ) -> tuple[np.ndarray, ...]:
+        """u = sat(W_aᵀ σ_a + L̂ ∇B + W_oᵀ φ) (eq. 19 plus the relative features) of every robot from its own
+        error x (M, 4) and its in-neighbours' (received), and σ_a. ``backup = (alpha (M,), brake (M,) bool[, yaw
+        (M,)])`` scales the formation term of some robots and makes others brake (the guard's last resorts;
+        needs the poses q). ``raw`` also returns the unsaturated ũ: (u, σ_a, ũ). The compiled
+        :func:`sldmpc_agents.kernels.prediction.actor_stage`."""
+        m = self.m
+        u, pre, sig = np.empty((m, 2)), np.empty((m, 2)), np.empty((m, 2 * self.n))
+        alpha, brake, yaw = self._backup_arrays(backup)
+        kpred.actor_stage(np.ascontiguousarray(x, dtype=float), self._nbr, np.ascontiguousarray(grad_x, dtype=float),
+                          features if features is not None else np.zeros((m, NUM_FEATURES)), features is not None,
+                          float(rho), w.actor, w.gain, w.obstacle, float(self.cfg.scale_x), backup is not None, alpha,
+                          brake, yaw, _NONE3[0] if ff is None else np.ascontiguousarray(ff, dtype=float), ff is not None,
+                          self._umax, float(self.model.dt), np.ascontiguousarray(ctx_pose(q, m)), u, pre, sig)
         if raw:
             return u, sig, pre
         return u, sig
 
-    def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
-        """Own pose one step ahead, then the error from the in-neighbours' predicted poses (spec §1.6).
+    def _backup_arrays(self, backup) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if backup is None:
+            return _NONE1, _NONE1B, _NONE1
+        alpha = np.ascontiguousarray(backup[0], dtype=float)
+        brake = np.ascontiguousarray(backup[1], dtype=np.bool_)
+        yaw = np.ascontiguousarray(backup[2], dtype=float) if len(backup) > 2 else np.zeros(self.m)
+        return alpha, brake, yaw
 
-        With the Euler prediction model (the default) this is a fused version of ``model.predict`` followed
-        by ``model.formation_error`` — the hot path of every stage, so it avoids their generality; a test
-        checks both give the same numbers. The in-neighbour terms arrive through the network.
-        """
-        if not self._fast:
-            q1 = self.model.predict(q, u)
-            qr1 = ctx.plan[l + 1]
-            pr1 = ctx.leader_pos + (qr1[:2] - ctx.plan[0, :2])
-            x1 = self.model.formation_error(q1, qr1, neighbor_q=self.net.gather_edges(q1), p_r=pr1,
-                                            targets=None if ctx.targets is None else ctx.targets[l + 1])
-            if ctx.slot_shift is not None:
-                x1 = shifted_error(x1, q1[:, 2], ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)])
-            return q1, x1
-        dr, spr = self._stage_offsets(ctx)
-        dt = self.model.dt
-        th = q[:, 2]
-        dtv = dt * q[:, 3]
-        q1 = np.empty_like(q)
-        q1[:, 0] = q[:, 0] + dtv * np.cos(th)
-        q1[:, 1] = q[:, 1] + dtv * np.sin(th)
-        th1 = (th + dt * u[:, 1] + np.pi) % (2.0 * np.pi) - np.pi
-        q1[:, 2] = th1
-        q1[:, 3] = q[:, 3] + dt * u[:, 0]
-        y = q1[:, :2] - dr[l + 1]                                   # position minus rotated slot offset
-        eps = self.net.neighbor_sum(y) - self._eta_col * y + spr[l + 1]
-        if ctx.slot_shift is not None:
-            eps += ctx.slot_shift[min(l + 1, len(ctx.slot_shift) - 1)]
-        c1, s1 = np.cos(th1), np.sin(th1)
-        x1 = np.empty_like(q)
-        x1[:, 0] = c1 * eps[:, 0] + s1 * eps[:, 1]
-        x1[:, 1] = c1 * eps[:, 1] - s1 * eps[:, 0]
-        if ctx.targets is None:
-            x1[:, 2] = (ctx.plan[l + 1, 2] - th1 + np.pi) % (2.0 * np.pi) - np.pi
-            x1[:, 3] = ctx.plan[l + 1, 3] - q1[:, 3]
-        else:
-            x1[:, 2] = (ctx.targets[l + 1, :, 0] - th1 + np.pi) % (2.0 * np.pi) - np.pi
-            x1[:, 3] = ctx.targets[l + 1, :, 1] - q1[:, 3]
+    def _predict(self, q: np.ndarray, u: np.ndarray, ctx: StepContext, l: int) -> tuple[np.ndarray, np.ndarray]:
+        """Own pose one step ahead, then the error from the in-neighbours' predicted positions (spec §1.6),
+        received over the graph links (the compiled :func:`sldmpc_agents.kernels.prediction.predict_stage`)."""
+        self.net._count("graph", self.model.graph.num_edges, 2)
+        q1, x1 = np.empty((self.m, 4)), np.empty((self.m, 4))
+        has_lo, lo, has_hi, hi = self._speed
+        shift = ctx.slot_shift
+        kpred.predict_stage(np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(u, dtype=float),
+                            float(self.model.dt), self._semi, has_lo, lo, has_hi, hi, self._nbr, self._eta,
+                            self._offsets, self._pin, _c(ctx.leader_pos), _c(ctx.plan[0]), _c(ctx.plan[l + 1]),
+                            _NONE3[0] if ctx.targets is None else _c(ctx.targets[l + 1]), ctx.targets is not None,
+                            _NONE3[0] if shift is None else _c(shift[min(l + 1, len(shift) - 1)]), shift is not None,
+                            q1, x1)
         return q1, x1
 
-    def _stage_offsets(self, ctx: StepContext) -> tuple[np.ndarray, np.ndarray]:
-        """Per stage: rotated offsets R(θ_r) d_i (N+1, M, 2) and s_i p̂_r (N+1, M, 2), cached on the context."""
-        cache = ctx.__dict__.get("_offsets")
-        if cache is None:
-            th = ctx.plan[:, 2]
-            c, s = np.cos(th)[:, None], np.sin(th)[:, None]
-            d = self.model.offsets
-            dr = np.stack((c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]), -1)
-            pr = ctx.leader_pos[None] + (ctx.plan[:, None, :2] - ctx.plan[0, :2])
-            cache = (dr, self.model.graph.pinning[None, :, None] * pr)
-            ctx.__dict__["_offsets"] = cache
-        return cache
+    def kernel_rollout(self, ctx: StepContext, w: Weights | None = None, record: bool = False,
+                       backup: tuple | None = None, perturb: np.ndarray | None = None,
+                       sequence: np.ndarray | None = None, band: bool = True, mu: float | None = None,
+                       stage_features: bool | None = None, terminal_stop: bool | None = None) -> Rollout:
+        """Predict and cost the horizon in one compiled call (:func:`sldmpc_agents.kernels.rollout.rollout`)
+        with weights ``w`` (default: the current ones); ``perturb`` (N, M, 2) is added to the policy's
+        unsaturated output at each stage (for gradient checks); ``sequence`` (N, M, 2) replaces the policy by
+        these inputs (an open-loop plan; ``band``: within the conflict plan's speed band). The messages the
+        stages exchange are counted as the robots would send them."""
+        w = self.w if w is None else w
+        cfg = self.cfg
+        self._stage0(ctx)
+        mu = cfg.mu if mu is None else mu
+        m, nhor = self.m, self.horizon
+        net = self.net
+        e = self.model.graph.num_edges
+        # per stage: the in-neighbours' predicted positions and errors, the partners' positions (poses)
+        net._count("graph", nhor * e, 2)
+        net._count("graph", nhor * e, 4)
+        net._count("collision", nhor * net._num_partner_links, 4 if self._braking else 2)
+        alpha, brake, yaw = self._backup_arrays(backup)
+        has_lo, lo, has_hi, hi = self._speed
+        vm, vr = cfg.plan_speed_margin, cfg.plan_reverse_speed
+        shaped = not cfg.barrier_policy
+        res = kroll.rollout(
+            _c(ctx.pose), _c(ctx.error), _c(ctx.plan), _NONE3 if ctx.targets is None else _c(ctx.targets),
+            ctx.targets is not None, _NONE3 if ctx.feedforward is None else _c(ctx.feedforward),
+            ctx.feedforward is not None, _NONE3 if ctx.slot_shift is None else _c(ctx.slot_shift),
+            ctx.slot_shift is not None, self._offsets, self._eta, self._pin, _c(ctx.leader_pos), self._nbr,
+            net.partner_index, *self._barrier_args(), w.actor, w.gain, w.obstacle, float(cfg.scale_x),
+            bool(cfg.stage_features if stage_features is None else stage_features), backup is not None, alpha,
+            brake, yaw, perturb is not None, _NONE3 if perturb is None else _c(perturb), sequence is not None,
+            _NONE3 if sequence is None else _c(sequence), bool(band and (np.isfinite(vm) or np.isfinite(vr))),
+            float(vm), float(vr), 0.0 if shaped else float(mu), self._rw, self._state_weight, self._p_term,
+            self._umax, float(self.model.dt), self._semi, has_lo, lo, has_hi, hi,
+            bool(cfg.terminal_stop if terminal_stop is None else terminal_stop),
+            bool(record or shaped))
+        cost, worst, active = res[0], res[1], res[2]
+        if shaped:      # the ablation's stage cost carries the env's shaped penalty instead of the barrier
+            q_all = res[3]
+            qs = q_all.reshape(-1, 4)
+            idx = net._partner_safe
+            partners = (q_all[:, idx, :2] * net.partner_mask[None, :, :, None]).reshape(-1, idx.shape[1], 2)
+            mask = np.broadcast_to(net.partner_mask, (nhor + 1,) + net.partner_mask.shape).reshape(partners.shape[:2])
+            pen = shaped_penalty(self.model, qs, partners, mask, cfg.lookahead, cfg.shaping,
+                                 cfg.shaping_kappa).reshape(nhor + 1, m)
+            cost = cost + mu * pen[1:].sum(axis=0)
+            active = np.zeros_like(active)
+        out = Rollout(cost, worst)
+        if record:
+            out.q, out.x, out.u, out.pre, out.sig = res[3:8]
+            out.barrier = res[8:16]
+            out.active = active
+            out.features_used = self._features
+        return out
 
     # ------------------------------------------------------------------ rollouts
     def forward(self, ctx: StepContext, w: Weights | None = None) -> float:
@@ -335,19 +435,8 @@ class TeamLearner:
     def forward_margins(self, ctx: StepContext, w: Weights | None = None,
                         backup: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Each robot's smallest margin s of its own real constraints over the predicted stages, (M,)."""
-        w = self.w if w is None else w
         self.stats["forward_rollouts"] += 1
-        q, x = ctx.pose, ctx.error
-        xn, bar = self._stage0(ctx)
-        worst = np.full(self.m, np.inf)
-        for l in range(self.horizon):
-            u, _ = self._actor(xn, bar.grad_x, (self.horizon - l) / self.horizon, w, backup, q, bar.features,
-                               ff=_ff(ctx, l))
-            q, x = self._predict(q, u, ctx, l)
-            xn = self._neigh(x)
-            bar = self._barrier(q, x, ctx.plan[l + 1])
-            np.minimum(worst, bar.min_s, out=worst)
-        return worst
+        return self.kernel_rollout(ctx, w, backup=backup, stage_features=True, terminal_stop=False).margins
 
     def _near_constraints(self, pose: np.ndarray):
         """The obstacles any robot could reach within the horizon (activation radius, look-ahead, feature range
@@ -411,7 +500,7 @@ class TeamLearner:
         ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
-            u, sig = self._actor(xn, bar.grad_x, rho, w, features=bar.features, ff=_ff(ctx, l))
+            u, sig = self._actor(x, bar.grad_x, rho, w, features=bar.features, ff=_ff(ctx, l))
             q1, x1 = self._predict(q, u, ctx, l)
             xn1 = self._neigh(x1)
             bar1 = self._barrier(q1, x1, ctx.plan[l + 1])
@@ -548,5 +637,16 @@ class TeamLearner:
         if self._plan_u is not None:          # the guard's conflict plan for this step
             return self._plan_u.copy()
         w = self.w if self._step_weights is None else self._step_weights
-        u, _ = self._actor(xn, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features, ff=_ff(ctx, 0))
+        u, _ = self._actor(ctx.error, bar.grad_x, 1.0, w, self._backup_action, ctx.pose, bar.features,
+                           ff=_ff(ctx, 0))
         return u
+
+
+def _c(a) -> np.ndarray:
+    """A float64 C-contiguous array (what the kernels are compiled for)."""
+    return np.ascontiguousarray(a, dtype=float)
+
+
+def ctx_pose(q: np.ndarray | None, m: int) -> np.ndarray:
+    """The poses a braking robot's stop is computed from (zeros when no backup needs them)."""
+    return np.zeros((m, 4)) if q is None else np.asarray(q, dtype=float)

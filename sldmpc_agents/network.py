@@ -55,7 +55,7 @@ class Network:
         self._src_incidence = inc.toarray() if m <= 64 else inc
         self._adjacency = graph.adjacency if m <= 64 else graph.sparse_adjacency
         self.max_partners = max_partners
-        self.partner_index = np.full((m, max_partners), -1, dtype=int)
+        self.partner_index = np.full((m, max_partners), -1, dtype=np.int64)     # (the kernels' dtype)
         self.partner_mask = np.zeros((m, max_partners))
         self._partner_safe = np.zeros((m, max_partners), dtype=int)
         self._num_partner_links = 0
@@ -100,10 +100,21 @@ class Network:
             dist, idx = cKDTree(positions).query(positions, k=kk + 1, distance_upper_bound=self._sensing_radius)
             idx, dist = idx[:, 1:], dist[:, 1:]
             self.partner_index[:, :kk] = np.where(np.isfinite(dist), idx, -1)
+        self._partners_changed()
+        self._count("collision_link", self._num_partner_links, 2)
+
+    def set_partners(self, partner_index: np.ndarray) -> None:
+        """Set the collision sets directly: (M, max_partners) robot indices, −1 where padded (a recorded step)."""
+        index = np.asarray(partner_index)
+        if index.shape != self.partner_index.shape:
+            raise ValueError(f"partner_index must have shape {self.partner_index.shape}, got {index.shape}")
+        self.partner_index[:] = index
+        self._partners_changed()
+
+    def _partners_changed(self) -> None:
         self.partner_mask = (self.partner_index >= 0).astype(float)
         self._partner_safe = np.where(self.partner_index >= 0, self.partner_index, 0)
         self._num_partner_links = int(self.partner_mask.sum())
-        self._count("collision_link", self._num_partner_links, 2)
 
     _sensing_radius = 2.0
 

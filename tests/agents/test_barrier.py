@@ -321,7 +321,7 @@ def test_speed_aware_pair_term_is_the_position_barrier_when_robots_keep_their_di
     np.testing.assert_allclose(new.grad_x, ref.grad_x, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(new.min_s, ref.min_s)
     np.testing.assert_array_equal(new.pair_grad, ref.pair_grad)     # (position-only: nothing to send for θ, v)
-    assert new.grad_speed is None
+    assert not new.grad_speed.any()                                  # nothing depends on the speed
     # a closing pair elsewhere in the team makes the speed-aware terms run for everybody: still the same for i
     q[0, 2:] = [0.0, 1.5]
     partners[0, 0] = (q[0, 0] + 1.0, q[0, 1], np.pi, 1.0)

@@ -4,7 +4,7 @@
 the predicted rollouts (poses, errors, inputs, barrier values and gradients, relative features, costs, margins),
 the adjoint gradients (open and closed loop), the applied input and one paper-learner sweep with what this
 script stored. The stored file was written by the numpy implementation that preceded the compiled kernels
-(commit 18d366e); rerunning this script overwrites it with what the current code computes.
+(commit b6f3ee2); rerunning this script overwrites it with what the current code computes.
 
     python tests/agents/data/record_kernel_reference.py        # -> tests/agents/data/kernel_reference.npz
 """
@@ -95,12 +95,16 @@ def record() -> dict:
                 _weights(_ln.w, prefix, out)
                 out[prefix + "partner_index"] = _ctrl.network.partner_index.copy()
                 if _ln.cfg.learner == "paper":
+                    if _ln._terminal is not None:       # x^prev(k+N) of the previous sweep (eq. 17's second term)
+                        for t_name, t_val in zip(("x", "z", "b"), _ln._terminal):
+                            out[prefix + "terminal_" + t_name] = np.array(t_val)
                     w0 = _ln.w.copy()
+                    t0 = _ln._terminal
                     j = _ln.sweep(ctx)
                     out[prefix + "sweep_j"] = j
                     _weights(_ln.w, prefix + "sweep_", out)
                     _ln.w = w0
-                    _ln._terminal = None
+                    _ln._terminal = t0
                 else:
                     ro = _ln.rollout(ctx, record=True)
                     _rollout_arrays(ro, prefix + "ro_", out)
