@@ -500,7 +500,8 @@ class TeamLearner:
         ud = np.empty((m, 2))
         for l in range(nhor):
             rho = (nhor - l) / nhor
-            u, sig = self._actor(x, bar.grad_x, rho, w, features=bar.features, ff=_ff(ctx, l))
+            _, sig, pre = self._actor(x, bar.grad_x, rho, w, features=bar.features, raw=True, ff=_ff(ctx, l))
+            u = self.model.saturate(pre)       # (the published saturation, as the desired control's below)
             q1, x1 = self._predict(q, u, ctx, l)
             xn1 = self._neigh(x1)
             bar1 = self._barrier(q1, x1, ctx.plan[l + 1])

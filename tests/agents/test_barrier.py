@@ -332,7 +332,7 @@ def test_speed_aware_pair_term_is_the_position_barrier_when_robots_keep_their_di
     assert new.value[0] > ref.value[0] and new.grad_speed[0] > 0
     assert new.value[i] == pytest.approx(ref.value[i], rel=1e-12)
     np.testing.assert_allclose(new.grad_x[i], ref.grad_x[i], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(new.pair_grad[i, :, :2], ref.pair_grad[i], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(new.pair_grad[i, :, :2], ref.pair_grad[i, :, :2], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(new.pair_grad[i, :, 2:], 0.0, atol=1e-12)
     assert new.grad_speed[i] == 0.0
 

@@ -412,7 +412,7 @@ def test_combined_critic_loss_decreases_with_the_terminal_term():
     term = ln._terminal
     w = ln.w.copy()
     ln.sweep(ctx)
-    u = ln.model.saturate(ln._actor(ln._neigh(ctx.error), ln._barrier(ctx.pose, ctx.error, ctx.plan[0]).grad_x,
+    u = ln.model.saturate(ln._actor(ctx.error, ln._barrier(ctx.pose, ctx.error, ctx.plan[0]).grad_x,
                                     1.0, w)[0])
     xn0, bar0, q1, x1, xn1, bar1 = _stage0(ln, ctx, u)
     cfg = ln.cfg
@@ -441,9 +441,9 @@ def test_actor_step_reduces_the_desired_control_error():
     ud = ln.model.saturate(spy.calls[1])
     xn0 = ln._neigh(ctx.error)
     bar0 = ln._barrier(ctx.pose, ctx.error, ctx.plan[0])
-    u_old, sig = ln._actor(xn0, bar0.grad_x, 1.0, w)
+    u_old, sig = ln._actor(ctx.error, bar0.grad_x, 1.0, w)
     np.testing.assert_allclose(u_old, ln.model.saturate(u_raw), rtol=1e-12)
-    u_new, _ = ln._actor(xn0, bar0.grad_x, 1.0, ln.w)
+    u_new, _ = ln._actor(ctx.error, bar0.grad_x, 1.0, ln.w)
     before = np.sum((ud - u_old) ** 2, axis=1)
     after = np.sum((ud - u_new) ** 2, axis=1)
     moved = before > 1e-20
@@ -472,9 +472,8 @@ def test_lqr_initialisation_reproduces_the_lqr_policy_and_the_p_critic():
     p, k = ln.model.lqr()
     rng = np.random.default_rng(9)
     e = rng.uniform(-1e-3, 1e-3, (m, 4))
-    xn = ln._neigh(e)
     for rho in (1.0, 0.3):                                  # the ρ-half of the actor starts at zero
-        u, _ = ln._actor(xn, np.zeros((m, 4)), rho, w)
+        u, _ = ln._actor(e, np.zeros((m, 4)), rho, w)
         np.testing.assert_allclose(u, np.einsum("mab,mb->ma", k, e), rtol=1e-5, atol=1e-12)
     for i in range(m):
         np.testing.assert_allclose(w.omega0[i, :4, :4], sx * sx * p[i], rtol=1e-14)
@@ -484,7 +483,7 @@ def test_lqr_initialisation_reproduces_the_lqr_policy_and_the_p_critic():
     assert np.all(w.omega1 == 0.0)
     np.testing.assert_array_equal(w.barrier_weight, np.full(m, cfg.mu))
     # Ĵ⁰ = x_iᵀ P_i x_i at ρ = 1 and at the terminal stage
-    j = _critic(ln, w, xn, np.zeros(m), 1.0)
+    j = _critic(ln, w, ln._neigh(e), np.zeros(m), 1.0)
     np.testing.assert_allclose(j, np.einsum("ma,mab,mb->m", e, p, e), rtol=1e-12)
     # L̂⁰ of spec §4.6 with the turn preference σ_i
     sigma = ln.model.turn_preference
@@ -538,33 +537,41 @@ def test_random_initialisation_ablation_has_finite_weights_of_the_right_shapes()
     assert np.isfinite(ln.forward(ctx))
 
 
-@pytest.mark.parametrize("scenario", ["paper_sim", "paper_real"])
-def test_fused_prediction_equals_the_model_path(scenario):
-    """The learner's fused Euler step (its hot path) gives the numbers of model.predict + model.formation_error."""
+@pytest.mark.parametrize("scenario, overrides", [("paper_sim", {}), ("paper_real", {}),
+                                                ("paper_sim", {"integrator": "semi_implicit",
+                                                               "limits": {"speed_min": 0.0, "speed_max": 1.2}})])
+def test_compiled_prediction_equals_the_model_path(scenario, overrides):
+    """The learner's compiled stage (its hot path) gives the numbers of the published model's own functions,
+    model.predict followed by model.formation_error of eq. (23) (and the slot shift of a detour)."""
     import formation_env as fe
     from sldmpc_agents.controller import SLDMPC
-    from sldmpc_agents.learner import StepContext
+    from sldmpc_agents.learner import StepContext, shifted_error
 
-    env = fe.parallel_env(scenario, duration=2.0)
+    env = fe.parallel_env(scenario, duration=2.0, **overrides)
     ctrl = SLDMPC.from_env(env)
     obs, _ = env.reset(seed=0)
     ctrl.reset(0)
     for _ in range(5):
         obs, *_ = env.step(ctrl.act(obs))
     lrn = ctrl.learner
-    assert lrn._fast
-    ob = env.model.observation.unpack(np.stack([obs[a] for a in env.model.agents]))
-    ctx = StepContext(5, ob.pose, ob.error, ob.reference[:, :2], env.model.reference_window(5)[0])
+    model = env.model
+    ob = model.observation.unpack(np.stack([obs[a] for a in model.agents]))
+    plan = model.reference_window(5)[0]
     rng = np.random.default_rng(1)
-    for stage in range(env.model.horizon):
-        u = rng.uniform(-3, 3, (env.model.num_robots, 2))
-        q = ob.pose + rng.normal(0, 0.3, ob.pose.shape)
-        lrn._fast = True
-        q_fast, x_fast = lrn._predict(q, u, ctx, stage)
-        lrn._fast = False
-        q_ref, x_ref = lrn._predict(q, u, ctx, stage)
-        np.testing.assert_allclose(q_fast, q_ref, atol=1e-12)
-        np.testing.assert_allclose(x_fast, x_ref, atol=1e-10)
+    shift = rng.normal(0, 0.2, (len(plan), model.num_robots, 2))
+    for with_shift in (False, True):
+        ctx = StepContext(5, ob.pose, ob.error, ob.reference[:, :2], plan, slot_shift=shift if with_shift else None)
+        for stage in range(model.horizon):
+            u = rng.uniform(-3, 3, (model.num_robots, 2))
+            q = ob.pose + rng.normal(0, 0.3, ob.pose.shape)
+            q_k, x_k = lrn._predict(q, u, ctx, stage)
+            q_ref = model.predict(q, u)
+            pr = ctx.leader_pos + (plan[stage + 1, :2] - plan[0, :2])
+            x_ref = model.formation_error(q_ref, plan[stage + 1], neighbor_q=q_ref[model.graph.edge_src], p_r=pr)
+            if with_shift:
+                x_ref = shifted_error(x_ref, q_ref[:, 2], shift[stage + 1])
+            np.testing.assert_allclose(q_k, q_ref, atol=1e-12)
+            np.testing.assert_allclose(x_k, x_ref, atol=1e-10)
 
 
 def test_prediction_costate_gradient_matches_finite_differences():
