@@ -42,6 +42,7 @@ class DescentLearner(TeamLearner):
     """All robots' descent learners (see the module docstring); the guard and initialisation are the
     paper learner's, the critic is not used."""
 
+    uses_critic = False
     default_heading = "pose"   # the adjoint does not use ∇_x B's e_θ entry (see SLDMPCConfig.barrier_heading)
 
     def __init__(self, model, config, network, weights: Weights | None = None, rng=None) -> None:

@@ -28,7 +28,8 @@ from __future__ import annotations
 import numpy as np
 
 from .config import PREVIEW_DISTANCE
-from .learner import shifted_error
+from .kernels.detour import stall_shifts
+from .learner import _c, shifted_error
 
 __all__ = ["Detour"]
 
@@ -49,14 +50,20 @@ class Detour:
         self.model = model
         self._stall_steps = max(int(round(self.cfg.stall_time / model.dt)), 1)
         self._timeout_steps = int(round(self.cfg.detour_timeout / model.dt))
+        cons = model.constraints
+        self._eta = _c(model.graph.eta)
+        self._pref = _c(model.turn_preference)
+        self._oc = _c(cons.obstacle_centers).reshape(-1, 2)
+        self._r_c = _c(cons.obstacle_constraint_radii).reshape(-1)
+        self._r_a = _c(cons.obstacle_activation_radii).reshape(-1)
         self.reset()
 
     def reset(self) -> None:
         m = self.model.num_robots
-        self.count = np.zeros(m, dtype=int)       # consecutive stalled steps
-        self.obstacle = np.full(m, -1)            # the obstacle a robot is going round (-1: none)
+        self.count = np.zeros(m, dtype=np.int64)  # consecutive stalled steps
+        self.obstacle = np.full(m, -1, dtype=np.int64)     # the obstacle a robot is going round (-1: none)
         self.side = np.zeros(m)                   # +1: pass on the left of the reference direction, -1: right
-        self.age = np.zeros(m, dtype=int)         # steps since the detour began
+        self.age = np.zeros(m, dtype=np.int64)    # steps since the detour began
         self.flipped = np.zeros(m, dtype=bool)
         self.stats = {"detours": 0, "detour_flips": 0}
 
@@ -155,75 +162,16 @@ class Detour:
     def shifts(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray) -> np.ndarray | None:
         """Update the stall counters and detours from this step's poses (M, 4), errors (M, 4) and each robot's
         reference heading (M,); the world-frame shift of each robot's slot (M, 2), or None when no robot is
-        on a detour."""
+        on a detour (the compiled :func:`sldmpc_agents.kernels.detour.stall_shifts`)."""
         cfg, cons = self.cfg, self.model.constraints
         if not cfg.detour or cons.num_obstacles == 0:
             return None
-        p, th, v = pose[:, :2], pose[:, 2], pose[:, 3]
-        slot, exy = self._slot(pose, error)
-        # not advancing along the reference: standing, creeping, turned round or circling
-        progress = v * np.cos(th - ref_heading)
-        slow = (progress < cfg.stall_speed) & ((np.hypot(exy[:, 0], exy[:, 1]) > cfg.stall_error)
-                                               | (self.obstacle >= 0))
-        rows = np.flatnonzero(slow)
-        stalled = np.zeros(len(p), dtype=bool)
-        blocker = np.full(len(p), -1)
-        if len(rows):
-            # an obstacle within its activation radius on the robot's side towards its slot
-            d = cons.obstacle_centers[None] - p[rows, None]                        # (R, K, 2)
-            dist = np.hypot(d[..., 0], d[..., 1])
-            to_slot = slot[rows] - p[rows]
-            front = (d * to_slot[:, None, :]).sum(-1) > 0.0
-            near = front & (dist < cons.obstacle_activation_radii[None])
-            gap = np.where(near, dist - cons.obstacle_constraint_radii[None], np.inf)
-            k = gap.argmin(axis=1)
-            has = np.isfinite(gap[np.arange(len(rows)), k])
-            stalled[rows[has]] = True
-            blocker[rows[has]] = k[has]
-        self.count = np.where(stalled, self.count + 1, 0)
-        trig = self.count >= self._stall_steps
-        if trig.any():
-            start = trig & (self.obstacle < 0)
-            again = trig & (self.obstacle >= 0)
-            if start.any():
-                idx = np.flatnonzero(start)
-                k = blocker[idx]
-                o = cons.obstacle_centers[k]
-                n = np.stack((-np.sin(ref_heading[idx]), np.cos(ref_heading[idx])), axis=1)
-                lane = ((slot[idx] - o) * n).sum(1)
-                own = ((p[idx] - o) * n).sum(1)
-                pref = np.asarray(self.model.turn_preference, float)[idx]
-                side = np.where(np.abs(lane) > 0.05, np.sign(lane), np.where(np.abs(own) > 0.05, np.sign(own), pref))
-                self.obstacle[idx], self.side[idx], self.age[idx], self.flipped[idx] = k, side, 0, False
-                self.stats["detours"] += len(idx)
-            if again.any():
-                flip = again & ~self.flipped
-                self.side = np.where(flip, -self.side, self.side)
-                self.flipped |= flip
-                self.stats["detour_flips"] += int(flip.sum())
-                self.obstacle[again & ~flip] = -1             # both sides tried: start afresh at the next stall
-            self.count[trig] = 0
-        on = self.obstacle >= 0
-        if not on.any():
-            return None
-        idx = np.flatnonzero(on)
-        k = self.obstacle[idx]
-        o = cons.obstacle_centers[k]
-        t = np.stack((np.cos(ref_heading[idx]), np.sin(ref_heading[idx])), axis=1)
-        n = np.stack((-t[:, 1], t[:, 0]), axis=1)
-        self.age[idx] += 1
-        passed = ((o - p[idx]) * t).sum(1) < -cons.obstacle_constraint_radii[k]
-        done = passed | (self.age[idx] > self._timeout_steps)
-        self.obstacle[idx[done]] = -1
-        r_c, r_a = cons.obstacle_constraint_radii[k], cons.obstacle_activation_radii[k]
-        target = self.side[idx] * (r_c + cfg.detour_clearance * (r_a - r_c))   # the lane's offset from o
-        lateral = np.where(done, 0.0, ((o - slot[idx]) * n).sum(1) + target)
-        # a slot far ahead (a robot that fell behind) is drawn back to detour_reach activation radii ahead of the
-        # robot (never nearer than the obstacle's far activation edge): a lane shifted by a metre 30 m ahead
-        # still points the robot straight at the obstacle
-        ahead = np.maximum(((o - p[idx]) * t).sum(1) + r_a, cfg.detour_reach * r_a)
-        reach = ahead - ((slot[idx] - p[idx]) * t).sum(1)
-        along = np.where(done, 0.0, np.minimum(reach, 0.0))
-        out = np.zeros_like(p)
-        out[idx] = lateral[:, None] * n + along[:, None] * t
-        return out if out.any() else None
+        out = np.empty((len(pose), 2))
+        started, flips, nonzero = stall_shifts(
+            _c(pose), _c(error), self._eta, _c(ref_heading), self._pref, self._oc, self._r_c, self._r_a,
+            float(cfg.stall_speed), float(cfg.stall_error), self._stall_steps, self._timeout_steps,
+            float(cfg.detour_clearance), float(cfg.detour_reach), self.count, self.obstacle, self.side, self.age,
+            self.flipped, out)
+        self.stats["detours"] += started
+        self.stats["detour_flips"] += flips
+        return out if nonzero else None

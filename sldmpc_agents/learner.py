@@ -25,6 +25,7 @@ from .features import NUM_FEATURES
 from .kernels import barrier as kbar
 from .kernels import prediction as kpred
 from .kernels import rollout as kroll
+from .kernels.sensing import near_obstacles
 from .network import Network
 
 __all__ = ["Rollout", "Weights", "TeamLearner", "StepContext"]
@@ -174,6 +175,8 @@ class TeamLearner:
     # learner uses ∇_x B in the critic's ∇Ĵ too (eq. 20), where only the exact derivative is right;
     # SLDMPCConfig.resolved makes the same choice for learner="paper"
     default_heading = "error"
+    uses_critic = True
+    """Whether the learner evaluates the critic at the current state (the descent learner does not)."""
 
     def __init__(self, model, config: SLDMPCConfig, network: Network, weights: Weights | None = None,
                  rng: np.random.Generator | None = None) -> None:
@@ -454,8 +457,7 @@ class TeamLearner:
         reach = cons.obstacle_activation_radii + self.cfg.lookahead + travel + \
             max(self.cfg.feature_range_obstacle - (cons.obstacle_activation_radii.min() -
                                                    cons.obstacle_constraint_radii.max()), 0.0) + 1e-6
-        diff = pose[:, None, :2] - cons.obstacle_centers[None]
-        near = ((diff * diff).sum(-1) < reach * reach).any(axis=0)
+        near = near_obstacles(_c(pose[:, :2]), _c(cons.obstacle_centers), _c(reach))
         key = near.tobytes()
         hit = self._subsets.get(key)
         if hit is None:
@@ -477,7 +479,12 @@ class TeamLearner:
         hit = ctx.__dict__.get("_stage0")
         if hit is None:
             self._step_cons = self._near_constraints(ctx.pose)
-            hit = (self._neigh(ctx.error), self._barrier(ctx.pose, ctx.error, ctx.plan[0]))
+            if self.uses_critic or self.cfg.learner == "paper":    # the critic needs x_Ni (the policy gathers its own)
+                xn = self._neigh(ctx.error)
+            else:
+                xn = None
+                self.net._count("graph", self.model.graph.num_edges, 4)
+            hit = (xn, self._barrier(ctx.pose, ctx.error, ctx.plan[0]))
             ctx.__dict__["_stage0"] = hit
         return hit
 

@@ -20,6 +20,8 @@ from collections import Counter
 
 import numpy as np
 
+from .kernels.sensing import nearest_partners
+
 __all__ = ["InformationPatternError", "Mailbox", "Network"]
 
 
@@ -86,17 +88,12 @@ class Network:
             self._partner_safe = np.zeros((m, self.max_partners), dtype=int)
             self._num_partner_links = 0
             return
-        d2 = np.sum((positions[:, None, :] - positions[None, :, :]) ** 2, axis=-1) if m <= 256 else None
-        r2 = self._sensing_radius ** 2
-        if d2 is not None:
-            np.fill_diagonal(d2, np.inf)
-            kk = min(self.max_partners, m - 1)
-            order = np.argsort(d2, axis=1)[:, :kk]
-            close = np.take_along_axis(d2, order, axis=1) < r2
-            self.partner_index[:, :kk] = np.where(close, order, -1)
-        else:  # large teams: KD-tree neighbour search, O(M log M)
+        kk = min(self.max_partners, m - 1)
+        if m <= 256:        # compiled nearest-first selection (O(M² C)); bigger teams: a KD-tree, O(M log M)
+            nearest_partners(np.ascontiguousarray(positions, dtype=float), float(self._sensing_radius), kk,
+                             self.partner_index)
+        else:
             from scipy.spatial import cKDTree
-            kk = min(self.max_partners, m - 1)
             dist, idx = cKDTree(positions).query(positions, k=kk + 1, distance_upper_bound=self._sensing_radius)
             idx, dist = idx[:, 1:], dist[:, 1:]
             self.partner_index[:, :kk] = np.where(np.isfinite(dist), idx, -1)
