@@ -90,3 +90,19 @@ def test_paper_learner_sweep_matches_the_recorded_numpy_outputs(case, k):
 def test_every_recorded_case_is_replayed():
     """The recorded index covers all six cases (a case dropped from the file would silently pass)."""
     assert {r["case"] for r in INDEX["records"]} == set(CASES) and len(INDEX["records"]) == 19
+
+
+def test_the_kernels_run_as_plain_python_with_numba_disabled():
+    """``NUMBA_DISABLE_JIT=1`` (debugging, coverage) runs the same kernels as Python functions: two recorded
+    contexts (paper_sim near the first obstacle; the semi-implicit prediction with speed limits) give the recorded
+    numbers there too."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    sel = "paper_sim-150 or semi_implicit-60"
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", sel],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "2 passed" in out.stdout
