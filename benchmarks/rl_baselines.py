@@ -117,11 +117,21 @@ def cmd_report(args) -> None:
         recs = [json.loads((d / "policy.json").read_text()) for d in dirs]
         evals = [json.loads((d / f"eval_{args.scenario}.json").read_text()) for d in dirs
                  if (d / f"eval_{args.scenario}.json").is_file()]
-        fmt = lambda t, p=3: f"{t[0]:.{p}f} [{t[1]:.{p}f}, {t[2]:.{p}f}]"  # noqa: E731
+        one = len(dirs) == 1
+        fmt = lambda t, p=3: (f"{t[0]:.{p}f} (1 seed: no interval)" if one  # noqa: E731
+                              else f"{t[0]:.{p}f} [{t[1]:.{p}f}, {t[2]:.{p}f}]")
         row = {"algo": algo, "seeds": len(dirs), "robot_steps": int(np.median([r["robot_steps"] for r in recs])),
                "wall_min": float(np.median([r["wall_time_s"] for r in recs])) / 60,
                "machine": f"{recs[0]['machine']['processor']}, {recs[0]['machine']['cpu_count']} cores (shared), "
                           f"{recs[0]['machine']['torch_threads']} torch thread"}
+        flat = []
+        for rec in recs:
+            e = np.array([r["eps_p_mean"] for r in rec["curve"]])
+            n = len(e)
+            a, b = e[int(0.8 * n):int(0.9 * n)], e[int(0.9 * n):]
+            if len(a) and len(b):
+                flat.append(f"{a.mean():.3f} → {b.mean():.3f}")
+        row["flat"] = "; ".join(flat) or "-"
         if evals:
             row["eps_p"] = fmt(iqm_interval([e["with_obstacles"]["median_final_eps_p"] for e in evals]))
             row["free"] = fmt(iqm_interval([e["with_obstacles"]["collision_free_runs"] for e in evals]), 1)
@@ -134,11 +144,13 @@ def cmd_report(args) -> None:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.plot, dpi=110)
     lines = [f"| algorithm (seeds) | median final ε_p on {args.scenario} [m] | collision-free runs of 11 | "
-             "median final ε_p, obstacle-free variant [m] | budget: robot-steps per seed | wall time per seed | machine |",
-             "|---|---|---|---|---:|---:|---|"]
+             "median final ε_p, obstacle-free variant [m] | budget: robot-steps per seed | wall time per seed | machine | "
+             "rollout ε_p, 80-90% → 90-100% of training [m] |",
+             "|---|---|---|---|---:|---:|---|---|"]
     for r in rows:
         lines.append(f"| {r['algo']} ({r['seeds']}) | {r.get('eps_p', 'not evaluated')} | {r.get('free', '-')} | "
-                     f"{r.get('eps_p_free', '-')} | {r['robot_steps']:,} | {r['wall_min']:.0f} min | {r['machine']} |")
+                     f"{r.get('eps_p_free', '-')} | {r['robot_steps']:,} | {r['wall_min']:.0f} min | {r['machine']} | "
+                     f"{r['flat']} |")
     text = "\n".join(lines) + "\n\nIQM over seeds [95% percentile-bootstrap interval]; per seed: the median over the 11 starts.\n"
     print(text)
     if args.table:
