@@ -119,8 +119,9 @@ class PPOConfig:
             thread here and dominated the update. init_log_std: initial log σ of actions.
         slot_scale: d0 of the reward [m]. reward_error: the error the reward measures, ``"slot"`` (the robot's
             slot error ``||δ_i||``, the evaluation's quantity) or ``"formation"`` (the position part of the robot's
-            own formation error e_i of eq. 23, which its observation holds: reward and input then agree). cost_limit: d, the per-robot episode cost the Lagrangian aims at
-            (violated constraints summed over the episode's steps; an episode of paper_sim is 1200 steps).
+            own formation error e_i of eq. 23, which its observation holds: reward and input then agree).
+        cost_limit: d, the per-robot episode cost the Lagrangian aims at (violated constraints summed over the
+            episode's steps; an episode of paper_sim is 1200 steps).
         lambda_init, lambda_lr: the Lagrange multiplier's start and Adam step (OmniSafe's defaults).
         cost_window: completed copy-episodes whose mean robot episode cost is J_c.
         curriculum: (stage, fraction of the budget) pairs, stage ``"<obstacles|no-obstacles>/<scenario|random>"``.
@@ -686,7 +687,8 @@ class Trainer:
         rec = list(self.recent)
         mean = (lambda key: float(np.mean([e[key] for e in rec])) if rec else None)
         return {"robot_steps": self.steps, "stage": self.stage, **roll,
-                "ep_cost": mean("ep_cost"), "ep_len": mean("ep_len"), "final_eps_p": mean("final_eps_p"), "ep_collided": mean("collided"),
+                "ep_cost": mean("ep_cost"), "ep_len": mean("ep_len"), "final_eps_p": mean("final_eps_p"),
+                "ep_collided": mean("collided"),
                 **upd, "robot_steps_per_s": self.rollout_steps / dt}
 
     # -------------------------------------------------------------- persistence

@@ -23,7 +23,7 @@ Usage::
     python benchmarks/rl_baselines.py eval --root runs/rl --algos ppo-lag,ippo
     python benchmarks/rl_baselines.py report --root runs/rl --algos ppo-lag,ippo --plot docs/rl_curves.png \\
         --table docs/rl_table.md
-    python benchmarks/rl_baselines.py publish --root runs/rl --algos ppo-lag
+    python benchmarks/rl_baselines.py publish --root runs/rl --algos ppo-lag --against policies/ppo_lag_paper_sim.zip
 """
 
 from __future__ import annotations
@@ -144,14 +144,15 @@ def cmd_report(args) -> None:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.plot, dpi=110)
     lines = [f"| algorithm (seeds) | median final ε_p on {args.scenario} [m] | collision-free runs of 11 | "
-             "median final ε_p, obstacle-free variant [m] | budget: robot-steps per seed | wall time per seed | machine | "
-             "rollout ε_p, 80-90% → 90-100% of training [m] |",
+             "median final ε_p, obstacle-free variant [m] | budget: robot-steps per seed | wall time per seed | "
+             "machine | rollout ε_p, 80-90% → 90-100% of training [m] |",
              "|---|---|---|---|---:|---:|---|---|"]
     for r in rows:
         lines.append(f"| {r['algo']} ({r['seeds']}) | {r.get('eps_p', 'not evaluated')} | {r.get('free', '-')} | "
                      f"{r.get('eps_p_free', '-')} | {r['robot_steps']:,} | {r['wall_min']:.0f} min | {r['machine']} | "
                      f"{r['flat']} |")
-    text = "\n".join(lines) + "\n\nIQM over seeds [95% percentile-bootstrap interval]; per seed: the median over the 11 starts.\n"
+    text = "\n".join(lines) + ("\n\nIQM over seeds [95% percentile-bootstrap interval]; per seed: the median over "
+                               "the 11 starts.\n")
     print(text)
     if args.table:
         Path(args.table).write_text(text)
@@ -172,13 +173,19 @@ def cmd_publish(args) -> None:
         best, d = max(cands, key=lambda c: (c[0]["with_obstacles"]["collision_free_runs"],
                                             -c[0]["with_obstacles"]["median_final_eps_p"]))
         dest = Path(args.policies) / f"{algo}_{args.scenario}.pt"
-        if dest.is_file() and not args.force:
-            old = {"with_obstacles": evaluate_policy(algo, dest, args.scenario, True)}
+        # the published policy of this name, and the previous revision's SB3 model of the same row (--against)
+        olds = [p for p in [dest, *(Path(a) for a in args.against)] if p.is_file()]
+        beaten = True
+        for old_file in ([] if args.force else olds):
+            old = {"with_obstacles": evaluate_policy(algo, old_file, args.scenario, True)}
+            w = old["with_obstacles"]
+            print(f"{algo}: published {old_file}: {w['collision_free_runs']}/11 collision-free, median final eps_p "
+                  f"{w['median_final_eps_p']:.3f} m")
             if not _better(best, old):
-                w = old["with_obstacles"]
-                print(f"{algo}: best seed {d.name} does not beat the published {dest} ({w['collision_free_runs']}/11, "
-                      f"{w['median_final_eps_p']:.3f} m); not published")
-                continue
+                print(f"{algo}: best seed {d.name} does not beat {old_file}; not published")
+                beaten = False
+        if not beaten:
+            continue
         shutil.copyfile(d / "policy.pt", dest)
         rec = json.loads((d / "policy.json").read_text())
         rec["evaluation"] = best
@@ -198,6 +205,8 @@ def main() -> None:
     ap.add_argument("--table", default=None)
     ap.add_argument("--policies", default="policies")
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--against", action="append", default=[],
+                    help="another published policy the new one must beat (e.g. policies/ppo_lag_paper_sim.zip)")
     args = ap.parse_args()
     {"eval": cmd_eval, "report": cmd_report, "publish": cmd_publish}[args.command](args)
 
