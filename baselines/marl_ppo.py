@@ -49,7 +49,9 @@ OmniSafe 0.5.0 is not used because it does not install with the project's pins
 ``pandas==2.0.3``. Its PPOLag (``configs/on-policy/PPOLag.yaml``) is the reference for the algorithm and its
 defaults: λ init 0.001, Adam with lr 0.035, separate reward and cost critics, GAE (0.95) on both, standardised
 advantages, observation normalisation, a KL early stop at 0.02, linear learning-rate decay. Where this differs:
-the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs), ReLU instead of tanh
+the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs), cost advantages centred but
+not divided by their batch std (see :meth:`Trainer._update`), desynchronised copies (:attr:`PPOConfig.desync`),
+ReLU instead of tanh
 (:attr:`PPOConfig.activation`), a gradient-norm clip of 0.5 (CleanRL's) instead of 40, and the cost limit, whose
 units are ours: d = 2 violated-constraint robot-steps per robot and 60 s episode.
 
@@ -124,6 +126,10 @@ class PPOConfig:
             episode's steps; an episode of paper_sim is 1200 steps).
         lambda_init, lambda_lr: the Lagrange multiplier's start and Adam step (OmniSafe's defaults).
         cost_window: completed copy-episodes whose mean robot episode cost is J_c.
+        desync: cut each copy's first episode of a stage at a random step (uniform over the episode), so the
+            copies' episodes cover all phases in every rollout; otherwise all K copies start and end together
+            and a rollout (n_steps of a 1200-step episode) sees one phase only, e.g. no obstacle at all. The cut
+            episodes count as truncated (bootstrapped) and not in J_c.
         curriculum: (stage, fraction of the budget) pairs, stage ``"<obstacles|no-obstacles>/<scenario|random>"``.
         checkpoint_every: updates between checkpoints.
         seed: seeds the networks, the sampling and the copies (copy c of stage s starts from seed + 1000 s + c).
@@ -153,6 +159,7 @@ class PPOConfig:
     lambda_init: float = 0.001
     lambda_lr: float = 0.035
     cost_window: int = 100
+    desync: bool = True
     curriculum: tuple[tuple[str, float], ...] = (("no-obstacles/scenario", 0.1), ("obstacles/scenario", 0.2),
                                                  ("obstacles/random", 0.7))
     checkpoint_every: int = 20
@@ -482,6 +489,9 @@ class Trainer:
         self.n_feat = self.vec.single_observation_space.shape[0] // self.num_robots
         obs, _ = self.vec.reset(seed=self.cfg.seed + 1000 * index)
         self.obs = obs.reshape(self.cfg.num_envs, self.num_robots, self.n_feat)
+        t_ep = self.vec.model.num_steps
+        self.first_cut = (self.rng.integers(1, t_ep + 1, self.cfg.num_envs) if self.cfg.desync
+                          else np.zeros(self.cfg.num_envs, dtype=int))
         self.stage = index
         if hasattr(self, "ep_cost"):
             self.ep_cost[:] = 0.0
@@ -520,23 +530,29 @@ class Trainer:
             buf["act"][t] = a.numpy()
             buf["val"][t], buf["cval"][t] = self._values(nobs)
             obs, _, term, trunc, info = self.vec.step(np.clip(a.numpy(), -1, 1).reshape(k, 2 * m))
+            cut = (self.ep_len + 1 == self.first_cut) & ~(term | trunc)
+            self.first_cut = np.where(cut | term | trunc, 0, self.first_cut)     # only the first episode
+            trunc = trunc | cut
             ended = term | trunc
-            rew = slot_reward(self._reward_error(obs, ended, info), cfg.slot_scale, self.rl.max_formation_error)
+            rew = slot_reward(self._reward_error(obs, ended & ~cut, info), cfg.slot_scale,
+                              self.rl.max_formation_error)
             cost = np.asarray(info["robot_cost"], float)
             raw_rew += rew.sum()
             raw_cost += cost.sum()
             slot_sq += float(np.mean(np.sqrt(np.mean(info["robot_slot_error"] ** 2, axis=1)))) * k
-            self._track_episodes(cost, ended, info)
+            self._track_episodes(cost, ended, info, record=~cut)
             done = np.repeat(ended, m)
             r = self.rew_scale(rew.ravel(), done)
             c = self.cost_scale(cost.ravel(), done)
-            if trunc.any():         # time limit: bootstrap from the value of the last observation
-                fin = np.stack([info["final_obs"][i] if trunc[i] else obs[i] for i in range(k)])
+            if trunc.any():         # time limit (or a desync cut): bootstrap from the value of the last observation
+                fin = np.stack([info["final_obs"][i] if trunc[i] and not cut[i] else obs[i] for i in range(k)])
                 v_fin, vc_fin = self._values(self._norm(fin.reshape(k, m, f)))
                 tr = np.repeat(trunc & ~term, m)
                 r = r + cfg.gamma * v_fin * tr
                 c = c + cfg.gamma * vc_fin * tr
             buf["rew"][t], buf["cost"][t], buf["done"][t] = r, c, done
+            if cut.any():
+                obs = self.vec.reset_copies(np.flatnonzero(cut))
             self.obs = obs.reshape(k, m, f)
         buf["last_val"], buf["last_cval"] = self._values(self._norm(self.obs))
         n_rs = t_len * n
@@ -555,14 +571,15 @@ class Trainer:
                 o[c] = info["final_obs"][c].reshape(self.num_robots, self.n_feat)
         return np.hypot(o[..., 0], o[..., 1]) * self.rl.position_scale
 
-    def _track_episodes(self, cost: np.ndarray, ended: np.ndarray, info: dict) -> None:
+    def _track_episodes(self, cost: np.ndarray, ended: np.ndarray, info: dict, record: np.ndarray) -> None:
         self.ep_cost += cost
         self.ep_len += 1
         for c in np.flatnonzero(ended):
             fin = info["robot_slot_error"][c]
-            self.recent.append({"ep_cost": float(self.ep_cost[c].mean()), "ep_len": int(self.ep_len[c]),
-                                "final_eps_p": float(np.sqrt(np.mean(fin ** 2))),
-                                "collided": float(bool(info["collision"][c]))})
+            if record[c]:
+                self.recent.append({"ep_cost": float(self.ep_cost[c].mean()), "ep_len": int(self.ep_len[c]),
+                                    "final_eps_p": float(np.sqrt(np.mean(fin ** 2))),
+                                    "collided": float(bool(info["collision"][c]))})
             self.ep_cost[c] = 0.0
             self.ep_len[c] = 0
 
@@ -584,7 +601,10 @@ class Trainer:
         shape = (units, m)
         adv_t = torch.as_tensor(((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(shape), dtype=torch.float32)
         if cfg.lagrangian:
-            cadv_t = torch.as_tensor(((cadv - cadv.mean()) / (cadv.std() + 1e-8)).reshape(shape), dtype=torch.float32)
+            # centred, not divided by the batch std as OmniSafe does: a rollout with no cost event has cost
+            # advantages that are only the cost critic's noise, and standardising would blow that up to unit size
+            # (costs are already scaled by the running std of their discounted return)
+            cadv_t = torch.as_tensor((cadv - cadv.mean()).reshape(shape), dtype=torch.float32)
             adv_t = (adv_t - lam * cadv_t) / (1.0 + lam)
         ret_t = torch.as_tensor(ret.reshape(shape), dtype=torch.float32)
         cret_t = torch.as_tensor(cret.reshape(shape), dtype=torch.float32)
@@ -702,6 +722,7 @@ class Trainer:
                 "cost_scale": self.cost_scale.state(), "rng": self.rng.bit_generator.state,
                 "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(), "stage": self.stage,
                 "vec": pickle.dumps(self.vec), "obs": self.obs, "ep_cost": self.ep_cost, "ep_len": self.ep_len,
+                "first_cut": self.first_cut,
                 "recent": list(self.recent), "steps": self.steps, "updates": self.updates, "wall": self.wall,
                 "curve": self.curve}
 
@@ -734,7 +755,7 @@ class Trainer:
         torch.set_rng_state(st["torch_rng"])
         self.vec.close()
         self.vec, self.stage, self.obs = pickle.loads(st["vec"]), st["stage"], st["obs"]
-        self.ep_cost, self.ep_len = st["ep_cost"], st["ep_len"]
+        self.ep_cost, self.ep_len, self.first_cut = st["ep_cost"], st["ep_len"], st["first_cut"]
         self.recent = deque(st["recent"], maxlen=self.cfg.cost_window)
         self.steps, self.updates, self.wall, self.curve = st["steps"], st["updates"], st["wall"], st["curve"]
 

@@ -176,6 +176,23 @@ class FormationVectorEnv(VectorEnv):
         obs, _, _, info = self._observe()
         return obs, info
 
+    def reset_copies(self, copies) -> np.ndarray:
+        """Reset the given copies now, mid-episode (each continues its own generator, as an autoreset does).
+
+        Used by trainers to spread the copies' episodes over the episode's phases. Returns the observations
+        (K, M F) float32 of all copies (the others unchanged).
+        """
+        if not self._started:
+            raise RuntimeError("reset_copies() called before reset()")
+        idx = np.asarray(copies, dtype=int).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_envs):
+            raise ValueError(f"copies must lie in [0, {self.num_envs}), got {idx.tolist()}")
+        for c in idx:
+            self._reset_copy(int(c), None)
+        self._done[idx] = False
+        obs, _, _, _ = self._observe()
+        return obs
+
     def _reset_copy(self, c: int, seed: int | None) -> None:
         env = self._envs[c]
         env.reset(seed=seed)

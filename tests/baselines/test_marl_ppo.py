@@ -206,3 +206,14 @@ def test_compare_uses_published_rl_policies(tmp_path, monkeypatch):
     assert "ippo" in (out / "results.md").read_text()
     assert main(["compare", "--scenario", "paper_sim", "--controllers", "mappo", "--seeds", "0", "--steps", "5",
                  "--out", str(tmp_path / "cmp2")]) == 2
+
+
+def test_desync_spreads_the_copies_over_the_episode(tmp_path):
+    """Every copy's first episode is cut at its own random step: afterwards the copies are out of phase."""
+    cfg = tiny("ippo", updates=1, num_envs=4, n_steps=64, curriculum=(("obstacles/random", 1.0),))
+    tr = Trainer(cfg, tmp_path, tensorboard=False)
+    tr.first_cut = np.array([5, 17, 40, 0])          # copy 3: no cut
+    tr._rollout()
+    assert tr.ep_len.tolist() == [64 - 5, 64 - 17, 64 - 40, 64]
+    assert not tr.recent                               # cut episodes are not in J_c
+    assert tr.first_cut.tolist() == [0, 0, 0, 0]
