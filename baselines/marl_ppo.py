@@ -49,9 +49,9 @@ OmniSafe 0.5.0 is not used because it does not install with the project's pins
 ``pandas==2.0.3``. Its PPOLag (``configs/on-policy/PPOLag.yaml``) is the reference for the algorithm and its
 defaults: λ init 0.001, Adam with lr 0.035, separate reward and cost critics, GAE (0.95) on both, standardised
 advantages, observation normalisation, a KL early stop at 0.02, linear learning-rate decay. Where this differs:
-the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs), cost advantages centred but
-not divided by their batch std (see :meth:`Trainer._update`), desynchronised copies (:attr:`PPOConfig.desync`),
-ReLU instead of tanh
+the rollout size and minibatch (sized for K M robot slots, not OmniSafe's 2 envs), desynchronised copies
+(:attr:`PPOConfig.desync`, needed for the standardised cost advantages, see :meth:`Trainer._update`), ReLU instead
+of tanh
 (:attr:`PPOConfig.activation`), a gradient-norm clip of 0.5 (CleanRL's) instead of 40, and the cost limit, whose
 units are ours: d = 2 violated-constraint robot-steps per robot and 60 s episode.
 
@@ -601,10 +601,12 @@ class Trainer:
         shape = (units, m)
         adv_t = torch.as_tensor(((adv - adv.mean()) / (adv.std() + 1e-8)).reshape(shape), dtype=torch.float32)
         if cfg.lagrangian:
-            # centred, not divided by the batch std as OmniSafe does: a rollout with no cost event has cost
-            # advantages that are only the cost critic's noise, and standardising would blow that up to unit size
-            # (costs are already scaled by the running std of their discounted return)
-            cadv_t = torch.as_tensor((cadv - cadv.mean()).reshape(shape), dtype=torch.float32)
+            # standardised as OmniSafe does, so λ weighs two unit-size signals. This needs cost events in every
+            # rollout (PPOConfig.desync): with all copies in phase, a rollout without an obstacle had cost
+            # advantages of pure critic noise blown up to unit size (measured: J_c stayed at 16 per robot-episode,
+            # as unconstrained IPPO's 20); centring them only, they stayed ~3x smaller than λ needs (λ = 5:
+            # raw std 0.059 against the reward's 0.018, i.e. 0.3 after standardising the reward's; J_c 21)
+            cadv_t = torch.as_tensor(((cadv - cadv.mean()) / (cadv.std() + 1e-8)).reshape(shape), dtype=torch.float32)
             adv_t = (adv_t - lam * cadv_t) / (1.0 + lam)
         ret_t = torch.as_tensor(ret.reshape(shape), dtype=torch.float32)
         cret_t = torch.as_tensor(cret.reshape(shape), dtype=torch.float32)

@@ -174,10 +174,11 @@ def cmd_publish(args) -> None:
                                             -c[0]["with_obstacles"]["median_final_eps_p"]))
         dest = Path(args.policies) / f"{algo}_{args.scenario}.pt"
         # the published policy of this name, and the previous revision's SB3 model of the same row (--against)
-        olds = [p for p in [dest, *(Path(a) for a in args.against)] if p.is_file()]
+        against = [(algo, dest)] + [(a.partition("=")[0], Path(a.partition("=")[2])) if "=" in a else (algo, Path(a))
+                                    for a in args.against]
         beaten = True
-        for old_file in ([] if args.force else olds):
-            old = {"with_obstacles": evaluate_policy(algo, old_file, args.scenario, True)}
+        for ctrl, old_file in ([] if args.force else [(c, p) for c, p in against if p.is_file()]):
+            old = {"with_obstacles": evaluate_policy(ctrl, old_file, args.scenario, True)}
             w = old["with_obstacles"]
             print(f"{algo}: published {old_file}: {w['collision_free_runs']}/11 collision-free, median final eps_p "
                   f"{w['median_final_eps_p']:.3f} m")
@@ -206,7 +207,8 @@ def main() -> None:
     ap.add_argument("--policies", default="policies")
     ap.add_argument("--force", action="store_true")
     ap.add_argument("--against", action="append", default=[],
-                    help="another published policy the new one must beat (e.g. policies/ppo_lag_paper_sim.zip)")
+                    help="another published policy the new one must beat, [CONTROLLER=]FILE "
+                         "(e.g. policies/ppo_lag_paper_sim.zip, ppo-vec=policies/ppo_vec_paper_sim.zip)")
     args = ap.parse_args()
     {"eval": cmd_eval, "report": cmd_report, "publish": cmd_publish}[args.command](args)
 
