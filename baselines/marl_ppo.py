@@ -769,6 +769,7 @@ class Trainer:
 
         perfect = fe.load_scenario(self.cfg.scenario).imperfections.active
         return {"algo": self.cfg.algo, "config": self.cfg.to_dict(), "robot_steps": self.steps,
+                "code_revision": _git_revision(),
                 "trained_without_scenario_imperfections": perfect,
                 "updates": self.updates, "wall_time_s": self.wall,
                 "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
@@ -786,6 +787,19 @@ class Trainer:
                     self.n_feat)
         (self.out / "policy.json").write_text(json.dumps(rec, indent=1, default=float))
         return rec
+
+
+def _git_revision() -> str | None:
+    """The repository's commit (with ``-dirty`` if modified), for the training record; None outside a checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev or None
 
 
 def train(config: PPOConfig, out: str | Path, *, resume: bool = True, tensorboard: bool = True,
