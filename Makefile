@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench bench-scale reproduce clean
+.PHONY: setup demo test bench bench-scale reproduce docs docs-serve clean
 
 TORCH := torch==2.13.0
 TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml
 	  echo "torch: the pin resolves to a CUDA build; installing $(TORCH)+cpu from $(TORCH_CPU_INDEX)"; \
 	  $(BIN)/pip install --quiet "$(TORCH)+cpu" --extra-index-url $(TORCH_CPU_INDEX); \
 	fi
-	$(BIN)/pip install --quiet -e ".[baselines,dev,cluster]"
+	$(BIN)/pip install --quiet -e ".[baselines,dev,cluster,docs]"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -51,5 +51,12 @@ bench-scale: $(STAMP)
 reproduce: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/sldmpc reproduce --out runs/reproduce
 
+# The documentation site (MkDocs; warnings are errors) -> site/; `make docs-serve` serves it at http://127.0.0.1:8000
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict --site-dir site
+
+docs-serve: $(STAMP)
+	$(BIN)/mkdocs serve
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs site
