@@ -20,6 +20,8 @@ from collections import Counter
 
 import numpy as np
 
+from .kernels.sensing import nearest_partners
+
 __all__ = ["InformationPatternError", "Mailbox", "Network"]
 
 
@@ -55,7 +57,7 @@ class Network:
         self._src_incidence = inc.toarray() if m <= 64 else inc
         self._adjacency = graph.adjacency if m <= 64 else graph.sparse_adjacency
         self.max_partners = max_partners
-        self.partner_index = np.full((m, max_partners), -1, dtype=int)
+        self.partner_index = np.full((m, max_partners), -1, dtype=np.int64)     # (the kernels' dtype)
         self.partner_mask = np.zeros((m, max_partners))
         self._partner_safe = np.zeros((m, max_partners), dtype=int)
         self._num_partner_links = 0
@@ -86,24 +88,30 @@ class Network:
             self._partner_safe = np.zeros((m, self.max_partners), dtype=int)
             self._num_partner_links = 0
             return
-        d2 = np.sum((positions[:, None, :] - positions[None, :, :]) ** 2, axis=-1) if m <= 256 else None
-        r2 = self._sensing_radius ** 2
-        if d2 is not None:
-            np.fill_diagonal(d2, np.inf)
-            kk = min(self.max_partners, m - 1)
-            order = np.argsort(d2, axis=1)[:, :kk]
-            close = np.take_along_axis(d2, order, axis=1) < r2
-            self.partner_index[:, :kk] = np.where(close, order, -1)
-        else:  # large teams: KD-tree neighbour search, O(M log M)
+        kk = min(self.max_partners, m - 1)
+        if m <= 256:        # compiled nearest-first selection (O(M² C)); bigger teams: a KD-tree, O(M log M)
+            nearest_partners(np.ascontiguousarray(positions, dtype=float), float(self._sensing_radius), kk,
+                             self.partner_index)
+        else:
             from scipy.spatial import cKDTree
-            kk = min(self.max_partners, m - 1)
             dist, idx = cKDTree(positions).query(positions, k=kk + 1, distance_upper_bound=self._sensing_radius)
             idx, dist = idx[:, 1:], dist[:, 1:]
             self.partner_index[:, :kk] = np.where(np.isfinite(dist), idx, -1)
+        self._partners_changed()
+        self._count("collision_link", self._num_partner_links, 2)
+
+    def set_partners(self, partner_index: np.ndarray) -> None:
+        """Set the collision sets directly: (M, max_partners) robot indices, −1 where padded (a recorded step)."""
+        index = np.asarray(partner_index)
+        if index.shape != self.partner_index.shape:
+            raise ValueError(f"partner_index must have shape {self.partner_index.shape}, got {index.shape}")
+        self.partner_index[:] = index
+        self._partners_changed()
+
+    def _partners_changed(self) -> None:
         self.partner_mask = (self.partner_index >= 0).astype(float)
         self._partner_safe = np.where(self.partner_index >= 0, self.partner_index, 0)
         self._num_partner_links = int(self.partner_mask.sum())
-        self._count("collision_link", self._num_partner_links, 2)
 
     _sensing_radius = 2.0
 
