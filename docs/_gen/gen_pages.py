@@ -16,6 +16,7 @@ import importlib
 import os
 import pkgutil
 from contextlib import contextmanager
+from functools import lru_cache
 
 PACKAGES = ("formation_env", "sldmpc_agents", "baselines")
 """The packages whose public modules the API reference documents."""
@@ -87,9 +88,19 @@ def own_members(package: str) -> list[str]:
     """
     import griffe
 
-    loaded = griffe.load(package, submodules=False)
+    top, _, rest = package.partition(".")
+    # a top-level package alone (a submodule would hide a function of the same name, e.g. formation_env.env);
+    # a subpackage through its loaded parent
+    loaded = _griffe_package(top).get_member(rest) if rest else griffe.load(top, submodules=False)
     return [name for name, member in loaded.members.items()
             if not member.is_alias and not member.is_module and not name.startswith("_")]
+
+
+@lru_cache(maxsize=None)
+def _griffe_package(top: str):
+    import griffe
+
+    return griffe.load(top)          # static analysis of the whole package, submodules included
 
 
 def _api_pages(gen) -> None:

@@ -27,9 +27,9 @@ def stall_shifts(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, ref_headi
 
     Args:
         pose, error: (M, 4) own poses and errors; eta: (M,) η_i; ref_heading: (M,) reference headings [rad];
-        turn_preference: (M,) ±1. oc, r_c, r_a: (K, 2), (K,), (K,) obstacle centres, constraint and activation
-        radii [m]. stall_speed [m/s], stall_error [m], stall_steps, timeout_steps, clearance, reach_radii: the
-        ``SLDMPCConfig`` settings (times in steps).
+            turn_preference: (M,) ±1. oc, r_c, r_a: (K, 2), (K,), (K,) obstacle centres, constraint and
+            activation radii [m]. stall_speed [m/s], stall_error [m], stall_steps, timeout_steps, clearance,
+            reach_radii: the ``SLDMPCConfig`` settings (times in steps).
 
     State (updated in place): count (M,) consecutive stalled steps, obstacle (M,) the obstacle being passed
     (−1: none), side (M,) ±1, age (M,) steps since the detour began, flipped (M,) bool.
