@@ -52,11 +52,14 @@ reproduce: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/sldmpc reproduce --out runs/reproduce
 
 # The documentation site (MkDocs; warnings are errors) -> site/; `make docs-serve` serves it at http://127.0.0.1:8000
+# (the two variables silence a banner some of the MkDocs packages print about MkDocs 2.0)
+MKDOCS_ENV := NO_MKDOCS_2_WARNING=1 DISABLE_MKDOCS_2_WARNING=true
+
 docs: $(STAMP)
-	$(BIN)/mkdocs build --strict --site-dir site
+	$(MKDOCS_ENV) $(BIN)/mkdocs build --strict --site-dir site
 
 docs-serve: $(STAMP)
-	$(BIN)/mkdocs serve
+	$(MKDOCS_ENV) $(BIN)/mkdocs serve
 
 clean:
 	rm -rf $(VENV) runs site
