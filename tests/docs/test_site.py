@@ -131,3 +131,15 @@ def test_readme_is_the_front_door():
     assert len(lines) <= 200
     first_block = "\n".join(lines[:8])
     assert "make demo" in first_block and "make test" in first_block
+
+
+def test_every_figure_names_the_command_that_made_it():
+    uncaptioned = []
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        lines = [line.strip() for line in page.read_text(encoding="utf-8").splitlines() if line.strip()]
+        for i, line in enumerate(lines):
+            if line.startswith("!["):
+                after = next((x for x in lines[i + 1:] if not x.startswith("![")), "")
+                if not (after.startswith("*Made by") and "`" in after):
+                    uncaptioned.append(f"{page.name}: {line}")
+    assert not uncaptioned, "figures without a '*Made by `command`*' line: " + "; ".join(uncaptioned)
