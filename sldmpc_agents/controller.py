@@ -51,6 +51,8 @@ class SLDMPC:
     """
 
     name = "sldmpc"
+    frozen_fast_path = True
+    """Deploy frozen weights through :meth:`_act_frozen` where it applies (False: always the general path)."""
 
     def __init__(self, model, config: SLDMPCConfig | None = None, mode: Mode = "online",
                  weights: Weights | None = None, seed: int | None = 0) -> None:
@@ -67,6 +69,8 @@ class SLDMPC:
         self.release = NeighborRelease(model, self.config, self.network)
         self._k = 0
         self.weight_history: list[dict[str, float]] = []
+        self._slices = model.observation.slices
+        self._ages = self._slices["ages"]
 
     @classmethod
     def from_env(cls, env, config: SLDMPCConfig | None = None, mode: Mode = "online",
@@ -79,6 +83,8 @@ class SLDMPC:
         self.learner.set_model(model)
         self.detour.set_model(model)
         self.release.set_model(model)
+        self._slices = model.observation.slices
+        self._ages = self._slices["ages"]
 
     @property
     def weights(self) -> Weights:
@@ -100,7 +106,12 @@ class SLDMPC:
     def act_arrays(self, observations: np.ndarray) -> np.ndarray:
         """(M, D) observations (row i: agent ``robot_{i+1}``) -> (M, 2) inputs; the batched form of :meth:`act`,
         the same numbers."""
-        ob = self.model.observation.unpack(observation_array(observations, self.model))
+        obs = observation_array(observations, self.model)
+        if self.frozen_fast_path and self.mode == "offline" and self.model.reference_mode != "slot":
+            ages = obs[:, self._ages]
+            if not (self.config.delay_compensation and ages.any()):
+                return self._act_frozen(obs)
+        ob = self.model.observation.unpack(obs)
         learning = self.mode == "online" and self.config.learn
         shielded = self.mode in ("shielded", "train")
         # deployment needs only the current leader state; the horizon's plan only when predicting
@@ -124,6 +135,10 @@ class SLDMPC:
             slot_shift = (np.broadcast_to(release, (len(plan),) + release.shape) if slot_shift is None
                           else slot_shift + release)
         ctx = StepContext(self._k, ob.pose, error, leader_pos, plan, targets, ff, slot_shift)
+        if self.mode == "offline" or (self.mode == "online" and not self.config.learn):
+            u = self.learner.act_deployed(ctx)          # frozen: one compiled call, no guard
+            self._k += 1
+            return u
         self.network.connect_collision_sets(ob.pose[:, :2])
         if self.mode == "train":
             self.learner.train_step(ctx)
@@ -134,6 +149,22 @@ class SLDMPC:
             if self._k % 20 == 0:
                 self.weight_history.append({"step": self._k, **self.learner.w.max_abs()})
         u = self.learner.act(ctx)
+        self._k += 1
+        return u
+
+    def _act_frozen(self, obs: np.ndarray) -> np.ndarray:
+        """:meth:`act_arrays` of the frozen explicit policy when nothing needs the general path (fresh
+        messages, the leader reference): the own error and pose straight from the observation, the stall
+        detour, then one compiled call (:meth:`TeamLearner.act_deployed`). The same numbers as the general
+        path (a test checks it)."""
+        sl = self._slices
+        pose, error = obs[:, sl["pose"]], obs[:, sl["error"]]
+        plan = self.model.reference(self._k)[None]
+        ref_heading = np.full((1, len(pose)), plan[0, 2])
+        error, slot_shift = self.detour.apply(pose, error, ref_heading, plan)
+        ctx = StepContext(self._k, pose, error, obs[:, sl["reference"].start:sl["reference"].start + 2], plan,
+                          None, None, slot_shift)
+        u = self.learner.act_deployed(ctx)
         self._k += 1
         return u
 

@@ -25,6 +25,7 @@ from .features import NUM_FEATURES
 from .kernels import barrier as kbar
 from .kernels import prediction as kpred
 from .kernels import rollout as kroll
+from .kernels.deploy import deploy_step
 from .kernels.sensing import near_obstacles
 from .network import Network
 
@@ -638,6 +639,36 @@ class TeamLearner:
         self.stats["guard_backups"] += 1
         self.stats["guard_brakes"] += int(brake.any())
         return margins
+
+    def act_deployed(self, ctx: StepContext, sense: bool = True) -> np.ndarray:
+        """The frozen explicit policy's input (M, 2) in one compiled call
+        (:func:`sldmpc_agents.kernels.deploy.deploy_step`): the same numbers as :meth:`act` without a guard.
+        With ``sense`` the robots also link to the robots they sense (the network's collision sets; a KD-tree in
+        Python above 256 robots). All obstacles are evaluated (those out of reach contribute nothing)."""
+        net, cfg = self.net, self.cfg
+        m = self.m
+        fast = sense and m <= 256
+        if sense and not fast:
+            net.connect_collision_sets(ctx.pose[:, :2])
+        if m < 2 or net.max_partners == 0:
+            net.partner_index.fill(-1)
+            fast = False
+        cons = self.model.constraints
+        self._step_cons = cons
+        args = self._barrier_args()
+        u = np.empty((m, 2))
+        ff = _ff(ctx, 0)
+        links = deploy_step(_c(ctx.pose), _c(ctx.error), self._eta, self._nbr, fast, float(net._sensing_radius),
+                            min(net.max_partners, m - 1), net.partner_index, *args, self.w.actor, self.w.gain,
+                            self.w.obstacle, float(cfg.scale_x), _NONE3[0] if ff is None else _c(ff), ff is not None,
+                            self._umax, float(self.model.dt), u)
+        if fast:
+            net._partners_changed()
+            net._count("collision_link", links, 2)
+        # what the step exchanged: in-neighbours' errors, the sensed partners' positions (poses)
+        net._count("graph", self.model.graph.num_edges, 4)
+        net._count("collision", net._num_partner_links, 4 if self._braking else 2)
+        return u
 
     def act(self, ctx: StepContext) -> np.ndarray:
         """The applied control u_i(k) = sat(W_aᵀ σ_a(x_Ni(k), ρ = 1) + L̂ ∇B_i(x_i(k))) (eq. 19), (M, 2)."""

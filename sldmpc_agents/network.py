@@ -109,9 +109,10 @@ class Network:
         self._partners_changed()
 
     def _partners_changed(self) -> None:
-        self.partner_mask = (self.partner_index >= 0).astype(float)
-        self._partner_safe = np.where(self.partner_index >= 0, self.partner_index, 0)
-        self._num_partner_links = int(self.partner_mask.sum())
+        valid = self.partner_index >= 0
+        self.partner_mask = valid.astype(float)
+        self._partner_safe = np.where(valid, self.partner_index, 0)
+        self._num_partner_links = int(np.count_nonzero(valid))
 
     _sensing_radius = 2.0
 

@@ -54,21 +54,28 @@ def actor_stage(x: np.ndarray, neighbor_index: np.ndarray, grad_x: np.ndarray, f
     h = neighbor_index.shape[1]
     n = 4 * (1 + h)
     nf = features.shape[1]
+    z = np.empty((m, 4))                 # tanh(x_j / s_x) once per robot: what its listeners' features hold
+    for j in range(m):
+        for a in range(4):
+            z[j, a] = math.tanh(x[j, a] / scale_x)
     for i in range(m):
         for a in range(4):
-            z = math.tanh(x[i, a] / scale_x)
-            sig[i, a] = z
-            sig[i, n + a] = rho * z
+            sig[i, a] = z[i, a]
+            sig[i, n + a] = rho * z[i, a]
         for s in range(h):
             j = neighbor_index[i, s]
             for a in range(4):
-                z = math.tanh(x[j, a] / scale_x) if j >= 0 else 0.0
-                sig[i, 4 * (s + 1) + a] = z
-                sig[i, n + 4 * (s + 1) + a] = rho * z
+                zj = z[j, a] if j >= 0 else 0.0
+                sig[i, 4 * (s + 1) + a] = zj
+                sig[i, n + 4 * (s + 1) + a] = rho * zj
+        l0 = 0.0
+        l1 = 0.0
+        for f in range(2 * n):
+            sf = sig[i, f]
+            l0 += sf * actor[i, f, 0]
+            l1 += sf * actor[i, f, 1]
         for a in range(2):
-            learned = 0.0
-            for f in range(2 * n):
-                learned += sig[i, f] * actor[i, f, a]
+            learned = l0 if a == 0 else l1
             if use_backup:
                 learned *= alpha[i]
             val = learned + (gain[i, a, 0] * grad_x[i, 0] + gain[i, a, 1] * grad_x[i, 1]

@@ -275,3 +275,21 @@ def test_delay_compensation_brings_the_error_back_to_the_truth():
     obs, _ = clean.reset(seed=0)
     ob = clean.model.observation.unpack(np.stack([obs[a] for a in clean.model.agents]))
     assert not ob.neighbor_age.any() and not ob.leader_age.any()      # so act() leaves e_i as observed
+
+
+@pytest.mark.parametrize("scenario", ["paper_sim", "paper_real"])
+def test_the_frozen_fast_path_gives_the_general_paths_actions(scenario):
+    """Deployed frozen, the lean path (own error and pose straight from the observation, one compiled call) and
+    the general one (the unpacked observation, delay compensation, StepContext, the learner's act) apply the
+    same inputs at every step, with obstacles ahead and, on paper_real, delayed messages."""
+    import formation_env as fe
+    from formation_env.evaluation import rollout as run
+
+    trajs = []
+    for fast in (True, False):
+        env = fe.parallel_env(scenario, duration=12.0)
+        ctrl = SLDMPC.from_env(env, mode="offline")
+        ctrl.frozen_fast_path = fast
+        trajs.append(run(env, ctrl, seed=3))
+    np.testing.assert_array_equal(trajs[0].actions, trajs[1].actions)
+    assert np.abs(trajs[0].actions).max() > 0.1
