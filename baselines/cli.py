@@ -168,7 +168,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
     out = _out_file(args.out)
     written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force,
-                                 validation_episodes=args.validation_episodes, gain_search=args.gain_search)
+                                 validation_episodes=args.validation_episodes, gain_search=args.gain_search,
+                                 workers=args.workers)
     print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}, "
           f"{args.validation_episodes} validation episodes); wrote {written or out}")
     return 0
@@ -348,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--gain-search", type=_nonnegative_int, default=5, metavar="K",
                        help="before the episodes, halve the barrier gain L̂ up to K times while the frozen policy "
                             "does better on the validation episodes (default 5; 0: keep u⁰'s L̂)")
+    train.add_argument("--workers", type=_positive_int, default=1,
+                       help="processes for the validation episodes (default 1; the result does not depend on it)")
     train.add_argument("--out", required=True, metavar="FILE",
                        help="policy file to write (.npz; its JSON header goes beside it as .json)")
     train.add_argument("--force", action="store_true",

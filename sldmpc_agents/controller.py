@@ -263,7 +263,7 @@ TRAINING_RADII = (0.1, 0.6)
 def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPCConfig | None = None,
                   randomize_obstacles: bool = True, progress: bool = True, training_overrides: dict | None = None,
                   obstacle_radius: tuple[float, float] = TRAINING_RADII, validation_episodes: int = 6,
-                  validation_margin: float = VALIDATION_MARGIN, gain_search: int = 5) -> SLDMPC:
+                  validation_margin: float = VALIDATION_MARGIN, gain_search: int = 5, workers: int = 1) -> SLDMPC:
     """Learn over ``episodes`` episodes on randomised starts (and obstacles), weights persisting.
 
     With the descent learner (the default) every step moves the weights along the exact closed-loop gradient
@@ -296,6 +296,9 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     (``accepted``, ``alpha``, ``cost``: the incumbent's mean validation J_cl after the episode, ``violations``,
     ``misses``; the first record, episode 0, is u⁰'s, then one record per tried L̂ scale, episode 0 too, with
     ``gain_scale``); ``validation_cases`` the validation episodes' (reset seed, obstacles).
+
+    ``workers`` > 1 runs the validation episodes in that many processes (each episode is independent, so the
+    result is the same for any number of workers).
     """
     base = formation_env.load_scenario(scenario)
     if episodes < 1:
@@ -306,6 +309,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
         raise ValueError(f"validation_margin must be >= 0 [m], got {validation_margin}")
     if gain_search < 0:
         raise ValueError(f"gain_search must be >= 0, got {gain_search}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     rng = np.random.default_rng(seed)
     overrides = {"initial": {"kind": "random"}, "imperfections": {"delay_max": 0, "delay": None, "drop_prob": 0.0,
                                                                   "noise_std": [0.0, 0.0, 0.0]},
@@ -325,23 +330,22 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
               if randomize_obstacles else None) for _ in range(validation_episodes)]
     held = {k: v for k, v in overrides.items() if k not in ("imperfections", "integrator")}
 
+    pool = None
+    if workers > 1 and len(cases) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        pool = ProcessPoolExecutor(min(workers, len(cases)))
+
     def validate(w: Weights) -> dict:
-        ctrl.learner.w, ctrl.mode = w, "offline"
-        costs, violations, misses = [], 0, 0
-        for reset_seed, obst in cases:
-            env = formation_env.parallel_env(base, **held, **({} if obst is None else {"obstacles": obst}))
-            ctrl.set_model(env.model)
-            met = episode_metrics(rollout(env, ctrl, seed=reset_seed), env.model)
-            costs.append(met["closed_loop_cost"])
-            cons = env.model.constraints
-            close = [o["min_distance_m"] is not None and o["min_distance_m"] < r + validation_margin
-                     for o, r in zip(met["obstacles"], cons.obstacle_constraint_radii)]
-            close.append(met["min_robot_distance_m"] < cons.robot_constraint_radius + validation_margin)
-            violations += max(met["constraint_violations"], int(any(close)))
-            misses += not met["final_formation_error_m"] <= 0.10
-        ctrl.mode = train_mode
-        cost = float(np.mean(costs))
-        return {"violations": int(violations), "misses": int(misses), "cost": cost if np.isfinite(cost) else np.inf}
+        jobs = [(base, held, obst, reset_seed, ctrl.config, w, validation_margin) for reset_seed, obst in cases]
+        if pool is not None:
+            scores = list(pool.map(_validation_episode, jobs))
+        else:
+            ctrl.learner.w, ctrl.mode = w, "offline"
+            scores = [_validation_episode(job, ctrl) for job in jobs]
+            ctrl.mode = train_mode
+        cost = float(np.mean([c for c, _, _ in scores]))
+        return {"violations": int(sum(v for _, v, _ in scores)), "misses": int(sum(x for _, _, x in scores)),
+                "cost": cost if np.isfinite(cost) else np.inf}
 
     def key(score: dict) -> tuple:
         return score["violations"], score["misses"], score["cost"]
@@ -357,6 +361,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
         vhistory.append({"episode": 0, "accepted": True, "alpha": None, **best})
         scale = 1.0
         for _ in range(gain_search):
+            if bar is not None:     # the search runs before the first episode: say what the bar waits for
+                bar.set_postfix_str(f"L̂ scale search: ×{scale:g} val={best['cost']:.1f}, trying ×{scale / 2:g}")
             cand = best_w.copy()
             cand.gain *= 0.5
             score = validate(cand)
@@ -393,6 +399,8 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
             bar.update(1)
     if bar is not None:
         bar.close()
+    if pool is not None:
+        pool.shutdown()
     # Deploy on the scenario itself, not on the last training episode's model (its random obstacles, duration).
     ctrl.set_model(formation_env.parallel_env(base).model)
     ctrl.mode = "offline"
@@ -400,6 +408,25 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     ctrl.validation_history = vhistory
     ctrl.validation_cases = cases
     return ctrl
+
+
+def _validation_episode(job: tuple, ctrl: SLDMPC | None = None) -> tuple[float, int, int]:
+    """One validation episode of :func:`train_offline`, frozen and without the guard: (J_cl, violating 0/1,
+    missing the formation 0/1). ``job`` = (scenario, overrides, obstacles, reset seed, config, weights, margin);
+    ``ctrl``: a controller to reuse (its weights already set), else one is built (a worker process)."""
+    base, held, obst, reset_seed, config, w, margin = job
+    env = formation_env.parallel_env(base, **held, **({} if obst is None else {"obstacles": obst}))
+    if ctrl is None:
+        ctrl = SLDMPC(env.model, config, "offline", weights=w)
+    else:
+        ctrl.set_model(env.model)
+    met = episode_metrics(rollout(env, ctrl, seed=reset_seed), env.model)
+    cons = env.model.constraints
+    close = [o["min_distance_m"] is not None and o["min_distance_m"] < r + margin
+             for o, r in zip(met["obstacles"], cons.obstacle_constraint_radii)]
+    close.append(met["min_robot_distance_m"] < cons.robot_constraint_radius + margin)
+    violating = max(met["constraint_violations"], int(any(close)))
+    return met["closed_loop_cost"], violating, int(not met["final_formation_error_m"] <= 0.10)
 
 
 def training_record(ctrl: SLDMPC) -> dict:

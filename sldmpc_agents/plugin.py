@@ -59,7 +59,8 @@ def _own_header(policy: Path, header: Path) -> bool:
 
 
 def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, force: bool = False,
-                 progress: bool = True, validation_episodes: int = 6, gain_search: int = 5) -> Path:
+                 progress: bool = True, validation_episodes: int = 6, gain_search: int = 5,
+                 workers: int = 1) -> Path:
     """``sldmpc train``: offline SL-DMPC training (spec §4.9), saved to ``out`` (.npz) and its ``.json`` header
     (with the training and validation histories of :func:`sldmpc_agents.controller.train_offline`).
 
@@ -74,7 +75,7 @@ def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, forc
                               "header would overwrite it (pass --force, or choose another --out)")
     mod = _controller_module()
     ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress,
-                             validation_episodes=validation_episodes, gain_search=gain_search)
+                             validation_episodes=validation_episodes, gain_search=gain_search, workers=workers)
     return ctrl.save(out, extra=mod.training_record(ctrl)) or out
 
 

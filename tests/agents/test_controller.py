@@ -293,3 +293,15 @@ def test_the_frozen_fast_path_gives_the_general_paths_actions(scenario):
         trajs.append(run(env, ctrl, seed=3))
     np.testing.assert_array_equal(trajs[0].actions, trajs[1].actions)
     assert np.abs(trajs[0].actions).max() > 0.1
+
+
+def test_validation_workers_do_not_change_the_result():
+    """Validation episodes in two worker processes give the very histories and weights of the in-process run."""
+    scn = dataclasses.replace(formation_env.load_scenario("paper_real"), duration=4.0)
+    kwargs = dict(episodes=1, seed=2, validation_episodes=2, gain_search=1, progress=False)
+    runs = [train_offline(scn, workers=w, **kwargs) for w in (1, 2)]
+    assert runs[0].validation_history == runs[1].validation_history
+    np.testing.assert_array_equal(runs[0].weights.actor, runs[1].weights.actor)
+    np.testing.assert_array_equal(runs[0].weights.gain, runs[1].weights.gain)
+    with pytest.raises(ValueError, match="workers"):
+        train_offline(scn, workers=0, **kwargs)
