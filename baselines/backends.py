@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Sequence
@@ -33,6 +34,13 @@ def _single_thread() -> None:
         torch.set_num_threads(1)
     except ImportError:  # PPO is optional
         pass
+
+
+def _pool_worker() -> None:
+    """Initializer of a local pool worker: single-threaded, and deaf to Ctrl-C, which the terminal sends to the
+    whole process group: the parent stops the workers itself, so a worker prints no traceback of its own."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _single_thread()
 
 
 class LocalBackend:
@@ -58,21 +66,27 @@ class LocalBackend:
             for attempt in range(self.retries + 1):
                 ctx = multiprocessing.get_context("spawn")  # fork after torch/OpenMP initialisation can deadlock
                 done: set[int] = set()
+                pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_pool_worker)
                 try:
-                    with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
-                                             initializer=_single_thread) as pool:
-                        futures = {pool.submit(fn, tasks[i]): i for i in todo}
-                        for fut in as_completed(futures):
-                            i = futures[fut]
-                            res = fut.result()
-                            done.add(i)
-                            yield i, res
+                    futures = {pool.submit(fn, tasks[i]): i for i in todo}
+                    for fut in as_completed(futures):
+                        i = futures[fut]
+                        res = fut.result()
+                        done.add(i)
+                        yield i, res
+                    pool.shutdown()
                     return
                 except BrokenProcessPool:
+                    _stop(pool)
                     if attempt == self.retries:
                         raise
                     todo = [i for i in todo if i not in done]
                     self.resubmitted += len(todo)
+                except BaseException:
+                    # Ctrl-C, a failed run, or the caller stopped iterating: end the workers now rather than
+                    # wait for every queued run (what leaving the pool's `with` block would do)
+                    _stop(pool)
+                    raise
         finally:
             for v, val in saved.items():
                 if val is None:
@@ -82,6 +96,17 @@ class LocalBackend:
 
     def describe(self) -> str:
         return "serial, in-process" if self.workers == 1 else f"local process pool, {self.workers} workers"
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued runs of ``pool`` and terminate its worker processes."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=5)
 
 
 class RayBackend:

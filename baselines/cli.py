@@ -35,10 +35,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import re
+import stat
 import sys
 from pathlib import Path
 from typing import Sequence
 
+from baselines import limits
 from formation_env import registry, report
 
 __all__ = ["UsageError", "build_parser", "main"]
@@ -58,41 +62,73 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _parse_number(text: str, kind: type, minimum: float, what: str):
-    """argparse type: ``kind(text)``, finite and >= ``minimum``, or an error saying ``what`` was expected."""
+def _parse_number(text: str, kind: type, minimum: float, what: str, maximum: float = math.inf):
+    """argparse type: ``kind(text)``, finite and in [``minimum``, ``maximum``], or an error saying ``what`` was
+    expected (the bounds are :mod:`baselines.limits`)."""
+    shown = text if len(text) <= 40 else text[:30] + f"... ({len(text):,} characters)"
+    t = text.strip()
     try:
-        value = kind(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if kind is int and not _INTEGER.fullmatch(t):
+            raise ValueError(t)
+        value = kind(t)
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {shown!r}") from None
     if not (math.isfinite(value) and value >= minimum):
-        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be {what}, got {shown!r}")
+    if value > maximum:
+        raise argparse.ArgumentTypeError(f"must be at most {maximum:,g}, got {shown!r}")
     return value
 
 
-def _nonnegative_int(text: str) -> int:
-    return _parse_number(text, int, 0, "a non-negative integer")
+_INTEGER = re.compile(r"\+?[0-9]{1,30}")
 
 
-_seed = _nonnegative_int
+def _count(minimum: int, maximum: int, what: str = ""):
+    """argparse type: an integer in [minimum, maximum]."""
+    what = what or ("a positive integer" if minimum == 1 else "a non-negative integer")
+
+    def parse(text: str) -> int:
+        return _parse_number(text, int, minimum, what, maximum)
+    parse.__name__ = "integer"              # argparse names the type in some messages
+    return parse
 
 
-def _positive_int(text: str) -> int:
-    return _parse_number(text, int, 1, "a positive integer")
+_seed = _count(0, limits.MAX_SEED)
+_steps = _count(1, limits.MAX_STEPS)
 
 
-def _positive_float(text: str) -> float:
-    value = _parse_number(text, float, 0.0, "a positive number")
+def _workers(text: str) -> int:
+    return _parse_number(text, int, 1, "a positive integer", limits.max_workers())
+
+
+def _kappa(text: str) -> float:
+    value = _parse_number(text, float, 0.0, "a positive number", limits.MAX_KAPPA)
     if value == 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 
 
 def _existing_file(path: str | None, what: str) -> Path | None:
+    """``path`` as a Path if it names a readable regular file, else a :class:`UsageError` saying what it is."""
     if path is None:
         return None
+    shown = report.clean_message(path)
+    shown = repr(shown if len(shown) <= 80 else shown[:70] + "...")
+    if not path or "\0" in path:
+        raise UsageError(f"{what} {shown} is not a valid path")
     p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"{what} {path!r} does not exist")
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise UsageError(f"{what} {shown} does not exist") from None
+    except OSError as err:
+        raise UsageError(f"{what} {shown} cannot be read ({err.strerror or err})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise UsageError(f"{what} {shown} is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise UsageError(f"{what} {shown} is not a regular file")
+    if not os.access(p, os.R_OK):
+        raise UsageError(f"{what} {shown} cannot be read (permission denied)")
     return p
 
 
@@ -115,13 +151,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if policy is None and spec.policy == "required":
         raise UsageError(f"controller {args.controller!r} needs --policy {spec.policy_hint}")
     mode = args.mode
+    notes = []
     if not spec.modes and mode is not None:
-        print(f"{PROG}: note: controller {args.controller!r} has no modes; --mode ignored", file=sys.stderr)
+        notes.append(f"controller {args.controller!r} has no modes; --mode ignored")
         mode = None
     try:
         mode = spec.resolve_mode(mode, policy is not None)
     except registry.ControllerError as err:
         raise UsageError(str(err)) from None
+    if policy is None and spec.policy_mode is not None and mode == spec.policy_mode:
+        # a mode that runs a trained policy frozen, without one, would silently run the untrained initial policy
+        untrained = f"{args.controller}-u0"
+        hint = (f" (or --controller {untrained} for the untrained initial policy)"
+                if untrained in registry.controllers() else "")
+        raise UsageError(f"controller {args.controller!r} --mode {mode} runs a trained policy: pass --policy "
+                         f"{spec.policy_hint}{hint}")
     files = ["metrics", "plots", "trajectory"]
     video = "none" if args.no_gif else args.video
     if video != "none":
@@ -135,8 +179,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 raise UsageError("--video mp4 needs the imageio-ffmpeg package; pip install imageio-ffmpeg "
                                  "or pass --video gif")
         files.append(video)
-    scn = formation_env.load_scenario(args.scenario)   # fail fast, before --out is created
+    scn = _load_scenario(args.scenario, random_start=args.start == "random")  # fail fast, before --out exists
+    if policy is not None:
+        # a bad policy file is one line now, not a failed run folder later
+        env = formation_env.parallel_env(scn)
+        registry.build(args.controller, env, {"mode": mode, "policy": policy})
+        env.close()
     out = report.prepare_out_dir(args.out)
+    for note in notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
     ep = run_episode(scn, args.controller, {"mode": mode, "policy": policy}, seed=args.seed,
                      random_start=args.start == "random", steps=args.steps, out=out, files=files,
                      progress=f"{args.controller} on {scn.name}",
@@ -144,6 +195,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(report.summary(ep.metrics))
     print(f"  wrote {out}/{{{', '.join(ep.files)}}}")
     return 0
+
+
+def _load_scenario(name: str, random_start: bool = False):
+    """The scenario ``--scenario`` names, validated with the seeded random start too if the runs use it (a start
+    area blocked by obstacles is refused now, not at the first reset)."""
+    import formation_env
+    from formation_env.runner import start_overrides
+
+    scn = formation_env.load_scenario(name)
+    if random_start and scn.initial.kind != "random":
+        scn.replace(**start_overrides(True))
+    return scn
 
 
 def _trainer(name: str):
@@ -228,37 +291,49 @@ def _controllers_and_seeds(args: argparse.Namespace) -> tuple[list[str], list[in
 def _cmd_compare(args: argparse.Namespace) -> int:
     names, seeds = _controllers_and_seeds(args)
     import formation_env
-    from baselines.compare import CompareOptions, run_comparison
+    from baselines.compare import CompareOptions, check_comparison, run_comparison
 
     ppo_model = _existing_file(args.ppo_model, "--ppo-model file")
     policy = _existing_file(args.sldmpc_policy, "--sldmpc-policy file")
     if "sldmpc-deployed" in names and policy is None:
         raise UsageError("controller 'sldmpc-deployed' needs --sldmpc-policy FILE (a policy from `sldmpc train`)")
+    notes = []
     if ppo_model is not None and "ppo" not in names:
-        print(f"{PROG}: note: 'ppo' is not among --controllers; --ppo-model ignored", file=sys.stderr)
-    scn = formation_env.load_scenario(args.scenario)
-    out = report.prepare_out_dir(args.out)
-    if ppo_model is not None and "ppo" in names:
-        # a bad model file is one line before any run, not a failure in a worker
-        registry.build("ppo", formation_env.parallel_env(scn), {"policy": ppo_model})
+        notes.append("'ppo' is not among --controllers; --ppo-model ignored")
     policies = {}
     for item in args.policy or []:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
-            raise UsageError(f"--policy must be NAME=FILE, got {item!r}")
-        if name not in names:
-            print(f"{PROG}: note: {name!r} is not among --controllers; --policy {item} ignored", file=sys.stderr)
-        _spec(name)
+            raise UsageError(f"--policy must be NAME=FILE, got {report.clean_message(item)[:80]!r}")
+        if _spec(name).policy == "none":
+            raise UsageError(f"controller {name!r} takes no policy file (--policy {name}=...)")
+        if name in policies:
+            raise UsageError(f"--policy {name}=... is given more than once")
         policies[name] = str(_existing_file(path, f"--policy file of {name!r}"))
-        if name in names:
-            registry.build(name, formation_env.parallel_env(scn), {"policy": policies[name]})
+        if name not in names:
+            notes.append(f"{name!r} is not among --controllers; --policy {name}=... ignored")
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy), policies=policies)
+    scn = _load_scenario(args.scenario, random_start=args.start != "fixed")
+    try:
+        names, _ = check_comparison(names, seeds, start=args.start, options=options)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    # every policy file is loaded once here, so a bad one is one line before any folder or progress bar
+    env = formation_env.parallel_env(scn)
+    checked = {"ppo": ppo_model, "sldmpc-deployed": policy, **policies}
+    for name, file in checked.items():
+        if file is not None and name in names:
+            registry.build(name, env, {"policy": file})
+    env.close()
+    backend = _backend(args)
+    out = report.prepare_out_dir(args.out)
+    for note in notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
     if "ppo" in names and ppo_model is None:
         print(f"{PROG}: note: no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps",
               file=sys.stderr)
-    backend = _backend(args)
     result = run_comparison(scn, names, seeds, out, start=args.start, steps=args.steps, workers=args.workers,
                             options=options, ppo_timesteps=args.ppo_timesteps, progress=True, backend=backend)
     for line in result.markdown.splitlines():
@@ -289,14 +364,15 @@ def _add_backend_options(p: argparse.ArgumentParser) -> None:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     names, seeds = _controllers_and_seeds(args)
-    from baselines.sweep import run_sweep
+    from baselines.sweep import check_sweep, run_sweep
 
-    args._sweep = True
-    backend = _backend(args)
     try:
-        result = run_sweep(args.family, seeds, names, args.out, backend=backend, steps=args.steps, progress=True)
+        check_sweep(args.family, seeds, names)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    args._sweep = True
+    backend = _backend(args)
+    result = run_sweep(args.family, seeds, names, args.out, backend=backend, steps=args.steps, progress=True)
     for line in result.markdown.splitlines():       # the per-controller table
         if line.startswith("## "):
             break
@@ -325,11 +401,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mode", default=None, help=f"the controller's mode. {modes}")
     run.add_argument("--policy", default=None, metavar="FILE",
                      help="trained policy (sldmpc: .npz from `sldmpc train`; ppo: .zip from `sldmpc train-ppo`)")
-    run.add_argument("--seed", type=_seed, default=0, help="episode seed (default 0)")
+    run.add_argument("--seed", type=_seed, default=0, help=f"episode seed, 0 to {limits.MAX_SEED} (default 0)")
     run.add_argument("--start", choices=("fixed", "random"), default="fixed",
                      help="the scenario's initial condition, or a seeded random start (spec §2.1)")
-    run.add_argument("--steps", type=_positive_int, default=None, metavar="K",
-                     help="stop after K steps (default: the whole episode)")
+    run.add_argument("--steps", type=_steps, default=None, metavar="K",
+                     help=f"stop after K steps, 1 to {limits.MAX_STEPS:,} (default: the whole episode)")
     run.add_argument("--video", choices=("gif", "mp4", "none"), default="gif",
                      help="rollout video: rollout.gif (default), rollout.mp4 (imageio-ffmpeg; much faster to "
                           "encode) or none (fastest: nothing rendered)")
@@ -340,14 +416,17 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train an offline SL-DMPC policy",
                            description="Train SL-DMPC offline (spec §4.9) and save the policy.")
     train.add_argument("--scenario", required=True, help="built-in name or a .toml file")
-    train.add_argument("--episodes", type=_positive_int, default=20, help="training episodes (default 20)")
-    train.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
-    train.add_argument("--validation-episodes", type=_nonnegative_int, default=6, metavar="N",
-                       help="an episode's weight change is kept only if the frozen policy does better on N "
-                            "validation episodes (default 6; 0: keep every change)")
-    train.add_argument("--gain-search", type=_nonnegative_int, default=5, metavar="K",
+    train.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=20,
+                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 20)")
+    train.add_argument("--seed", type=_seed, default=0, help=f"training seed, 0 to {limits.MAX_SEED} (default 0)")
+    train.add_argument("--validation-episodes", type=_count(0, limits.MAX_VALIDATION_EPISODES), default=6,
+                       metavar="N", help="an episode's weight change is kept only if the frozen policy does better "
+                                         f"on N validation episodes, 0 to {limits.MAX_VALIDATION_EPISODES:,} "
+                                         "(default 6; 0: keep every change)")
+    train.add_argument("--gain-search", type=_count(0, limits.MAX_GAIN_SEARCH), default=5, metavar="K",
                        help="before the episodes, halve the barrier gain L̂ up to K times while the frozen policy "
-                            "does better on the validation episodes (default 5; 0: keep u⁰'s L̂)")
+                            f"does better on the validation episodes, 0 to {limits.MAX_GAIN_SEARCH} (default 5; 0: "
+                            "keep u⁰'s L̂)")
     train.add_argument("--out", required=True, metavar="FILE",
                        help="policy file to write (.npz; its JSON header goes beside it as .json)")
     train.add_argument("--force", action="store_true",
@@ -358,8 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Train the shared-parameter shaped-cost PPO baseline (spec §5.3) and save "
                                       "the Stable-Baselines3 model.")
     tppo.add_argument("--scenario", required=True, help="built-in name or a .toml file")
-    tppo.add_argument("--timesteps", type=_positive_int, default=200_000, metavar="T",
-                      help="training budget in robot-steps, exactly what SB3's learn(total_timesteps) counts "
+    tppo.add_argument("--timesteps", type=_count(1, limits.MAX_TIMESTEPS), default=200_000, metavar="T",
+                      help=f"training budget in robot-steps, 1 to {limits.MAX_TIMESTEPS:,}, exactly what SB3's "
+                           "learn(total_timesteps) counts "
                            "(one per robot per env step: every robot is a slot of the shared policy; "
                            "rounded up to whole rollouts by SB3) (default 200000)")
     kind = tppo.add_mutually_exclusive_group()
@@ -370,9 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="PPO-Lagrangian on the native vector env (λ on info['cost'] adapted toward a cost "
                            "limit): a model for --controller ppo-lag")
     tppo.add_argument("--out", required=True, metavar="FILE", help="model file to write (.zip)")
-    tppo.add_argument("--seed", type=_seed, default=0, help="training seed (default 0)")
+    tppo.add_argument("--seed", type=_seed, default=0, help=f"training seed, 0 to {limits.MAX_SEED} (default 0)")
     tppo.add_argument("--shaping", choices=("ipf", "apf"), default="ipf", help="penalty (default ipf)")
-    tppo.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K", help="penalty weight (default 100)")
+    tppo.add_argument("--kappa", type=_kappa, default=100.0, metavar="K",
+                      help=f"penalty weight, > 0 and at most {limits.MAX_KAPPA:g} (default 100)")
     tppo.add_argument("--tensorboard", default=None, metavar="DIR", help="write TensorBoard logs to DIR")
     tppo.set_defaults(func=_cmd_train_ppo)
 
@@ -387,17 +468,21 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS), metavar="LIST",
                       help=f"comma-separated registered names: {', '.join(specs)} "
                            f"(default {','.join(DEFAULT_CONTROLLERS)})")
-    cmp_.add_argument("--seeds", default="0-9", metavar="SPEC", help="seeds, e.g. 0-9 or 0,3,5 (default 0-9)")
+    cmp_.add_argument("--seeds", default="0-9", metavar="SPEC",
+                      help=f"seeds, e.g. 0-9 or 0,3,5 (default 0-9): at most {limits.MAX_SEEDS:,} seeds, each 0 to "
+                           f"{limits.MAX_SEED}, and at most {limits.MAX_RUNS:,} runs (controllers x starts)")
     cmp_.add_argument("--start", choices=("random", "fixed", "both"), default="random",
                       help="random: a seeded random start per seed (default); fixed: the scenario's own start "
                            "only (one run); both: the fixed start plus the seeded ones (spec §7)")
-    cmp_.add_argument("--steps", type=_positive_int, default=None, metavar="K",
-                      help="stop every run after K steps (default: the whole episode)")
-    cmp_.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                      help="parallel processes (default 1; timings are only fair with 1)")
+    cmp_.add_argument("--steps", type=_steps, default=None, metavar="K",
+                      help=f"stop every run after K steps, 1 to {limits.MAX_STEPS:,} (default: the whole episode)")
+    cmp_.add_argument("--workers", type=_workers, default=1, metavar="N",
+                      help=f"parallel processes, 1 to {limits.max_workers()} on this machine (its CPUs, at least 4, "
+                           f"at most {limits.MAX_WORKERS}) (default 1; timings are only fair with 1)")
     cmp_.add_argument("--ppo-model", default=None, metavar="FILE", help="trained PPO model (.zip) for 'ppo'")
-    cmp_.add_argument("--ppo-timesteps", type=_positive_int, default=50_000, metavar="T",
-                      help="without --ppo-model: train PPO here for T robot-steps (default 50000)")
+    cmp_.add_argument("--ppo-timesteps", type=_count(1, limits.MAX_TIMESTEPS), default=50_000, metavar="T",
+                      help=f"without --ppo-model: train PPO here for T robot-steps, 1 to {limits.MAX_TIMESTEPS:,} "
+                           "(default 50000)")
     cmp_.add_argument("--policy", action="append", default=None, metavar="NAME=FILE",
                       help="policy file of another controller, e.g. ppo-lag=runs/rl_ppo/best_ppo-lag.zip "
                            "(repeatable)")
@@ -405,8 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="offline SL-DMPC policy (.npz from `sldmpc train`): adds 'sldmpc-deployed' (AC10)")
     cmp_.add_argument("--shaping", choices=("ipf", "apf"), default="ipf",
                       help="penalty of shaped-ac and of PPO trained here (default ipf)")
-    cmp_.add_argument("--kappa", type=_positive_float, default=100.0, metavar="K",
-                      help="penalty weight of shaped-ac and of PPO trained here (default 100)")
+    cmp_.add_argument("--kappa", type=_kappa, default=100.0, metavar="K",
+                      help=f"penalty weight of shaped-ac and of PPO trained here, > 0 and at most "
+                           f"{limits.MAX_KAPPA:g} (default 100)")
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
     _add_backend_options(cmp_)
 
@@ -415,12 +501,16 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run controllers on the scenarios of a family (formation_env.families): "
                                      "results.csv, results.md (per controller and family feature), a plot.")
     swp.add_argument("--family", required=True, choices=FAMILIES, help="scenario family")
-    swp.add_argument("--seeds", default="0-19", metavar="SPEC", help="scenario seeds, e.g. 0-199 (default 0-19)")
+    swp.add_argument("--seeds", default="0-19", metavar="SPEC",
+                     help=f"scenario seeds, e.g. 0-199 (default 0-19): at most {limits.MAX_SEEDS:,} seeds, each 0 to "
+                          f"{limits.MAX_SEED}, and at most {limits.MAX_RUNS:,} runs (controllers x scenarios)")
     swp.add_argument("--controllers", default="sldmpc,dmpc,cbf,lqr", metavar="LIST",
                      help="comma-separated registered controllers (default sldmpc,dmpc,cbf,lqr)")
-    swp.add_argument("--steps", type=_positive_int, default=None, metavar="K", help="stop every run after K steps")
-    swp.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                     help="local processes, or the CPUs of a local Ray instance (default 1)")
+    swp.add_argument("--steps", type=_steps, default=None, metavar="K",
+                     help=f"stop every run after K steps, 1 to {limits.MAX_STEPS:,}")
+    swp.add_argument("--workers", type=_workers, default=1, metavar="N",
+                     help=f"local processes, or the CPUs of a local Ray instance, 1 to {limits.max_workers()} on "
+                          f"this machine (default 1)")
     swp.add_argument("--out", required=True, metavar="DIR", help="output directory")
     _add_backend_options(swp)
     swp.set_defaults(func=_cmd_sweep)
@@ -432,15 +522,27 @@ def build_parser() -> argparse.ArgumentParser:
                                      "and the ablations; writes results.md, results.json and learning_curves.png "
                                      "(sldmpc_agents.experiments).")
     rep.add_argument("--out", default="runs/reproduce", metavar="DIR", help="output directory")
-    rep.add_argument("--seeds", type=_positive_int, default=20, help="random-start seeds 0..n-1 (default 20)")
-    rep.add_argument("--ablation-seeds", type=_positive_int, default=2, help="seeds per ablation (default 2)")
-    rep.add_argument("--episodes", type=_positive_int, default=20, help="offline training episodes (default 20)")
-    rep.add_argument("--deploy-seeds", type=_positive_int, default=10,
-                     help="deployment runs of each offline-trained policy (default 10)")
-    rep.add_argument("--workers", type=_positive_int, default=2, help="parallel processes (default 2)")
+    n_max = limits.MAX_REPRODUCE_SEEDS
+    rep.add_argument("--seeds", type=_count(1, n_max), default=20,
+                     help=f"random-start seeds 0..n-1, n from 1 to {n_max:,} (default 20)")
+    rep.add_argument("--ablation-seeds", type=_count(1, n_max), default=2,
+                     help=f"seeds per ablation, 1 to {n_max:,} (default 2)")
+    rep.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=20,
+                     help=f"offline training episodes, 1 to {limits.MAX_EPISODES:,} (default 20)")
+    rep.add_argument("--deploy-seeds", type=_count(1, n_max), default=10,
+                     help=f"deployment runs of each offline-trained policy, 1 to {n_max:,} (default 10)")
+    rep.add_argument("--workers", type=_workers, default=2,
+                     help=f"parallel processes, 1 to {limits.max_workers()} on this machine (default 2)")
     rep.add_argument("--skip-ablations", action="store_true", help="acceptance checks only")
     _add_backend_options(rep)
     rep.set_defaults(func=_cmd_reproduce)
+
+    sts = sub.add_parser("status", help="show the status of run folders (a killed run shows as interrupted)",
+                         description="Print the status.json of each DIR and of its run subfolders: running (with "
+                                     "the process id and heartbeat), complete, failed or interrupted. A run whose "
+                                     "process is gone or whose heartbeat stopped is reported as interrupted.")
+    sts.add_argument("dirs", nargs="+", metavar="DIR", help="run folders (e.g. runs/compare)")
+    sts.set_defaults(func=_cmd_status)
     return parser
 
 
@@ -454,6 +556,40 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _commands() -> list[str]:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return list(sub.choices)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    """One line per run folder under each DIR (itself and its subfolders with a status.json, depth 3)."""
+    found = 0
+    for root in args.dirs:
+        base = Path(root)
+        try:
+            is_dir = base.is_dir()
+        except OSError:
+            is_dir = False
+        if not is_dir:
+            raise UsageError(f"{report.clean_message(root)[:80]!r} is not a directory")
+        folders = [base] + sorted(p.parent for depth in ("*/", "*/*/", "*/*/*/")
+                                  for p in base.glob(depth + report.RunStatus.FILE))
+        for folder in dict.fromkeys(folders):
+            st = report.read_status(folder)
+            if st is None:
+                continue
+            found += 1
+            detail = {"running": lambda: f"pid {st.get('pid')}, heartbeat {st.get('heartbeat')}",
+                      "interrupted": lambda: st.get("stale") or f"stopped {st.get('finished', '?')}",
+                      "failed": lambda: report.clean_message(st.get("error", ""))[:200],
+                      "complete": lambda: f"finished {st.get('finished', '?')}",
+                      "unreadable": lambda: st.get("error", "")}.get(st.get("status"), lambda: "")()
+            print(f"{folder}: {report.clean_message(st.get('status'))}" + (f" ({detail})" if detail else ""))
+    if not found:
+        print(f"no status.json under {', '.join(args.dirs)}")
+    return 0
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
     try:
@@ -463,7 +599,8 @@ def _version() -> str:
 
 
 def _one_line(err: BaseException) -> str:
-    return " ".join(str(err).split()) or type(err).__name__
+    """The message of ``err`` as one printable line (terminal escapes, e.g. torch's ``\\x1b[1m``, removed)."""
+    return report.clean_message(err) or type(err).__name__
 
 
 _EXTRA_MODULES = {"torch", "stable_baselines3", "casadi", "osqp", "tensorboard"}
@@ -482,8 +619,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv:
-        # a bare `sldmpc`: what the commands are, rather than an error about a missing one
-        print(build_parser().format_help(), end="")
+        # a bare `sldmpc`: the argparse convention (usage and the missing argument on stderr, status 2)
+        print(build_parser().format_usage(), end="", file=sys.stderr)
+        print(f"{PROG}: error: a command is required ({', '.join(_commands())}); see `{PROG} --help`",
+              file=sys.stderr)
         return 2
     try:
         args = build_parser().parse_args(argv)

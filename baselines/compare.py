@@ -58,6 +58,7 @@ import io
 import math
 import os
 import platform
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -72,9 +73,14 @@ from formation_env.evaluation import Trajectory
 from formation_env.runner import make_env, run_episode
 
 from .backends import LocalBackend
+from .limits import MAX_RUNS, MAX_SEED, MAX_SEEDS
 
 __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
-           "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
+           "check_comparison", "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
+
+KEEP_TRAJECTORIES = 200
+"""A comparison of at most this many runs returns every run's trajectory; a larger one only the first run's
+(each run's ``trajectory.npz`` is on disk), so its memory does not grow with the number of runs."""
 
 DEFAULT_CONTROLLERS = ("sldmpc", "sldmpc-u0", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
 """The ``sldmpc compare`` default."""
@@ -97,32 +103,52 @@ def _is_learner(name: str) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- parsing
-def parse_seeds(text: str) -> list[int]:
+_DIGITS = re.compile(r"[0-9]{1,30}")
+
+
+def parse_seeds(text: str, max_count: int = MAX_SEEDS) -> list[int]:
     """Seeds from ``"0-9"``, ``"0,3,5"`` or a mix (``"0-2,7"``), in the given order.
 
+    The count is checked before any list is built, so ``"0-1000000000"`` is refused at once.
+
     Raises:
-        ValueError: empty, non-integer, negative, reversed range or repeated seed.
+        ValueError: empty, non-integer, negative or above :data:`baselines.limits.MAX_SEED`, reversed range,
+            repeated seed, or more than ``max_count`` seeds.
     """
     if not isinstance(text, str) or not text.strip():
-        raise ValueError(f"seeds must be like '0-9' or '0,3,5', got {text!r}")
-    seeds: list[int] = []
+        raise ValueError(f"seeds must be like '0-9' or '0,3,5', got {_short(text)}")
+    parts: list[tuple[str, int, int]] = []
+    count = 0
     for part in text.split(","):
         part = part.strip()
         lo, sep, hi = part.partition("-")
-        try:
-            a = int(lo)
-            b = int(hi) if sep else a
-        except ValueError:
-            raise ValueError(f"seeds must be like '0-9' or '0,3,5' (non-negative integers), got {text!r}") from None
-        if a < 0 or b < 0 or part.startswith("+") or (sep and hi.strip().startswith(("+", "-"))):
-            raise ValueError(f"seeds must be non-negative integers, got {text!r}")
+        if not _DIGITS.fullmatch(lo.strip()) or (sep and not _DIGITS.fullmatch(hi.strip())):
+            raise ValueError(f"seeds must be like '0-9' or '0,3,5' (non-negative integers), got {_short(text)}")
+        a = int(lo)
+        b = int(hi) if sep else a
+        if b > MAX_SEED:
+            raise ValueError(f"seeds must be at most {MAX_SEED}, got {_short(part)}")
         if b < a:
-            raise ValueError(f"seed range {part!r} is reversed (write '{b}-{a}')")
-        seeds.extend(range(a, b + 1))
-    dup = sorted({s for s in seeds if seeds.count(s) > 1})
-    if dup:
-        raise ValueError(f"seed {dup[0]} is given more than once in {text!r}")
+            raise ValueError(f"seed range {_short(part)} is reversed (write '{b}-{a}')")
+        count += b - a + 1
+        if count > max_count:
+            raise ValueError(f"at most {max_count:,} seeds allowed, got {_short(text)}")
+        parts.append((part, a, b))
+    seeds: list[int] = []
+    seen: set[int] = set()
+    for part, a, b in parts:
+        for s in range(a, b + 1):
+            if s in seen:
+                raise ValueError(f"seed {s} is given more than once in {_short(text)}")
+            seen.add(s)
+            seeds.append(s)
     return seeds
+
+
+def _short(text: object, n: int = 60) -> str:
+    """``repr(text)``, cut to about ``n`` characters (a 100 kB argument never makes a long message)."""
+    r = repr(text)
+    return r if len(r) <= n else r[: n - 5] + "...'" + f" ({len(str(text)):,} characters)"
 
 
 def parse_controllers(names: str | Sequence[str]) -> list[str]:
@@ -515,7 +541,8 @@ class ComparisonResult:
         summary: :func:`summarize` of them.
         markdown: the text of ``results.md``.
         files: name -> written path.
-        trajectories: controller -> run label -> trajectory.
+        trajectories: controller -> run label -> trajectory (only the first run's beyond
+            :data:`KEEP_TRAJECTORIES` runs).
     """
 
     metrics: list[dict]
@@ -523,6 +550,49 @@ class ComparisonResult:
     markdown: str
     files: dict[str, Path]
     trajectories: dict[str, dict[str, Trajectory]] = field(default_factory=dict, repr=False)
+
+
+def check_comparison(controllers: str | Sequence[str], seeds: str | Sequence[int], *,
+                     start: Literal["random", "fixed", "both"] = "random", steps: int | None = None,
+                     workers: int = 1, options: CompareOptions = CompareOptions(), ppo_timesteps: int = 50_000
+                     ) -> tuple[list[str], list[RunSpec]]:
+    """Validate the arguments of :func:`run_comparison` without running anything.
+
+    Returns:
+        The controller names (with ``sldmpc-deployed`` and ``sldmpc-shielded`` added when
+        ``options.sldmpc_policy`` is set) and the runs.
+
+    Raises:
+        ValueError: bad names, seeds, steps, workers, budget, missing model files, or more than
+            :data:`baselines.limits.MAX_RUNS` runs.
+    """
+    names = parse_controllers(controllers)
+    if options.sldmpc_policy is not None:
+        # the frozen policy alone and behind its shield, reported separately
+        for extra in ("sldmpc-deployed", "sldmpc-shielded"):
+            if extra not in names:
+                names.insert(names.index("sldmpc") + 1 if "sldmpc" in names else 0, extra)
+    seed_list = parse_seeds(seeds) if isinstance(seeds, str) else [int(s) for s in seeds]
+    if any(s < 0 for s in seed_list):
+        raise ValueError(f"seeds must be non-negative, got {_short(seed_list)}")
+    runs = make_runs(seed_list, start)
+    if len(runs) * len(names) > MAX_RUNS:
+        raise ValueError(f"{len(names)} controllers x {len(runs)} runs = {len(runs) * len(names):,} runs; at most "
+                         f"{MAX_RUNS:,} allowed in one comparison (split the seeds)")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    for needs in ("sldmpc-deployed", "sldmpc-shielded"):
+        if needs in names and options.sldmpc_policy is None:
+            raise ValueError(f"controller {needs!r} needs an SL-DMPC policy file (--sldmpc-policy)")
+    for f in (options.sldmpc_policy, options.ppo_model):
+        if f is not None and not Path(f).is_file():
+            raise ValueError(f"model file {str(f)!r} does not exist")
+    if "ppo" in names and options.ppo_model is None and (
+            isinstance(ppo_timesteps, bool) or not isinstance(ppo_timesteps, int) or ppo_timesteps < 1):
+        raise ValueError(f"ppo_timesteps must be a positive integer, got {ppo_timesteps!r}")
+    return names, runs
 
 
 def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLLERS,
@@ -554,29 +624,8 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
     Raises:
         ValueError: bad names, seeds, steps, workers or missing model files (before anything is run).
     """
-    names = parse_controllers(controllers)
-    if options.sldmpc_policy is not None:
-        # the frozen policy alone and behind its shield, reported separately
-        for extra in ("sldmpc-deployed", "sldmpc-shielded"):
-            if extra not in names:
-                names.insert(names.index("sldmpc") + 1 if "sldmpc" in names else 0, extra)
-    seed_list = parse_seeds(seeds) if isinstance(seeds, str) else [int(s) for s in seeds]
-    if any(s < 0 for s in seed_list):
-        raise ValueError(f"seeds must be non-negative, got {seed_list}")
-    runs = make_runs(seed_list, start)
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    for needs in ("sldmpc-deployed", "sldmpc-shielded"):
-        if needs in names and options.sldmpc_policy is None:
-            raise ValueError(f"controller {needs!r} needs an SL-DMPC policy file (--sldmpc-policy)")
-    for f in (options.sldmpc_policy, options.ppo_model):
-        if f is not None and not Path(f).is_file():
-            raise ValueError(f"model file {str(f)!r} does not exist")
-    if "ppo" in names and options.ppo_model is None and (
-            isinstance(ppo_timesteps, bool) or not isinstance(ppo_timesteps, int) or ppo_timesteps < 1):
-        raise ValueError(f"ppo_timesteps must be a positive integer, got {ppo_timesteps!r}")
+    names, runs = check_comparison(controllers, seeds, start=start, steps=steps, workers=workers, options=options,
+                                   ppo_timesteps=ppo_timesteps)
     scn = formation_env.load_scenario(scenario)
     out = report.prepare_out_dir(out, "out")
     _torch_single_thread()
@@ -612,8 +661,12 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
     t_start = time.perf_counter()
     csv_path = out / "results.csv"
 
+    first = runs[0].label
+    keep_all = len(tasks) <= KEEP_TRAJECTORIES
+
     def finished(i: int, res) -> None:
-        results[i] = res
+        # a large comparison holds only the first run's trajectories (the plot's); the rest are on disk
+        results[i] = res if keep_all or tasks[i][2].label == first else (res[0], None)
         # partial results (finished runs, task order) so a stopped comparison keeps what it did
         _write_csv(csv_path, [_csv_row(r[0]) for r in results if r is not None])
         if bar is not None:
@@ -629,7 +682,8 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
     metrics = [r[0] for r in results]
     trajs: dict[str, dict[str, Trajectory]] = {}
     for (met, tr), t in zip(results, tasks):
-        trajs.setdefault(t[1], {})[t[2].label] = tr
+        if tr is not None:
+            trajs.setdefault(t[1], {})[t[2].label] = tr
     summary = summarize(metrics)
     probe = make_env(scn, random_start=runs[0].random_start)
     model = probe.model
@@ -659,7 +713,6 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
     _write_csv(files["results.csv"], [_csv_row(m) for m in metrics])
     report.write_text(files["results.md"], md + "\n")
     from formation_env.plotting import plot_compare_trajectories
-    first = runs[0].label
     report.atomic_write(files["compare_trajectories.png"],
                         lambda tmp: plot_compare_trajectories({n: trajs[n][first] for n in names}, model, tmp))
     _plot_bars(summary, files["compare_bars.png"], f"{model.scenario_name}: {len(runs)} runs per controller")

@@ -11,6 +11,8 @@ through the one episode runner. Outputs in ``out``:
 * ``results.md``: success rate, collisions, violations and halts per controller, and the success rate per
   controller and family feature (reference kind, formation size, obstacle count, imperfections).
 * ``sweep_success.png``: success rate per controller and reference kind.
+* ``status.json``: ``running`` (with the process id and a heartbeat), then ``complete``, ``interrupted``
+  (Ctrl-C: results.csv keeps the finished runs) or ``failed`` (:class:`formation_env.report.RunStatus`).
 * ``<controller>/<family>_<seed>/metrics.json``: each run's metrics.
 """
 
@@ -28,9 +30,10 @@ from formation_env import families, report
 from formation_env.runner import run_episode
 
 from .backends import LocalBackend
-from .compare import CompareOptions, _csv_row, _write_csv, controller_options
+from .compare import CompareOptions, _csv_row, _write_csv, controller_options, parse_controllers
+from .limits import MAX_RUNS
 
-__all__ = ["HALT_THRESHOLD_M", "SweepResult", "is_timing_column", "run_sweep"]
+__all__ = ["HALT_THRESHOLD_M", "SweepResult", "check_sweep", "is_timing_column", "run_sweep"]
 
 HALT_THRESHOLD_M = 1.0
 """A run with final eps_p above this and no collision counts as a halt."""
@@ -127,23 +130,46 @@ def _plot(rows: list[dict], names: list[str], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def check_sweep(family: str, seeds: Sequence[int], controllers: Sequence[str]) -> tuple[list[int], list[str]]:
+    """Validate the arguments of :func:`run_sweep` without running anything; returns the seeds and names.
+
+    Raises:
+        ValueError: unknown family, empty seeds or controllers, more than :data:`baselines.limits.MAX_RUNS`
+            runs, or a family that cannot generate its first scenario.
+    """
+    if family not in families.FAMILIES:
+        raise ValueError(f"unknown family {family!r}; families are {', '.join(families.FAMILIES)}")
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("a sweep needs at least one seed")
+    names = parse_controllers(controllers)
+    if len(seeds) * len(names) > MAX_RUNS:
+        raise ValueError(f"{len(names)} controllers x {len(seeds)} scenarios = {len(seeds) * len(names):,} runs; at "
+                         f"most {MAX_RUNS:,} allowed in one sweep (split the seeds)")
+    for s in seeds[:1]:
+        families.generate(family, s)          # a generator error before any worker starts
+    return seeds, names
+
+
 def run_sweep(family: str, seeds: Sequence[int], controllers: Sequence[str], out: str | Path, *,
               backend=None, steps: int | None = None, options: CompareOptions = CompareOptions(),
               progress: bool = False) -> SweepResult:
     """Run ``controllers`` on the scenarios ``seeds`` of ``family`` and write the files of the module docstring.
 
     Raises:
-        ValueError: unknown family, empty seeds or controllers.
+        ValueError: unknown family, empty seeds or controllers, more than
+            :data:`baselines.limits.MAX_RUNS` runs.
     """
-    if family not in families.FAMILIES:
-        raise ValueError(f"unknown family {family!r}; families are {', '.join(families.FAMILIES)}")
-    seeds, names = [int(s) for s in seeds], list(controllers)
-    if not seeds or not names:
-        raise ValueError("a sweep needs at least one seed and one controller")
-    for s in seeds[:1]:
-        families.generate(family, s)          # a generator error before any worker starts
+    seeds, names = check_sweep(family, seeds, controllers)
     out = report.prepare_out_dir(out)
     backend = backend or LocalBackend(1)
+    with report.RunStatus(out, command="sweep", family=family, controllers=", ".join(names)):
+        return _sweep(family, seeds, names, out, backend, steps, options, progress)
+
+
+def _sweep(family: str, seeds: list[int], names: list[str], out: Path, backend, steps: int | None,
+           options: CompareOptions, progress: bool) -> SweepResult:
+    """The body of :func:`run_sweep` after validation: the runs (results.csv as they finish), then the tables."""
     tasks = [(family, s, n, steps, str(out), options) for s in seeds for n in names]
     rows: list[dict | None] = [None] * len(tasks)
     csv_path = out / "results.csv"

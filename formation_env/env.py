@@ -334,6 +334,7 @@ class FormationEnv(ParallelEnv):
         cell = max(d_min, 1e-6)
         grid: dict[tuple[int, int], list[int]] = {}
         for i in range(m):  # sequential rejection: each robot is redrawn against those already placed
+            by_obstacle: dict[int, int] = {}     # rejections per obstacle, for the error message
             for _ in range(ic.max_tries):
                 dx = ic.lag + self._rng.uniform(-ic.lag_spread, ic.lag_spread)
                 dy = self._rng.uniform(-ic.lateral_spread, ic.lateral_spread)
@@ -345,17 +346,27 @@ class FormationEnv(ParallelEnv):
                             for j in grid.get((a, b), ())]
                     if near and np.min(np.hypot(*(out[near, :2] - p).T)) < d_min:
                         continue
-                if len(obst) and np.min(np.hypot(*(obst - p).T)) < ic.min_obstacle_distance:
-                    continue
+                if len(obst):
+                    dist = np.hypot(*(obst - p).T)
+                    k = int(np.argmin(dist))
+                    if dist[k] < ic.min_obstacle_distance:
+                        by_obstacle[k] = by_obstacle.get(k, 0) + 1
+                        continue
                 th = qr[2] + self._rng.uniform(-ic.heading_spread, ic.heading_spread)
                 out[i] = (p[0], p[1], wrap_angle(th), self._rng.uniform(*ic.speed_range))
                 grid.setdefault((gx, gy), []).append(i)
                 break
             else:
+                blame = ""
+                if by_obstacle:
+                    k, n = max(by_obstacle.items(), key=lambda kv: kv[1])
+                    blame = f"; {n} draws were too close to obstacles[{k}] at {tuple(obst[k].round(3).tolist())}"
+                robots = ic.max_tries - sum(by_obstacle.values())
+                blame += f"; {robots} too close to robots already placed" if robots else ""
                 raise ScenarioError(
                     f"scenario field 'initial': could not place robot_{i + 1} in {ic.max_tries} draws "
                     f"(min_robot_distance={ic.min_robot_distance}, min_obstacle_distance="
-                    f"{ic.min_obstacle_distance}); widen the spreads or lower the thresholds")
+                    f"{ic.min_obstacle_distance}{blame}); widen the spreads or lower the thresholds")
         return out
 
     def _actions_to_array(self, actions: dict) -> np.ndarray:

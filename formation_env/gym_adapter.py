@@ -45,9 +45,10 @@ class CentralizedFormationEnv(gymnasium.Env):
     | 2i | longitudinal acceleration a of robot i+1 | m/s² | ±3 |
     | 2i + 1 | yaw rate ω of robot i+1 | rad/s | ±3 |
 
-    Out-of-range values are clipped. A NaN/inf entry raises ``ValueError`` naming the robot; an action with
-    other than 2 M entries, or one that is not real numbers (bool, complex, str, datetime, object, beyond
-    the float range), raises ``ValueError`` naming ``action``; the state is unchanged.
+    Out-of-range values are clipped. A NaN/inf entry raises ``ValueError`` naming the robot; an action of
+    any shape but ``(2 M,)`` (also ``(M, 2)`` or ``(2, M)``: never reshaped), or one that is not real numbers
+    (bool, complex, str, datetime, object, beyond the float range), raises ``ValueError`` naming ``action``
+    and the expected shape; the state is unchanged.
 
     ## Observation Space
 
@@ -153,9 +154,10 @@ class CentralizedFormationEnv(gymnasium.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the joint action (2 M,): joint observation, summed reward, terminated, truncated, info."""
         u = real_array(action, "action")
-        if u.size != 2 * len(self.agents):
-            raise ValueError(f"action must have shape ({2 * len(self.agents)},) = (a, omega) per robot, "
-                             f"got {u.shape}")
+        if u.shape != self.action_space.shape:
+            # only the documented shape: a (2, M) or (M, 2) array would be reinterpreted by a reshape
+            raise ValueError(f"action must have shape {self.action_space.shape} = (a, omega) per robot, "
+                             f"[a_1, omega_1, a_2, omega_2, ...], got {u.shape}")
         u = u.reshape(self._act_shape)
         obs, rewards, terms, truncs, infos = self._inner.step(dict(zip(self.agents, u)))
         # the RL view gives every robot the team reward; the physical view sums the robots' rewards

@@ -190,7 +190,13 @@ def build(name: str, env, options: Mapping[str, Any] | None = None, *,
     if policy is not None:
         if spec.policy == "none":
             raise ControllerError(f"controller {name!r} takes no policy file")
-        if not Path(policy).is_file():
+        try:
+            is_dir, is_file = Path(policy).is_dir(), Path(policy).is_file()
+        except (OSError, ValueError):          # a name too long for the file system, a NUL byte
+            is_dir = is_file = False
+        if is_dir:
+            raise ControllerError(f"policy file {str(policy)!r} is a directory, not a file")
+        if not is_file:
             raise ControllerError(f"policy file {str(policy)!r} does not exist")
         opts["policy"] = Path(policy)
     opts["mode"] = spec.resolve_mode(opts.get("mode"), policy is not None)

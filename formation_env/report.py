@@ -5,8 +5,9 @@
   suffix, so format detection by extension still works), which is then renamed into place: a reader or an
   interrupted run never sees a half-written file.
 * :func:`prepare_out_dir`: creates an output folder and checks that it is writable, before any work.
-* :class:`RunStatus`: ``status.json`` in a run folder: ``"running"`` at the start, then ``"complete"``,
-  ``"interrupted"`` (Ctrl-C) or ``"failed"``.
+* :class:`RunStatus`: ``status.json`` in a run folder: ``"running"`` (process id, heartbeat) at the start, then
+  ``"complete"``, ``"interrupted"`` (Ctrl-C) or ``"failed"``; :func:`read_status` tells a dead ``running`` run
+  (killed) from a live one, and :func:`remove_temporaries` cleans what a killed writer left.
 * :func:`write_episode_files`: ``metrics.json``, ``trajectory.npz``, ``trajectories.png``, ``errors.png``,
   ``rollout.gif`` of one episode. :func:`summary`: a few human-readable lines of its metrics.
 """
@@ -18,12 +19,16 @@ import datetime
 import json
 import math
 import os
+import re
 import secrets
+import socket
+import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-__all__ = ["GIF_SPEEDUP", "MAX_GIF_FRAMES", "OutputError", "RunStatus", "atomic_paths", "atomic_write",
-           "gif_every", "prepare_out_dir", "summary", "write_episode_files", "write_json", "write_text"]
+__all__ = ["GIF_SPEEDUP", "HEARTBEAT_S", "MAX_GIF_FRAMES", "OutputError", "RunStatus", "STALE_AFTER_S",
+           "atomic_paths", "atomic_write", "clean_message", "gif_every", "prepare_out_dir", "read_status",
+           "remove_temporaries", "summary", "write_episode_files", "write_json", "write_text"]
 
 MAX_GIF_FRAMES = 300
 """The GIF keeps at most this many frames; longer episodes keep every n-th step."""
@@ -89,48 +94,180 @@ def prepare_out_dir(path: str | os.PathLike | None, what: str = "--out") -> Path
     """
     if path is None or str(path).strip() == "":
         raise OutputError(f"{what} must name a folder, got {'' if path is None else str(path)!r}")
+    shown = clean_message(path)
+    shown = repr(shown if len(shown) <= 80 else shown[:70] + "...")
+    if "\0" in str(path):
+        raise OutputError(f"{what} {shown} is not a valid path (it contains a NUL character)")
     out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"{what} {str(path)!r} exists and is not a directory")
     try:
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"{what} {shown} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test-{secrets.token_hex(4)}"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as err:
-        raise OutputError(f"{what} {str(path)!r} is not writable ({err.strerror or err})") from None
+        raise OutputError(f"{what} {shown} is not writable ({err.strerror or err})") from None
     return out
+
+
+HEARTBEAT_S = 10.0
+"""A running run rewrites the heartbeat time of its ``status.json`` this often [s]."""
+STALE_AFTER_S = 60.0
+"""A ``running`` status whose heartbeat is older than this [s] (or whose process is gone) was interrupted."""
+
+_ESCAPES = re.compile(r"\x1b\[[0-?]*[ -/]*[@-~]|\x1b\][^\x07\x1b]*(?:\x07|\x1b\\)?|\x1b[@-_]?|\x9b[0-?]*[ -/]*[@-~]")
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+_TEMPORARY = re.compile(r"\..+\.[0-9a-f]{8}\.tmp(\.[^/]*)?|\.write-test-[0-9a-f]{8}")
+
+
+def clean_message(text: object) -> str:
+    """``text`` as one printable line: terminal escapes (``\\x1b[1m``) and control characters removed,
+    whitespace runs (newlines included) collapsed to one space."""
+    return " ".join(_CONTROL.sub(" ", _ESCAPES.sub("", str(text))).split())
 
 
 class RunStatus:
     """``status.json`` of a run folder, as a context manager.
 
-    Writes ``{"status": "running", "started": ...}`` on entry and, on exit, ``"complete"``, ``"interrupted"``
-    (KeyboardInterrupt) or ``"failed"`` (any other exception, with its one-line message). Extra fields
-    (e.g. the command) are kept in every version.
+    Writes ``{"status": "running", "started": ..., "pid": ..., "host": ..., "heartbeat": ...}`` on entry,
+    refreshes ``heartbeat`` every :data:`HEARTBEAT_S` seconds from a background thread while the run lasts,
+    and on exit writes ``"complete"``, ``"interrupted"`` (KeyboardInterrupt) or ``"failed"`` (any other
+    exception, with its one-line message, terminal escapes removed). Extra fields (e.g. the command) are kept
+    in every version. A run killed outright (SIGKILL, power loss) leaves ``running``: :func:`read_status`
+    reports it as ``interrupted`` once its process is gone or its heartbeat is older than
+    :data:`STALE_AFTER_S`.
+
+    Entering also removes the temporary files an interrupted writer left in the folder (``.<name>.<tag>.tmp.<ext>``
+    of :func:`atomic_paths`, e.g. a half-encoded ``.rollout.1a2b3c4d.tmp.gif``), unless another live run
+    holds the folder.
     """
 
     FILE = "status.json"
 
     def __init__(self, folder: str | os.PathLike, **info: Any) -> None:
-        self.path = Path(folder) / self.FILE
+        self.folder = Path(folder)
+        self.path = self.folder / self.FILE
         self.info = {k: v for k, v in info.items() if v is not None}
         self.started = _now()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._final = False
 
     def _write(self, status: str, **more: Any) -> None:
-        write_json(self.path, {"status": status, "started": self.started, **self.info, **more})
+        with self._lock:
+            if self._final:
+                return
+            self._final = status != "running"
+            write_json(self.path, {"status": status, "started": self.started, "pid": os.getpid(),
+                                   "host": socket.gethostname(), "heartbeat": _now(), **self.info, **more})
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            try:
+                self._write("running")
+            except OSError:           # a full disk or a removed folder must not kill the run
+                pass
 
     def __enter__(self) -> "RunStatus":
+        previous = read_status(self.folder)
+        if previous is None or not previous.get("live") or previous.get("pid") == os.getpid():
+            remove_temporaries(self.folder)
         self._write("running")
+        self._thread = threading.Thread(target=self._beat, name="status-heartbeat", daemon=True)
+        self._thread.start()
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
         if exc_type is None:
             self._write("complete", finished=_now())
         elif issubclass(exc_type, KeyboardInterrupt):
             self._write("interrupted", finished=_now())
         else:
-            self._write("failed", finished=_now(), error=" ".join(str(exc).split()) or exc_type.__name__)
+            self._write("failed", finished=_now(), error=clean_message(exc) or exc_type.__name__)
+
+
+def remove_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files of :func:`atomic_paths` (and write probes) left in ``folder``; returns them."""
+    gone = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return gone
+    for p in entries:
+        if _TEMPORARY.fullmatch(p.name) and p.is_file():
+            try:
+                p.unlink()
+                gone.append(p)
+            except OSError:
+                pass
+    return gone
+
+
+def _process_alive(pid: Any) -> bool:
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True           # it exists (another user's), or we cannot tell: not proof of death
+    return True
+
+
+def read_status(folder: str | os.PathLike, now: datetime.datetime | None = None) -> dict | None:
+    """The ``status.json`` of ``folder`` (None if absent), with a stale ``running`` reported as ``interrupted``.
+
+    A ``running`` status is stale when it was written on this host by a process that no longer exists, or
+    when its heartbeat (``started`` for files written before heartbeats) is older than
+    :data:`STALE_AFTER_S`. The returned dict gains ``live`` (True only for a running run that is not stale)
+    and, for a stale one, ``"status": "interrupted"`` and ``"stale": <why>``; the file is not changed.
+    An unreadable or malformed file gives ``{"status": "unreadable", "error": ...}``.
+    """
+    path = Path(folder) / RunStatus.FILE
+    try:
+        raw = path.read_bytes()[:1_000_000]
+    except FileNotFoundError:
+        return None
+    except OSError as err:
+        return {"status": "unreadable", "error": clean_message(err.strerror or err), "live": False}
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:
+        return {"status": "unreadable", "error": f"not JSON ({clean_message(err)[:80]})", "live": False}
+    if not isinstance(data, dict):
+        return {"status": "unreadable", "error": f"a JSON {type(data).__name__}, not an object", "live": False}
+    data = dict(data)
+    data["live"] = False
+    if data.get("status") != "running":
+        return data
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    beat = _parse_time(data.get("heartbeat")) or _parse_time(data.get("started"))
+    age = None if beat is None else (now - beat).total_seconds()
+    same_host = data.get("host") == socket.gethostname()
+    if same_host and not _process_alive(data.get("pid")):
+        data.update(status="interrupted", stale=f"process {data.get('pid')} is gone")
+    elif age is None or age > STALE_AFTER_S:
+        data.update(status="interrupted", stale="no heartbeat" if age is None else
+                    f"last heartbeat {age:.0f} s ago (a running run beats every {HEARTBEAT_S:g} s)")
+    else:
+        data["live"] = True
+    return data
+
+
+def _parse_time(text: Any) -> datetime.datetime | None:
+    if not isinstance(text, str):
+        return None
+    try:
+        t = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        return None
+    return t if t.tzinfo is not None else t.replace(tzinfo=datetime.timezone.utc)
 
 
 def _now() -> str:

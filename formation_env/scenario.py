@@ -20,7 +20,7 @@ import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -109,6 +109,12 @@ def _show(value: Any) -> str:
     return _SHOW.repr(value)
 
 
+def _show_path(path: str | os.PathLike, limit: int = 300) -> str:
+    """``repr`` of a file name, cut to about ``limit`` characters."""
+    text = str(path)
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"... ({len(text):,} characters)"
+
+
 def _fail(path: str, msg: str) -> typing.NoReturn:
     raise ScenarioError(f"scenario field '{path}': {msg}")
 
@@ -161,7 +167,7 @@ def _integer(path: str, value: Any, lo: int, hi: int, unit: str = "") -> int:
 
 def _items(path: str, value: Any, max_len: int) -> None:
     """Check a sequence field (tuple, list or array) of at most ``max_len`` items."""
-    if not isinstance(value, (tuple, list, np.ndarray)):
+    if not isinstance(value, (tuple, list, np.ndarray)) or (isinstance(value, np.ndarray) and value.ndim == 0):
         _fail(path, f"must be an array, got {type(value).__name__} {_show(value)}")
     if len(value) > max_len:
         _fail(path, f"at most {max_len} entries allowed, got {len(value)}")
@@ -739,6 +745,8 @@ class Scenario:
             if len(self.initial.poses) != m:
                 _fail("initial.poses", f"must have one pose per robot ({m}), got {len(self.initial.poses)}")
             self._check_start(np.asarray(self.initial.poses, dtype=float))
+        elif self.obstacles:
+            self._check_random_start_area()
 
     def _check_start(self, poses: np.ndarray) -> None:
         """Reject a start inside an obstacle or with overlapping robots."""
@@ -762,6 +770,47 @@ class Scenario:
                 a, b = sorted((i, int(idx[i, 1])))
                 _fail(f"initial.poses[{a}]", f"robot_{a + 1} overlaps robot_{b + 1} at start "
                                              f"(distance {dist[i, 1]:.3f} m < {2 * r:.3f} m)")
+
+    def _check_random_start_area(self, grid: int = 7) -> None:
+        """Reject a random start whose area (``initial``'s rectangle around a robot's slot) lies entirely within
+        ``min_obstacle_distance`` of obstacle centres: the draws at reset could never place that robot.
+
+        Checked on a ``grid`` x ``grid`` lattice of the rectangle, and only for robots whose rectangle comes
+        within reach of an obstacle (a KD-tree query), so a 100,000-robot scenario is checked in milliseconds.
+        A rectangle blocked but for slivers between lattice points passes here; reset then says which obstacle
+        rejected the draws.
+        """
+        from scipy.spatial import cKDTree
+
+        ic, ref = self.initial, self.reference
+        reach = ic.min_obstacle_distance
+        if reach <= 0:
+            return
+        centers = np.array([o.center for o in self.obstacles], dtype=float)
+        c, s = math.cos(ref.start[2]), math.sin(ref.start[2])
+        rot = np.array([[c, -s], [s, c]])
+        slots = np.asarray(self.formation.offsets, dtype=float) + (ic.lag, 0.0)      # rectangle centres, leader frame
+        mid = np.asarray(ref.start[:2]) + slots @ rot.T
+        half = math.hypot(ic.lag_spread, ic.lateral_spread)
+        tree = cKDTree(centers)
+        near = np.flatnonzero(tree.query(mid, distance_upper_bound=half + reach)[0] <= half + reach)
+        if not len(near):
+            return
+        u = np.linspace(-1.0, 1.0, grid)
+        lattice = np.stack(np.meshgrid(u * ic.lag_spread, u * ic.lateral_spread), -1).reshape(-1, 2)   # (G², 2)
+        for start in range(0, len(near), 4096):                    # bounded memory for any M
+            rows = near[start:start + 4096]
+            pts = (slots[rows, None, :] + lattice[None]) @ rot.T + np.asarray(ref.start[:2])   # (n, G², 2)
+            dist, which = tree.query(pts.reshape(-1, 2))
+            blocked = (dist < reach).reshape(len(rows), -1).all(axis=1)
+            if blocked.any():
+                i = int(rows[np.argmax(blocked)])
+                ks = sorted(set(which.reshape(len(rows), -1)[np.argmax(blocked)].tolist()))
+                names = ", ".join(f"obstacles[{k}] at {tuple(round(x, 3) for x in centers[k])}" for k in ks[:3])
+                _fail("obstacles" if len(ks) > 1 else f"obstacles[{ks[0]}]",
+                      f"blocks the random start area of robot_{i + 1}: every start there is closer than "
+                      f"initial.min_obstacle_distance = {reach:g} m to {names}; move the obstacle, or shrink "
+                      "initial.min_obstacle_distance or move the start (initial.lag, reference.start)")
 
     @property
     def num_robots(self) -> int:
@@ -807,7 +856,8 @@ class Scenario:
 def _obstacle_dict(o: Any, path: str = "obstacles") -> dict:
     if isinstance(o, dict):
         return o
-    if isinstance(o, (tuple, list, np.ndarray)) and len(o) == 3:
+    if isinstance(o, (tuple, list, np.ndarray)) and not (isinstance(o, np.ndarray) and o.ndim == 0) \
+            and len(o) == 3:
         return {"center": [o[0], o[1]], "radius": o[2]}
     _fail(path, f"expected (x, y, radius) or a table, got {type(o).__name__} {_show(o)}")
 
@@ -980,6 +1030,9 @@ def _expand_formation(f: dict) -> dict:
     ``pinning``. Everything is built as arrays: O(M + E).
     """
     f = dict(f)
+    if not any(key in f for key in ("graph", "adjacency", "edges")):
+        _fail("formation.graph", "missing: give 'graph' (a named graph: " + ", ".join(map(repr, GRAPH_KINDS))
+              + "), 'adjacency' (dense) or 'edges' (edge list)")
     graph = f.pop("graph", None)
     columns = f.pop("columns", None)
     k = f.pop("k", None)
@@ -1133,6 +1186,11 @@ def column_offsets(m: int, lateral: float = 2.0, longitudinal: float = 1.0, colu
     return out
 
 
+_PART_TYPES = {"reference": Reference, "initial": InitialCondition, "limits": Limits, "cost": Cost,
+               "safety": Safety, "imperfections": Imperfections}
+"""The nested parts of a :class:`Scenario`, each given to :func:`make_scenario` as an instance or a dict."""
+
+
 def make_scenario(
     num_robots: int = 8,
     *,
@@ -1181,7 +1239,8 @@ def make_scenario(
         edges, pin = column_edges(num_robots, graph, columns, path="graph")
     obst = [_obstacle_dict(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)]
     for i, o in enumerate(path_obstacles):
-        if not isinstance(o, (tuple, list, np.ndarray)) or len(o) != 3:
+        if not isinstance(o, (tuple, list, np.ndarray)) or (isinstance(o, np.ndarray) and o.ndim != 1) \
+                or len(o) != 3:
             _fail(f"path_obstacles[{i}]", f"expected (along, lateral, radius), got {_show(o)}")
         obst.append({"along": o[0], "lateral": o[1], "radius": o[2]})
     data: dict[str, Any] = {
@@ -1193,12 +1252,25 @@ def make_scenario(
     if formation_reference is not None:
         data["formation"]["reference"] = formation_reference
     if reference is not None:
-        data["reference"] = to_dict(reference) if dataclasses.is_dataclass(reference) else dict(reference)
+        data["reference"] = _part("reference", reference, Reference)
     if initial is not None:
-        data["initial"] = to_dict(initial) if dataclasses.is_dataclass(initial) else dict(initial)
-    for k, v in overrides.items():
-        data[k] = to_dict(v) if dataclasses.is_dataclass(v) else v
+        data["initial"] = _part("initial", initial, InitialCondition)
+    for key, v in overrides.items():
+        if key == "formation":
+            _fail("formation", "is built by make_scenario (from num_robots, graph, columns, spacings); "
+                               "use Scenario.replace(formation=...) on its result")
+        cls = _PART_TYPES.get(key)
+        data[key] = _part(key, v, cls) if cls is not None else to_dict(v) if dataclasses.is_dataclass(v) else v
     return from_dict(data)
+
+
+def _part(path: str, value: Any, cls: type) -> dict:
+    """A nested part given to :func:`make_scenario`: an instance of ``cls`` or a dict of its fields."""
+    if isinstance(value, cls):
+        return to_dict(value)
+    if isinstance(value, Mapping):
+        return dict(value)
+    _fail(path, f"must be a {cls.__name__} or a dict of its fields, got {type(value).__name__} {_show(value)}")
 
 
 def builtin_scenarios() -> list[str]:
@@ -1221,34 +1293,41 @@ def load_scenario(path_or_name: str | Path | Scenario) -> Scenario:
     if "\0" in str(path_or_name):
         raise ScenarioError(f"unknown scenario {_show(str(path_or_name))}: the name contains a NUL character")
     text_path = Path(path_or_name)
-    if text_path.suffix != ".toml" and not text_path.exists():
-        builtin = SCENARIO_DIR / f"{path_or_name}.toml"
-        if not builtin.exists():
-            raise ScenarioError(
-                f"unknown scenario {str(path_or_name)!r}: not a built-in ({', '.join(builtin_scenarios())}) "
-                "and not an existing .toml file")
-        text_path = builtin
-    if not text_path.exists():
-        raise ScenarioError(f"scenario file {str(text_path)!r} does not exist")
-    if not text_path.is_file():
-        raise ScenarioError(f"scenario file {str(text_path)!r} is not a regular file")
+    shown = _show_path(path_or_name)
+    try:
+        exists = text_path.exists()
+        if text_path.suffix != ".toml" and not exists:
+            builtin = SCENARIO_DIR / f"{path_or_name}.toml"
+            if "/" in str(path_or_name) or not builtin.exists():
+                raise ScenarioError(
+                    f"unknown scenario {shown}: not a built-in ({', '.join(builtin_scenarios())}) "
+                    "and not an existing .toml file")
+            text_path, exists = builtin, True
+        is_file = exists and text_path.is_file()
+    except OSError as err:            # e.g. a name longer than the file system allows
+        raise ScenarioError(f"scenario file {shown} cannot be read: {err.strerror or err}") from None
+    if not exists:
+        raise ScenarioError(f"scenario file {shown} does not exist")
+    if not is_file:
+        raise ScenarioError(f"scenario file {shown} is not a regular file")
+    shown = _show_path(text_path)
     try:
         with open(text_path, "rb") as fh:
             raw = fh.read(MAX_FILE_BYTES + 1)
     except OSError as err:
-        raise ScenarioError(f"scenario file {str(text_path)!r} cannot be read: {err.strerror or err}") from None
+        raise ScenarioError(f"scenario file {shown} cannot be read: {err.strerror or err}") from None
     if len(raw) > MAX_FILE_BYTES:
-        raise ScenarioError(f"scenario file {str(text_path)!r} is larger than {MAX_FILE_BYTES // 2**20} MiB")
+        raise ScenarioError(f"scenario file {shown} is larger than {MAX_FILE_BYTES // 2**20} MiB")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
-        raise ScenarioError(f"scenario file {str(text_path)!r} is not UTF-8 text (byte {err.start})") from None
+        raise ScenarioError(f"scenario file {shown} is not UTF-8 text (byte {err.start})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"scenario file {str(text_path)!r} is not valid TOML: {err}") from None
+        raise ScenarioError(f"scenario file {shown} is not valid TOML: {err}") from None
     except RecursionError:
-        raise ScenarioError(f"scenario file {str(text_path)!r} is nested too deeply") from None
+        raise ScenarioError(f"scenario file {shown} is nested too deeply") from None
     if "name" not in data:
         data["name"] = text_path.stem
     return from_dict(data)

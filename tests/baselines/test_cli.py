@@ -125,9 +125,11 @@ def test_lqr_rejects_a_policy(tmp_path, capsys):
 
 
 def test_bare_command_prints_usage_and_version_works(capsys):
-    assert cli.main([]) == 2                                   # intentionally changed: usage, not an error line
-    out = capsys.readouterr().out
-    assert out.startswith("usage: sldmpc") and "train-ppo" in out and "compare" in out
+    assert cli.main([]) == 2                  # the argparse convention: usage and the error on stderr
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith("usage: sldmpc")
+    assert captured.err.splitlines()[-1].startswith("sldmpc: error: a command is required")
+    assert "train-ppo" in captured.err and "compare" in captured.err
     assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out.startswith("sldmpc 0.")
     assert cli.main(["run", "--help"]) == 0
@@ -205,11 +207,16 @@ def test_run_sldmpc_modes_and_policy(tmp_path, capsys, fake_sldmpc):
     np.savez(pol, x=np.zeros(1))
     assert cli.main(base + ["--policy", str(pol), "--out", str(tmp_path / "b")]) == 0
     assert cli.main(base + ["--policy", str(pol), "--mode", "online", "--out", str(tmp_path / "c")]) == 0
-    assert cli.main(base + ["--mode", "offline", "--out", str(tmp_path / "d")]) == 0
+    # offline without a policy would run the untrained initial policy: refused, pointing at sldmpc-u0
+    capsys.readouterr()
+    assert cli.main(base + ["--mode", "offline", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pass --policy" in err[0] and "sldmpc-u0" in err[0] and not (tmp_path / "d").exists()
+    # each policy is loaded once to check it before the run folder exists, then once by the run
     assert fake_sldmpc == [("from_env", "FakeConfig", "online"), ("load", str(pol), "offline"),
-                           ("load", str(pol), "online"), ("from_env", "FakeConfig", "offline")]
-    modes = [json.loads((tmp_path / d / "metrics.json").read_text())["mode"] for d in "abcd"]
-    assert modes == ["online", "offline", "online", "offline"]
+                           ("load", str(pol), "offline"), ("load", str(pol), "online"), ("load", str(pol), "online")]
+    modes = [json.loads((tmp_path / d / "metrics.json").read_text())["mode"] for d in "abc"]
+    assert modes == ["online", "offline", "online"]
     assert json.loads((tmp_path / "b" / "metrics.json").read_text())["run"]["policy"] == str(pol)
 
 
