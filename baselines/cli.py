@@ -76,7 +76,8 @@ def _parse_number(text: str, kind: type, minimum: float, what: str, maximum: flo
     if not (math.isfinite(value) and value >= minimum):
         raise argparse.ArgumentTypeError(f"must be {what}, got {shown!r}")
     if value > maximum:
-        raise argparse.ArgumentTypeError(f"must be at most {maximum:,g}, got {shown!r}")
+        bound = f"{maximum:,}" if isinstance(maximum, int) else f"{maximum:g}"
+        raise argparse.ArgumentTypeError(f"must be at most {bound}, got {shown!r}")
     return value
 
 
@@ -567,8 +568,8 @@ def _cmd_status(args: argparse.Namespace) -> int:
     for root in args.dirs:
         base = Path(root)
         try:
-            is_dir = base.is_dir()
-        except OSError:
+            is_dir = bool(root) and base.is_dir()
+        except (OSError, ValueError):
             is_dir = False
         if not is_dir:
             raise UsageError(f"{report.clean_message(root)[:80]!r} is not a directory")

@@ -673,10 +673,12 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
             bar.update(1)
 
     # the local default is the same process pool as --backend local (single-threaded workers, retried runs)
-    for i, res in (backend or LocalBackend(workers)).map(_run_task, tasks):
-        finished(i, res)
-    if bar is not None:
-        bar.close()
+    try:
+        for i, res in (backend or LocalBackend(workers)).map(_run_task, tasks):
+            finished(i, res)
+    finally:                  # also on Ctrl-C: the bar's line ends before the command's last message
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - t_start
 
     metrics = [r[0] for r in results]

@@ -178,14 +178,16 @@ def _sweep(family: str, seeds: list[int], names: list[str], out: Path, backend, 
         from tqdm.auto import tqdm
         bar = tqdm(total=len(tasks), desc=f"sweep {family}", unit="run")
     t0 = time.perf_counter()
-    for i, row in backend.map(_sweep_task, tasks):
-        rows[i] = row
-        _write_csv(csv_path, [r for r in rows if r is not None])       # partial results, in task order
+    try:
+        for i, row in backend.map(_sweep_task, tasks):
+            rows[i] = row
+            _write_csv(csv_path, [r for r in rows if r is not None])       # partial results, in task order
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"{row['controller']} {family}_{row['seed']}")
+    finally:                  # also on Ctrl-C: the bar's line ends before the command's last message
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"{row['controller']} {family}_{row['seed']}")
-    if bar is not None:
-        bar.close()
+            bar.close()
     done = [r for r in rows if r is not None]
     info = {"controllers": ", ".join(names), "backend": backend.describe(),
             "episodes": "whole" if steps is None else f"cut at {steps} steps (halts then mean little)",

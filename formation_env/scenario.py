@@ -806,7 +806,7 @@ class Scenario:
             if blocked.any():
                 i = int(rows[np.argmax(blocked)])
                 ks = sorted(set(which.reshape(len(rows), -1)[np.argmax(blocked)].tolist()))
-                names = ", ".join(f"obstacles[{k}] at {tuple(round(x, 3) for x in centers[k])}" for k in ks[:3])
+                names = ", ".join(f"obstacles[{k}] at {tuple(round(float(x), 3) for x in centers[k])}" for k in ks[:3])
                 _fail("obstacles" if len(ks) > 1 else f"obstacles[{ks[0]}]",
                       f"blocks the random start area of robot_{i + 1}: every start there is closer than "
                       f"initial.min_obstacle_distance = {reach:g} m to {names}; move the obstacle, or shrink "
@@ -1270,7 +1270,7 @@ def _part(path: str, value: Any, cls: type) -> dict:
         return to_dict(value)
     if isinstance(value, Mapping):
         return dict(value)
-    _fail(path, f"must be a {cls.__name__} or a dict of its fields, got {type(value).__name__} {_show(value)}")
+    _fail(path, f"must be {cls.__name__}(...) or a dict of its fields, got {type(value).__name__} {_show(value)}")
 
 
 def builtin_scenarios() -> list[str]:
