@@ -185,3 +185,20 @@ def test_cli_run_and_compare_give_one_line(saved, tmp_path, capsys, case):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("sldmpc: error: cannot load PPO model"), err
+
+
+def test_torch_unpickling_message_loses_its_terminal_escapes(saved, tmp_path):
+    """torch's weights-only refusal carries ``\\x1b[1m``; the command line's error line and status.json drop it."""
+    from baselines.cli import _one_line
+    from formation_env import report
+
+    bad = rezip(saved, tmp_path / "bad.zip", **{"policy.pth": _pth(_Touch(tmp_path / "pwned"))})
+    with pytest.raises(ValueError) as err:
+        load_policy(bad, FormationEnv(_scenario()).model)
+    line = _one_line(err.value)
+    assert "\x1b[1m" in str(err.value)                   # the case is real: the loader passes torch's text on
+    assert "Weights only load failed" in line and "\x1b" not in line and line.isprintable()
+    with pytest.raises(ValueError):
+        with report.RunStatus(tmp_path):
+            raise err.value
+    assert "\x1b" not in (tmp_path / "status.json").read_text(encoding="utf-8")

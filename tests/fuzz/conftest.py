@@ -1,8 +1,10 @@
 """Hypothesis profiles of the fuzz suite.
 
 ``ci`` (the default) is derandomised (a fixed seed derived from each test), keeps no example database, bounds
-the examples per test and gives each example a deadline, so the whole suite is reproducible and runs in about
-12 s on 2 cores (measured 11.6 s). ``HYPOTHESIS_PROFILE=deep`` runs many more random examples for a longer local search.
+the examples per test and gives each example a deadline, so the whole suite is reproducible. The suite (files,
+scenarios, env, the command line, make_scenario, the RL APIs, interrupted runs; 19 tests) takes about 32 s of
+CPU (measured: 32.3 s user, 69 s wall on 2 cores shared with a load average of 8). ``HYPOTHESIS_PROFILE=deep``
+runs many more random examples for a longer local search.
 """
 
 from __future__ import annotations

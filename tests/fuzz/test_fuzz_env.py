@@ -135,6 +135,9 @@ joint = st.one_of(
     st.lists(st.floats(-5, 5), min_size=6, max_size=6).flatmap(
         lambda xs: st.sampled_from(["float32", "int16", "bool", "complex64", "U4", "O"]).map(
             lambda d: _as_array(xs, d))),
+    # six entries in another shape: refused, never reshaped
+    st.lists(st.floats(-5, 5), min_size=6, max_size=6).flatmap(
+        lambda xs: st.sampled_from([(3, 2), (2, 3), (6, 1), (1, 6)]).map(lambda s: np.array(xs).reshape(s))),
 )
 
 
@@ -149,5 +152,5 @@ def test_adapter_step(action):
         np.testing.assert_array_equal(ADAPTER.parallel_env.state(), state)
         return
     arr = np.asarray(action)
-    assert arr.dtype.kind in "fiu" and arr.size == 6 and np.isfinite(arr.astype(float)).all()
+    assert arr.dtype.kind in "fiu" and arr.shape == (6,) and np.isfinite(arr.astype(float)).all()
     assert np.isfinite(obs).all() and np.isfinite(rew)
