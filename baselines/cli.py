@@ -181,6 +181,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                  "or pass --video gif")
         files.append(video)
     scn = _load_scenario(args.scenario, random_start=args.start == "random")  # fail fast, before --out exists
+    _check_episode_size(scn, args.steps)
+    _probe_start(scn, args.start == "random", args.seed)
     if policy is not None:
         # a bad policy file is one line now, not a failed run folder later
         env = formation_env.parallel_env(scn)
@@ -208,6 +210,32 @@ def _load_scenario(name: str, random_start: bool = False):
     if random_start and scn.initial.kind != "random":
         scn.replace(**start_overrides(True))
     return scn
+
+
+def _probe_start(scn, random_start: bool, seed: int) -> None:
+    """Reset the run's env once: a start that cannot be drawn (robots crowding their random start areas) is
+    one line now, not a failed run folder later."""
+    from formation_env.runner import make_env
+
+    env = make_env(scn, random_start=random_start)
+    try:
+        env.reset(seed=seed)
+    finally:
+        env.close()
+
+
+def _check_episode_size(scn, steps: int | None, workers: int = 1) -> None:
+    """Refuse episodes whose trajectories (all ``workers`` at once) would exceed
+    :data:`baselines.limits.MAX_RECORDED_ROBOT_STEPS`, naming the ``--steps`` that fits."""
+    n = scn.num_steps if steps is None else min(steps, scn.num_steps)
+    m, bound = scn.num_robots, limits.MAX_RECORDED_ROBOT_STEPS
+    recorded = m * (n + 1) * workers
+    if recorded > bound:
+        fits = bound // (m * workers) - 1
+        each = f" x {workers} workers" if workers > 1 else ""
+        raise UsageError(f"{m:,} robots x {n + 1:,} steps{each} would record {recorded:,} robot-steps, at most "
+                         f"{bound:,} (about 1.2 GB) allowed: pass --steps {fits} or fewer"
+                         + (" or fewer --workers" if workers > 1 else ""))
 
 
 def _trainer(name: str):
@@ -317,6 +345,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy), policies=policies)
     scn = _load_scenario(args.scenario, random_start=args.start != "fixed")
+    _check_episode_size(scn, args.steps, args.workers)
+    if args.start != "fixed":
+        _probe_start(scn, True, seeds[0])
     try:
         names, _ = check_comparison(names, seeds, start=args.start, options=options)
     except ValueError as err:

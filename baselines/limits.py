@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["MAX_EPISODES", "MAX_GAIN_SEARCH", "MAX_KAPPA", "MAX_REPRODUCE_SEEDS", "MAX_RUNS", "MAX_SEED",
+__all__ = ["MAX_EPISODES", "MAX_GAIN_SEARCH", "MAX_KAPPA", "MAX_RECORDED_ROBOT_STEPS", "MAX_REPRODUCE_SEEDS",
+           "MAX_RUNS", "MAX_SEED",
            "MAX_SEEDS", "MAX_STEPS", "MAX_TIMESTEPS", "MAX_VALIDATION_EPISODES", "MAX_WORKERS", "max_workers"]
 
 MAX_SEED = 2**32 - 1
@@ -38,6 +39,11 @@ MAX_REPRODUCE_SEEDS = 1_000
 """Largest ``reproduce --seeds``, ``--ablation-seeds`` and ``--deploy-seeds``."""
 MAX_KAPPA = 1e6
 """Largest penalty weight ``--kappa``."""
+MAX_RECORDED_ROBOT_STEPS = 3_000_000
+"""Most robot-steps M x (K + 1) the episodes running at once may record (``run``; ``compare`` and ``sweep``:
+times ``--workers``). A trajectory holds about 400 B a robot-step while it is scored (measured: 1,000 robots x
+1,000 steps grew the process by 365 MB), so this keeps one episode near 1.2 GB; a longer episode of a large
+team is refused with the ``--steps`` that fits."""
 MAX_WORKERS = 64
 """Largest ``--workers`` on any machine; see :func:`max_workers`."""
 

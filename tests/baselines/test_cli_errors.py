@@ -41,6 +41,9 @@ def _make_inputs(root: Path) -> None:
     (root / "text.zip").write_text("not a zip")
     (root / "ansi.npz").write_bytes(b"\x1b[1mPK\x03\x04 not really\x1b[0m")
     (root / "foreign.json").write_text('{"mine": true}')
+    offsets = ", ".join(f"[{-(i // 50)}, {i % 50}]" for i in range(3000))
+    (root / "big.toml").write_text(f"name = 'big'\nduration = 60.0\n[formation]\noffsets = [{offsets}]\n"
+                                   "graph = 'star'\n")
 
 
 # Each entry is one command line (a list of words).
@@ -101,6 +104,11 @@ LINES: list[list[str]] = [
     _with(RUN, "--start", "sideways"), _with(RUN, "--video", "avi"), _with(RUN, "--no-gif=1"),
     _set(RUN, "{O}", ""), _set(RUN, "{O}", "{F}/afile"), _set(RUN, "{O}", "{F}/afile/sub"),
     _set(RUN, "{O}", "/proc/version/run"),
+    # too many robot-steps; then a start that cannot be drawn (3,000 robots crowding 1 m slots)
+    _set(RUN, "paper_sim", "{F}/big.toml"), _set(CMP, "paper_sim", "{F}/big.toml"),
+    _with(_set(RUN, "paper_sim", "{F}/big.toml"), "--steps", "900"),
+    _with(_set(CMP, "paper_sim", "{F}/big.toml"), "--steps", "900"),
+    _with(_set(CMP, "paper_sim", "{F}/big.toml"), "--steps", "600", "--workers", "2"),
     # train
     *[_with(TRN, "--episodes", v) for v in BAD_NUMBERS[:9] + [str(limits.MAX_EPISODES + 1), HUGE]],
     *[_with(TRN, "--validation-episodes", v) for v in ["-1", "x", str(limits.MAX_VALIDATION_EPISODES + 1)]],
@@ -213,6 +221,8 @@ def test_messages_of_the_issue(inputs, tmp_path, capsys):
     msg = err(*_with(_set(RUN, "lqr", "sldmpc"), "--mode", "offline"))
     assert "pass --policy" in msg and "--controller sldmpc-u0" in msg
     assert "formation.graph" in err(*_set(RUN, "paper_sim", "{F}/nograph.toml"))
+    assert "pass --steps 999 or fewer" in err(*_set(RUN, "paper_sim", "{F}/big.toml"))
+    assert "could not place robot_" in err(*_with(_set(CMP, "paper_sim", "{F}/big.toml"), "--steps", "900"))
     assert "obstacles[0]" in err(*_set(RUN, "paper_sim", "{F}/blocked.toml"))
     # a fixed-start scenario whose obstacle blocks the random start: refused before any run of compare
     assert "obstacles[0]" in err(*_set(CMP, "paper_sim", "{F}/fixed_blocked.toml"))
