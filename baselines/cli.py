@@ -26,9 +26,12 @@ one call of it, ``compare`` (:func:`baselines.compare.run_comparison`) and ``rep
 ``errors.png``, ``rollout.gif`` (unless ``--no-gif``), ``trajectory.npz`` and ``status.json`` into ``--out``
 (:mod:`formation_env.report`; every file is written atomically, ``--out`` is checked writable first).
 
-A user's mistake (unknown scenario or controller, malformed scenario file, missing policy file, bad
-argument, unwritable ``--out``) prints one line ``sldmpc: error: <message>`` on stderr and exits with
-status 2, never a traceback.
+A user's mistake (unknown scenario or controller, malformed scenario file, missing or unloadable policy file,
+bad argument, unwritable ``--out``) prints one line ``sldmpc: error: <message>`` on stderr and exits with
+status 2, never a traceback, before any folder is created or any work starts (``docs/errors.md`` lists them).
+Every count has an upper bound (:mod:`baselines.limits`, shown in ``--help``), so no argument value starts
+work that cannot finish or that outgrows the memory budget; Ctrl-C stops any command (exit 130), keeping what
+finished. ``sldmpc status DIR`` reports the run folders under DIR, a killed run as ``interrupted``.
 """
 
 from __future__ import annotations

@@ -73,14 +73,15 @@ from formation_env.evaluation import Trajectory
 from formation_env.runner import make_env, run_episode
 
 from .backends import LocalBackend
-from .limits import MAX_RUNS, MAX_SEED, MAX_SEEDS
+from .limits import MAX_RECORDED_ROBOT_STEPS, MAX_RUNS, MAX_SEED, MAX_SEEDS
 
 __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
            "check_comparison", "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
 
 KEEP_TRAJECTORIES = 200
-"""A comparison of at most this many runs returns every run's trajectory; a larger one only the first run's
-(each run's ``trajectory.npz`` is on disk), so its memory does not grow with the number of runs."""
+"""A comparison of at most this many runs (and at most :data:`baselines.limits.MAX_RECORDED_ROBOT_STEPS`
+robot-steps in all) returns every run's trajectory; a larger one only the first run's, or none if even those
+exceed it (each run's ``trajectory.npz`` is on disk), so its memory does not grow with the runs."""
 
 DEFAULT_CONTROLLERS = ("sldmpc", "sldmpc-u0", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
 """The ``sldmpc compare`` default."""
@@ -541,8 +542,8 @@ class ComparisonResult:
         summary: :func:`summarize` of them.
         markdown: the text of ``results.md``.
         files: name -> written path.
-        trajectories: controller -> run label -> trajectory (only the first run's beyond
-            :data:`KEEP_TRAJECTORIES` runs).
+        trajectories: controller -> run label -> trajectory (only the first run's, or none, beyond
+            :data:`KEEP_TRAJECTORIES`; see there).
     """
 
     metrics: list[dict]
@@ -633,6 +634,25 @@ def run_comparison(scenario, controllers: str | Sequence[str] = DEFAULT_CONTROLL
         return _compare(scn, names, runs, out, start, steps, workers, options, ppo_timesteps, progress, backend)
 
 
+def _first_runs(trajs: dict, names: list[str], first: str, out: Path) -> dict[str, Trajectory]:
+    """The first run's trajectory of every controller, for the plot: kept ones, or read back from disk and
+    thinned in time so that together they stay within MAX_RECORDED_ROBOT_STEPS / 4 robot-steps."""
+    picked = {}
+    for n in names:
+        tr = trajs.get(n, {}).get(first)
+        if tr is None:
+            tr = Trajectory.load(out / n / f"seed_{first}" / "trajectory.npz")
+            every = math.ceil(tr.poses.shape[0] * tr.poses.shape[1] * len(names) * 4 / MAX_RECORDED_ROBOT_STEPS)
+            if every > 1:
+                k = len(tr.poses[::every]) - 1          # steps of the thinned trajectory
+                tr = Trajectory(dt=tr.dt * every, poses=tr.poses[::every], reference=tr.reference[::every],
+                                actions=tr.actions[::every][:k], errors=tr.errors[::every],
+                                rewards=tr.rewards[::every][:k], costs=tr.costs[::every],
+                                compute_s=tr.compute_s[::every][:k])
+        picked[n] = tr
+    return picked
+
+
 def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, steps: int | None, workers: int,
              options: CompareOptions, ppo_timesteps: int, progress: bool, backend=None) -> ComparisonResult:
     """The body of :func:`run_comparison` after validation: PPO training if needed, the runs, the files."""
@@ -662,11 +682,15 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
     csv_path = out / "results.csv"
 
     first = runs[0].label
-    keep_all = len(tasks) <= KEEP_TRAJECTORIES
+    # what the trajectories of a run record [robot-steps]; a comparison holds at most MAX_RECORDED_ROBOT_STEPS
+    per_run = scn.num_robots * ((scn.num_steps if steps is None else min(steps, scn.num_steps)) + 1)
+    keep_all = len(tasks) <= KEEP_TRAJECTORIES and len(tasks) * per_run <= MAX_RECORDED_ROBOT_STEPS
+    keep_first = len(names) * per_run <= MAX_RECORDED_ROBOT_STEPS
 
     def finished(i: int, res) -> None:
-        # a large comparison holds only the first run's trajectories (the plot's); the rest are on disk
-        results[i] = res if keep_all or tasks[i][2].label == first else (res[0], None)
+        # a large comparison holds only the first run's trajectories (the plot's), or none; all are on disk
+        keep = keep_all or (keep_first and tasks[i][2].label == first)
+        results[i] = res if keep else (res[0], None)
         # partial results (finished runs, task order) so a stopped comparison keeps what it did
         _write_csv(csv_path, [_csv_row(r[0]) for r in results if r is not None])
         if bar is not None:
@@ -716,6 +740,6 @@ def _compare(scn, names: list[str], runs: list[RunSpec], out: Path, start: str, 
     report.write_text(files["results.md"], md + "\n")
     from formation_env.plotting import plot_compare_trajectories
     report.atomic_write(files["compare_trajectories.png"],
-                        lambda tmp: plot_compare_trajectories({n: trajs[n][first] for n in names}, model, tmp))
+                        lambda tmp: plot_compare_trajectories(_first_runs(trajs, names, first, out), model, tmp))
     _plot_bars(summary, files["compare_bars.png"], f"{model.scenario_name}: {len(runs)} runs per controller")
     return ComparisonResult(metrics, summary, md, files, trajs)
