@@ -280,6 +280,7 @@ def _cmd_train_ppo(args: argparse.Namespace) -> int:
             import tensorboard  # noqa: F401
         except ImportError:
             raise UsageError("--tensorboard needs the 'tensorboard' package, which is not installed") from None
+        report.prepare_out_dir(args.tensorboard, "--tensorboard")
     out = _out_file(args.out)
     if args.lagrangian or args.vector:
         # PPO / PPO-Lagrangian on the native vector env (baselines.rl_ppo): controllers ppo-lag / ppo-vec
@@ -584,10 +585,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from sldmpc_agents.experiments import reproduce
 
+    backend = _backend(args)                 # a bad --address before the folder exists
     out = report.prepare_out_dir(args.out)
     reproduce(out, seeds=args.seeds, ablation_seeds=args.ablation_seeds, episodes=args.episodes,
               deploy_seeds=args.deploy_seeds, workers=args.workers, skip_ablations=args.skip_ablations,
-              backend=_backend(args))
+              backend=backend)
     return 0
 
 

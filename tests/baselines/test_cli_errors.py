@@ -161,6 +161,8 @@ LINES: list[list[str]] = [
       for v in ["0", "x", str(limits.MAX_REPRODUCE_SEEDS + 1)]],
     _with(REP, "--episodes", str(limits.MAX_EPISODES + 1)), _with(REP, "--workers", "0"),
     _with(REP, "--workers", "1000"), _set(REP, "{O}", "{F}/afile"), _with(REP, "--backend", "x"),
+    _with(REP, "--address", "ray://x:1"), _with(SWP, "--address", "auto"),
+    _with(PPO, "--tensorboard", "{F}/afile"), _with(PPO, "--tensorboard", ""),
     # status
     ["status", "{F}/missing"], ["status", "{F}/afile"], ["status", ""],
 ]
