@@ -643,6 +643,13 @@ def _one_line(err: BaseException) -> str:
 _EXTRA_MODULES = {"torch", "stable_baselines3", "casadi", "osqp", "tensorboard"}
 
 
+def _close_bars() -> None:
+    """End the progress bars a stopped command left open, so its last message starts a line of its own."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.close()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sldmpc`` console script.
 
@@ -675,9 +682,11 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"pip install torch==2.13.0 && pip install -e '.[baselines]' (or `make setup`)", file=sys.stderr)
         return 2
     except OSError as err:
+        _close_bars()
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        _close_bars()
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
     except SystemExit as exc:  # --help

@@ -76,7 +76,8 @@ from .backends import LocalBackend
 from .limits import MAX_RECORDED_ROBOT_STEPS, MAX_RUNS, MAX_SEED, MAX_SEEDS
 
 __all__ = ["CompareOptions", "ComparisonResult", "RunSpec", "build_controller", "controller_names",
-           "check_comparison", "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison", "summarize"]
+           "check_comparison", "controller_options", "make_runs", "parse_controllers", "parse_seeds", "run_comparison",
+           "summarize"]
 
 KEEP_TRAJECTORIES = 200
 """A comparison of at most this many runs (and at most :data:`baselines.limits.MAX_RECORDED_ROBOT_STEPS`

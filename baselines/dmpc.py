@@ -49,6 +49,17 @@ from formation_env import wrap_angle
 __all__ = ["DMPCConfig", "DMPCController", "formation_error_casadi", "formation_error_np"]
 
 
+def _solve(solver, **args):
+    """``solver(**args)``, with a Ctrl-C during the solve raised as ``KeyboardInterrupt`` (CasADi reports it as a
+    ``RuntimeError`` ending in "KeyboardInterrupt", which would read as a failed run and print a traceback)."""
+    try:
+        return solver(**args)
+    except RuntimeError as err:
+        if str(err).rstrip().endswith("KeyboardInterrupt"):
+            raise KeyboardInterrupt from None
+        raise
+
+
 @dataclass(frozen=True)
 class DMPCConfig:
     """Settings of the DMPC baseline (defaults: spec §5.1, real-time variant)."""
@@ -342,7 +353,7 @@ class _AgentProblem:
         if self._sqp and self._lam_hard is not None:
             args["lam_g0"], args["lam_x0"] = self._lam_hard
         t0 = time.perf_counter()
-        sol = self.hard(**args)
+        sol = _solve(self.hard, **args)
         stats = self.hard.stats()
         wsol = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(wsol)))
@@ -362,7 +373,7 @@ class _AgentProblem:
                              viol[n * self.n_obs:].reshape(n, self.n_partners).max(axis=0, initial=0.0)))
         lbx = np.concatenate((self.lbx, np.zeros(self.n_slack)))
         ubx = np.concatenate((self.ubx, np.full(self.n_slack, np.inf)))
-        sol = self.soft(x0=np.concatenate((w0, s0)), p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        sol = _solve(self.soft, x0=np.concatenate((w0, s0)), p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         wsol = np.asarray(sol["x"]).ravel()[:self.n_var]
         soft_ok = bool(self.soft.stats().get("success", False)) and bool(np.all(np.isfinite(wsol)))
         return _Solution(self.var.unpack(wsol, "u") if soft_ok else None,

@@ -76,7 +76,8 @@ LINES: list[list[str]] = [
     # run: scenario
     _set(RUN, "paper_sim", "no_such_scenario"), _set(RUN, "paper_sim", "{F}/bad.toml"),
     _set(RUN, "paper_sim", "{F}/badfield.toml"), _set(RUN, "paper_sim", "{F}/nograph.toml"),
-    _set(RUN, "paper_sim", "{F}/blocked.toml"), _with(_set(RUN, "paper_sim", "{F}/fixed_blocked.toml"), "--start", "random"),
+    _set(RUN, "paper_sim", "{F}/blocked.toml"),
+    _with(_set(RUN, "paper_sim", "{F}/fixed_blocked.toml"), "--start", "random"),
     _set(RUN, "paper_sim", "{F}/empty.toml"), _set(RUN, "paper_sim", "{F}/unknown.toml"),
     _set(RUN, "paper_sim", "{F}/latin1.toml"), _set(RUN, "paper_sim", "{F}/dir.toml"),
     _set(RUN, "paper_sim", "{F}/missing.toml"), _set(RUN, "paper_sim", ""), _set(RUN, "paper_sim", "x" * 5000),

@@ -117,3 +117,39 @@ def test_a_failed_run_status_has_no_terminal_escapes(tmp_path):
     status = json.loads((tmp_path / "status.json").read_text())
     assert status["status"] == "failed"
     assert status["error"] == "Weights only load failed. WeightsUnpickler error: bad second line"
+
+
+def test_ctrl_c_inside_a_casadi_solve_is_an_interrupt(tmp_path, capsys):
+    """CasADi turns Ctrl-C during a solve into a RuntimeError; DMPC raises it as KeyboardInterrupt again."""
+    pytest.importorskip("casadi")
+    import threading
+
+    from baselines.dmpc import _solve
+
+    def solver(**_):
+        raise RuntimeError("Error in Function::call for 'dmpc_hard_3' [Sqpmethod] at .../function.cpp:514:\n"
+                           "KeyboardInterrupt")
+    with pytest.raises(KeyboardInterrupt):
+        _solve(solver)
+    with pytest.raises(RuntimeError, match="other"):
+        _solve(lambda **_: (_ for _ in ()).throw(RuntimeError("other")))
+
+    out = tmp_path / "dmpc"
+    stop = threading.Event()
+
+    def interrupt():                              # Ctrl-C a second into the episode (almost all of it is solves)
+        while not stop.wait(0.05):
+            if (out / "status.json").exists():
+                if not stop.wait(1.0):
+                    os.kill(os.getpid(), signal.SIGINT)
+                return
+    thread = threading.Thread(target=interrupt)
+    thread.start()
+    try:
+        code = cli.main(["run", "--scenario", "paper_sim", "--controller", "dmpc", "--no-gif", "--out", str(out)])
+    finally:
+        stop.set()
+        thread.join()
+    err = capsys.readouterr().err
+    assert code == 130 and "Traceback" not in err and err.strip().splitlines()[-1] == "sldmpc: interrupted"
+    assert report.read_status(out)["status"] == "interrupted"

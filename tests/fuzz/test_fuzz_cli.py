@@ -130,7 +130,7 @@ outs = st.one_of(safe_text.map(lambda t: str(TMP / "o" / t)),
                  st.sampled_from([str(FILES / "other.npz"), str(FILES / "other.npz" / "x"), "", "/proc/version/x"]))
 controllers = st.sampled_from(["lqr", "cbf", "dmpc", "sldmpc", "sldmpc-u0", "sldmpc-deployed", "ppo", "ppo-lag",
                                "nope", "", "LQR"])
-controller_lists = st.one_of(st.just("lqr"), controllers, st.lists(controllers, min_size=0, max_size=4).map(",".join), safe_text)
+controller_lists = st.one_of(st.just("lqr"), controllers, st.lists(controllers, max_size=4).map(",".join), safe_text)
 
 FLAGS = {
     "run": {"--scenario": scenarios, "--controller": controllers, "--mode": st.sampled_from(

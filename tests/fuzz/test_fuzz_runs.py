@@ -67,7 +67,8 @@ def test_read_status_of_any_file(raw):
 
 names = st.one_of(
     st.tuples(st.text("abcxyz_-", min_size=1, max_size=6), st.text("0123456789abcdef", min_size=8, max_size=8),
-              st.sampled_from(["", ".gif", ".csv", ".npz", ".json", ".mp4"])).map(lambda t: f".{t[0]}.{t[1]}.tmp{t[2]}"),
+              st.sampled_from(["", ".gif", ".csv", ".npz", ".json", ".mp4"])
+              ).map(lambda t: f".{t[0]}.{t[1]}.tmp{t[2]}"),
     st.text("abc.tmp-gif0123456789", min_size=1, max_size=16).filter(lambda n: n not in (".", "..")))
 
 
