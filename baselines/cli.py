@@ -321,10 +321,10 @@ def _controllers_and_seeds(args: argparse.Namespace) -> tuple[list[str], list[in
     return names, seeds
 
 
-def _cmd_compare(args: argparse.Namespace) -> int:
-    names, seeds = _controllers_and_seeds(args)
-    import formation_env
-    from baselines.compare import CompareOptions, check_comparison, run_comparison
+def _compare_options(args: argparse.Namespace, names: list[str]):
+    """The policy and model files of ``compare``, checked to exist: its options, the files to load before any
+    run (controller -> file) and the notes to print once the command line is valid."""
+    from baselines.compare import CompareOptions
 
     ppo_model = _existing_file(args.ppo_model, "--ppo-model file")
     policy = _existing_file(args.sldmpc_policy, "--sldmpc-policy file")
@@ -345,9 +345,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         policies[name] = str(_existing_file(path, f"--policy file of {name!r}"))
         if name not in names:
             notes.append(f"{name!r} is not among --controllers; --policy {name}=... ignored")
+    if "ppo" in names and ppo_model is None:
+        notes.append(f"no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps")
     options = CompareOptions(shaping=args.shaping, kappa=args.kappa,
                              ppo_model=None if ppo_model is None else str(ppo_model),
                              sldmpc_policy=None if policy is None else str(policy), policies=policies)
+    return options, {"ppo": ppo_model, "sldmpc-deployed": policy, **policies}, notes
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    names, seeds = _controllers_and_seeds(args)
+    import formation_env
+    from baselines.compare import check_comparison, run_comparison
+
+    options, files, notes = _compare_options(args, names)
     scn = _load_scenario(args.scenario, random_start=args.start != "fixed")
     _check_episode_size(scn, args.steps, args.workers)
     if args.start != "fixed":
@@ -358,8 +369,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     # every policy file is loaded once here, so a bad one is one line before any folder or progress bar
     env = formation_env.parallel_env(scn)
-    checked = {"ppo": ppo_model, "sldmpc-deployed": policy, **policies}
-    for name, file in checked.items():
+    for name, file in files.items():
         if file is not None and name in names:
             registry.build(name, env, {"policy": file})
     env.close()
@@ -367,9 +377,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     out = report.prepare_out_dir(args.out)
     for note in notes:
         print(f"{PROG}: note: {note}", file=sys.stderr)
-    if "ppo" in names and ppo_model is None:
-        print(f"{PROG}: note: no --ppo-model; training PPO here with a budget of {args.ppo_timesteps} robot-steps",
-              file=sys.stderr)
     result = run_comparison(scn, names, seeds, out, start=args.start, steps=args.steps, workers=args.workers,
                             options=options, ppo_timesteps=args.ppo_timesteps, progress=True, backend=backend)
     for line in result.markdown.splitlines():
