@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import os
 
-from formation_env import scenario
-
 __all__ = ["MAX_EPISODES", "MAX_GAIN_SEARCH", "MAX_KAPPA", "MAX_RECORDED_ROBOT_STEPS", "MAX_REPRODUCE_SEEDS",
            "MAX_RUNS", "MAX_SEED",
            "MAX_SEEDS", "MAX_STEPS", "MAX_TIMESTEPS", "MAX_VALIDATION_EPISODES", "MAX_WORKERS", "max_workers"]
@@ -27,8 +25,9 @@ MAX_SEEDS = 10_000
 """Most seeds one ``--seeds`` list may give (``compare``, ``sweep``), counted before any list is built."""
 MAX_RUNS = 20_000
 """Most runs of one ``compare`` (controllers x starts) or ``sweep`` (controllers x scenarios)."""
-MAX_STEPS = scenario.MAX_STEPS
-"""Largest ``--steps``: the longest episode a scenario may have (1,000,000)."""
+MAX_STEPS = 1_000_000
+"""Largest ``--steps``: the longest episode a scenario may have (``formation_env.scenario.MAX_STEPS``, the same
+number; tests/baselines/test_limits.py checks they agree)."""
 MAX_EPISODES = 10_000
 """Largest ``train --episodes`` and ``reproduce --episodes``."""
 MAX_VALIDATION_EPISODES = 1_000

@@ -58,5 +58,11 @@ def test_large_comparisons_keep_trajectories_on_disk_only(tmp_path, monkeypatch)
     assert {n: sorted(t) for n, t in res.trajectories.items()} == {"lqr": ["0", "1"], "cbf": ["0", "1"]}
 
 
+def test_steps_bound_is_the_scenario_s():
+    from formation_env.scenario import MAX_STEPS
+
+    assert limits.MAX_STEPS == MAX_STEPS
+
+
 def test_workers_bound_is_the_machine_s():
     assert 4 <= limits.max_workers() <= limits.MAX_WORKERS
