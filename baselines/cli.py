@@ -263,7 +263,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
     out = _out_file(args.out)
     written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force,
-                                 validation_episodes=args.validation_episodes, gain_search=args.gain_search)
+                                 validation_episodes=args.validation_episodes, gain_search=args.gain_search,
+                                 workers=args.workers)
     print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}, "
           f"{args.validation_episodes} validation episodes); wrote {written or out}")
     return 0
@@ -470,6 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="before the episodes, halve the barrier gain L̂ up to K times while the frozen policy "
                             f"does better on the validation episodes, 0 to {limits.MAX_GAIN_SEARCH} (default 5; 0: "
                             "keep u⁰'s L̂)")
+    train.add_argument("--workers", type=_workers, default=1,
+                       help=f"processes for the validation episodes, 1 to {limits.max_workers()} on this machine "
+                            "(default 1; the result does not depend on it)")
     train.add_argument("--out", required=True, metavar="FILE",
                        help="policy file to write (.npz; its JSON header goes beside it as .json)")
     train.add_argument("--force", action="store_true",

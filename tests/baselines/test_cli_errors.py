@@ -114,7 +114,7 @@ LINES: list[list[str]] = [
     *[_with(TRN, "--episodes", v) for v in BAD_NUMBERS[:9] + [str(limits.MAX_EPISODES + 1), HUGE]],
     *[_with(TRN, "--validation-episodes", v) for v in ["-1", "x", str(limits.MAX_VALIDATION_EPISODES + 1)]],
     *[_with(TRN, "--gain-search", v) for v in ["-2", "1.5", str(limits.MAX_GAIN_SEARCH + 1)]],
-    _with(TRN, "--seed", "-3"), _set(TRN, "{O}.npz", "policy.txt"), _set(TRN, "{O}.npz", ""),
+    _with(TRN, "--workers", "0"), _with(TRN, "--workers", "1000"), _with(TRN, "--seed", "-3"), _set(TRN, "{O}.npz", "policy.txt"), _set(TRN, "{O}.npz", ""),
     _set(TRN, "{O}.npz", "{F}/afile/p.npz"), _set(TRN, "paper_sim", "no_such_scenario"),
     _set(TRN, "paper_sim", "{F}/blocked.toml"), ["train", "--out", "{O}.npz"], _set(TRN, "{O}.npz", "{F}/foreign.npz"),
     # train-ppo

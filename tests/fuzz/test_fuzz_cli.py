@@ -72,7 +72,7 @@ def _episode(scn, name, options, *, seed=0, steps=None, **_):
 def _trainer(name):
     def train(scenario, out, **settings):
         _bounded(**{k: v for k, v in settings.items() if k in ("episodes", "seed", "timesteps", "kappa",
-                                                               "validation_episodes", "gain_search")})
+                                                               "validation_episodes", "gain_search", "workers")})
     return train
 
 
@@ -138,7 +138,7 @@ FLAGS = {
             "--start": st.sampled_from(["fixed", "random", "x"]), "--steps": counts,
             "--video": st.sampled_from(["none", "gif", "avi"]), "--out": outs},
     "train": {"--scenario": scenarios, "--episodes": counts, "--seed": counts, "--validation-episodes": counts,
-              "--gain-search": counts, "--out": st.one_of(outs.map(lambda o: o + ".npz"), outs)},
+              "--gain-search": counts, "--workers": counts, "--out": st.one_of(outs.map(lambda o: o + ".npz"), outs)},
     "train-ppo": {"--scenario": scenarios, "--timesteps": counts, "--seed": counts, "--kappa": counts,
                   "--shaping": st.sampled_from(["ipf", "apf", "x"]), "--tensorboard": outs,
                   "--out": st.one_of(outs.map(lambda o: o + ".zip"), outs)},
