@@ -184,7 +184,7 @@ def fake_sldmpc(monkeypatch):
             return path
 
     def train_offline(scenario, episodes=20, *, seed=0, config=None, progress=True, validation_episodes=6,
-                      gain_search=5):
+                      gain_search=5, workers=1):
         import formation_env
 
         calls.append(("train_offline", scenario, episodes, seed, type(config).__name__, progress,
