@@ -79,6 +79,25 @@ def run(scn: formation_env.Scenario, steps: int, seed: int) -> dict[str, np.ndar
     return {k: np.array(v) for k, v in out.items()}
 
 
+VECTOR_KEYS = ("cost", "collision", "formation_error", "stage_cost", "robot_cost", "robot_stage_cost")
+
+
+def run_vector(steps: int = 40, seed: int = 7) -> dict[str, np.ndarray]:
+    """:class:`FormationVectorEnv` with 4 copies of paper_sim from random starts: its outputs over ``steps``."""
+    from formation_env.vector_env import FormationVectorEnv
+    vec = FormationVectorEnv(4, "paper_sim", initial={"kind": "random"})
+    acts = np.random.default_rng(seed).uniform(-1.2, 1.2, (steps, *vec.action_space.shape))
+    obs, _ = vec.reset(seed=seed)
+    out = {"obs": [obs], "reward": [], "term": [], "trunc": [], **{k: [] for k in VECTOR_KEYS}}
+    for a in acts:
+        obs, rew, term, trunc, info = vec.step(a)
+        for key, val in (("obs", obs), ("reward", rew), ("term", term), ("trunc", trunc)):
+            out[key].append(val)
+        for k in VECTOR_KEYS:
+            out[k].append(info[k])
+    return {k: np.array(v) for k, v in out.items()}
+
+
 def main() -> int:
     DATA.parent.mkdir(exist_ok=True)
     store = {}
@@ -87,6 +106,7 @@ def main() -> int:
         print(f"{name}: M = {rec['obs'].shape[1]}, {len(rec['reward'])} steps, cost sum {rec['cost'].sum():.0f}, "
               f"collisions {int(rec['collision'].sum())}")
         store.update({f"{name}/{k}": v for k, v in rec.items()})
+    store.update({f"vector/{k}": v for k, v in run_vector().items()})
     np.savez_compressed(DATA, **store)
     print(f"wrote {DATA} ({DATA.stat().st_size / 1e6:.2f} MB)")
     return 0

@@ -15,7 +15,7 @@ import pytest
 
 from formation_env import FormationEnv
 
-from .record_env_reference import DATA, INFO_KEYS, actions, cases, run
+from .record_env_reference import DATA, INFO_KEYS, actions, cases, run, run_vector
 
 RTOL = 1e-12
 _CASES = cases()
@@ -33,7 +33,7 @@ def _close(name: str, key: str, got: np.ndarray, ref: np.ndarray) -> None:
     # per step, relative to that step's largest magnitude (errors near zero are judged against their scale)
     axes = tuple(range(1, ref.ndim))
     scale = np.max(np.where(fin, np.abs(ref), 0.0), axis=axes, keepdims=True) if axes else np.abs(ref)
-    err = np.where(fin, np.abs(got - np.where(fin, ref, got)), 0.0)
+    err = np.abs(np.where(fin, got, 0.0) - np.where(fin, ref, 0.0))
     bad = err > RTOL * np.maximum(scale, 1e-300)
     assert not bad.any(), (f"{name}/{key}: {int(bad.sum())} entries differ by more than {RTOL} relative, "
                            f"worst {float(err.max()):.3g} at {np.unravel_index(np.argmax(err), err.shape)}")
@@ -53,6 +53,12 @@ def test_step_outputs_match_the_stored_reference(name):
         flags = obs[..., sl].reshape(*obs.shape[:2], -1, width)[..., 0]
         np.testing.assert_array_equal(flags, ref[..., sl].reshape(flags.shape + (width,))[..., 0],
                                       err_msg=f"{name}: {part} validity flags")
+
+
+def test_vector_env_matches_the_stored_reference():
+    """The native vector env (4 copies of paper_sim from random starts, then fixed random actions)."""
+    for key, got in run_vector().items():
+        _close("vector", key, got, _STORED[f"vector/{key}"])
 
 
 @pytest.mark.parametrize("name", ["paper_sim", "real_drops", "arc_slot", "knn64"])
