@@ -10,18 +10,17 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
-import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
-from . import formation as _fm
-from .constraints import _DENSE_MAX
-from .kinematics import integrate, wrap_angle
+from .kernels import formation as _kf
+from .kernels import kinematics as _kk
+from .kernels import messages as _km
+from .kernels import sensing as _ks
+from .kinematics import integrator_code, wrap_angle
 from .model import FormationModel
 from .scenario import Scenario, ScenarioError, _show, load_scenario
 
 __all__ = ["FormationEnv", "WorldState", "check_reset_args", "real_array"]
 
-_LEXSORT_PAIRS = 8_000      # below this many sensed pairs one lexsort beats grouping them by robot (measured in a step)
 _REAL_KINDS = "fiu"       # numpy dtype kinds taken as numbers: float, signed and unsigned integer
 
 
@@ -226,34 +225,7 @@ class FormationEnv(ParallelEnv):
         self.action_spaces = {a: self._act_space for a in self.possible_agents}
         m = self.model.num_robots
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (4 * m + 4,), dtype=np.float64)
-        g = self.model.graph
-        # Slot of each edge inside its receiver's neighbour block (edges are sorted by receiver, sender).
-        slot = g.edge_slot
-        self._edge_slot = slot
-        # Observation entries that never change (pinning flag, in-neighbour valid flags), copied each step,
-        # and the flat positions of the received neighbour poses, so that one np.put fills them.
-        lay = self.model.observation
-        tmpl = np.zeros((m, lay.size))
-        sl = lay.slices                                   # the one layout: model.ObservationLayout
-        tmpl[:, sl["pinned"].start] = g.pinning
-        nb0 = sl["neighbors"].start + 5 * slot
-        tmpl[g.edge_dst, nb0] = 1.0
-        self._obs_template = tmpl
-        self._nb_flat = (g.edge_dst * lay.size + nb0 + 1)[:, None] + np.arange(4)
-        self._rows = np.arange(m)[:, None]
-        self._row_starts = self._rows * m                 # flat index of each row of an (M, M) array
-        self._obs_slices = sl
-        r0 = sl["reference"].start                         # leader (px, py | theta, v | omega, a)
-        self._obs_cols = (sl["error"], sl["pose"], slice(r0, r0 + 2), slice(r0 + 2, r0 + 4), slice(r0 + 4, r0 + 6))
-        # read-only constants returned where a quantity does not apply (no obstacles, a single robot)
-        self._infs, self._zeros = np.full(m, np.inf), np.zeros(m)
-        self._infs.setflags(write=False)
-        self._zeros.setflags(write=False)
-        ref = self.model.reference_states
-        self._ref_cos, self._ref_sin = np.cos(ref[:, 2]), np.sin(ref[:, 2])
-        off = self.model.offsets
-        self._offsets_perp = np.stack((-off[:, 1], off[:, 0]), -1)
-        self._inf_diag = np.where(np.eye(m, dtype=bool), np.inf, 0.0) if m <= _DENSE_MAX else None
+        self._kernel_args_init(scn)
         self._u_shape = (m, 2)
         self._rng = np.random.default_rng()
         self._renderer = None
@@ -277,6 +249,41 @@ class FormationEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]} .. "
                              f"{self.possible_agents[-1]}")
         return self._index[agent]
+
+    def _kernel_args_init(self, scn: Scenario) -> None:
+        """The constant arrays the per-step kernels read (contiguous float64 / int64), gathered once."""
+        mdl = self.model
+        g = mdl.graph
+        lay = mdl.observation
+        cons = mdl.constraints
+        f8, i8 = np.float64, np.int64
+        self._in_ptr = np.ascontiguousarray(g._in_ptr, i8)
+        self._edge_src = np.ascontiguousarray(g.edge_src, i8)
+        self._edge_dst = np.ascontiguousarray(g.edge_dst, i8)
+        self._edge_slot = np.ascontiguousarray(g.edge_slot, i8)
+        self._eta = np.ascontiguousarray(g.eta, f8)
+        self._pinning = np.ascontiguousarray(g.pinning, f8)
+        self._layout = (lay.size, lay.max_neighbors, lay.max_robots, lay.max_obstacles)
+        self._centers = np.ascontiguousarray(cons.obstacle_centers, f8).reshape(-1, 2)
+        self._radii = np.ascontiguousarray(cons.obstacle_radii, f8)
+        self._constraint_radii = np.ascontiguousarray(cons.obstacle_constraint_radii, f8)
+        self._radius_args = (cons.sensing_radius, cons.robot_constraint_radius, cons.robot_radius)
+        self._obstacle_sensing = float(scn.safety.obstacle_sensing_radius)
+        self._offsets = np.ascontiguousarray(mdl.offsets, f8)
+        ref = mdl.reference_states
+        self._ref_cos, self._ref_sin = np.cos(ref[:, 2]), np.sin(ref[:, 2])
+        # leader-reference targets of every plan step: (theta_r, v_r, omega_r, a_r), the observation's order
+        n_in = len(mdl.reference_inputs)
+        idx = np.minimum(np.arange(len(ref)), n_in - 1)
+        self._leader_plan = np.stack((ref[:, 2], ref[:, 3], mdl.reference_inputs[idx, 1],
+                                      mdl.reference_inputs[idx, 0]), -1)[:, None, :].copy()
+        lo, hi = mdl.speed_limits
+        self._plant = (float(scn.dt), integrator_code(scn.integrator), int(scn.rk4_substeps),
+                       -math.inf if lo is None else float(lo), math.inf if hi is None else float(hi))
+        imp = scn.imperfections
+        self._noise_std = np.array([imp.noise_std[0], imp.noise_std[0], imp.noise_std[1], imp.noise_std[2]])
+        self._no_edges4 = np.zeros((0, 4))
+        self._no_age = np.zeros(0)
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -307,8 +314,10 @@ class FormationEnv(ParallelEnv):
         self._imperfect = imp.active
         meas = self._measure()
         if self._imperfect:
+            # ring buffers of the last max_delay + 1 measurements (row _head newest), filled with the first
             self._hist = np.repeat(meas[None], imp.max_delay + 1, axis=0)
             self._hist_pr = np.repeat(self._q_r[None, :2], imp.max_delay + 1, axis=0)
+            self._head = 0
             # steps each link (edges, then leader links) stays down in the current burst of drops
             self._down = np.zeros(self.model.graph.num_edges + self.model.num_robots, dtype=np.int64)
             self._recv_q = meas[self.model.graph.edge_src].copy()
@@ -441,11 +450,10 @@ class FormationEnv(ParallelEnv):
 
     def _step(self, u_raw: np.ndarray):
         """One step from a validated (M, 2) input: the one implementation behind both APIs."""
-        u = self.model.saturate(u_raw)
         m = self.model
+        u = m.saturate(u_raw)
         rew = -m.stage_cost(self._e_true, u)
-        scn = self.scenario
-        self._q = integrate(self._q, u, scn.dt, scn.integrator, scn.rk4_substeps, m.speed_limits)
+        self._q = _kk.integrate(self._q, u, *self._plant)
         self._u = u
         self._k += 1
         self._q_r = m.reference(self._k).copy()
@@ -458,7 +466,7 @@ class FormationEnv(ParallelEnv):
             self._receive(meas)
         obs, self._e_true, safety = self._sense(meas)
         infos = self._info_arrays(self._e_true, *safety)
-        term = scn.terminate_on_collision and bool(safety[3].any())
+        term = self.scenario.terminate_on_collision and bool(safety[3].any())
         trunc = self._k >= m.num_steps
         if term or trunc:
             self._done = True
@@ -471,246 +479,52 @@ class FormationEnv(ParallelEnv):
     def _measure(self) -> np.ndarray:
         if not self._imperfect or not any(self.scenario.imperfections.noise_std):
             return self._q
-        sp, sth, sv = self.scenario.imperfections.noise_std
-        noise = self._rng.normal(size=self._q.shape) * np.array([sp, sp, sth, sv])
-        meas = self._q + noise
-        meas[:, 2] = wrap_angle(meas[:, 2])
-        return meas
+        return _km.add_noise(self._q, self._rng.normal(size=self._q.shape), self._noise_std)
 
     def _receive(self, meas: np.ndarray) -> None:
+        """This step's messages: the draws of the env's generator (delays, then drop starts), then the kernel."""
         imp = self.scenario.imperfections
-        g = self.model.graph
-        self._hist = np.roll(self._hist, 1, axis=0)
-        self._hist[0] = meas
-        self._hist_pr = np.roll(self._hist_pr, 1, axis=0)
-        self._hist_pr[0] = self._q_r[:2]
-        ne, m = g.num_edges, self.model.num_robots
+        ne, m = len(self._edge_src), self.model.num_robots
+        self._head = (self._head + 1) % len(self._hist)
+        self._hist[self._head] = meas
+        self._hist_pr[self._head] = self._q_r[:2]
         delay = imp.delay_model
         if delay.kind == "uniform":
             d_e = self._rng.integers(0, delay.steps + 1, size=ne)
             d_r = self._rng.integers(0, delay.steps + 1, size=m)
         else:                                         # "fixed" (or "none": 0); no draw, so no rng use
-            d_e = np.full(ne, delay.max_steps)
-            d_r = np.full(m, delay.max_steps)
-        new_q = self._hist[d_e, g.edge_src]
-        new_pr = self._hist_pr[d_r]
-        # the history starts filled with the first measurement, so nothing is older than the episode
-        age_e = np.minimum(d_e, self._k).astype(float)
-        age_r = np.minimum(d_r, self._k).astype(float)
-        if imp.drop_prob > 0:
-            # a link that is up starts a burst of drop_burst lost steps with probability drop_prob
-            start = (self._down == 0) & (self._rng.random(ne + m) < imp.drop_prob)
-            self._down[start] = imp.drop_burst
-            lost = self._down > 0
-            self._down[lost] -= 1
-            keep_e, keep_r = lost[:ne], lost[ne:]
-            new_q = np.where(keep_e[:, None], self._recv_q, new_q)
-            new_pr = np.where(keep_r[:, None], self._recv_pr, new_pr)
-            # a lost message leaves the last one received, one step older
-            age_e = np.where(keep_e, self._age_e + 1.0, age_e)
-            age_r = np.where(keep_r, self._age_r + 1.0, age_r)
-        self._recv_q, self._recv_pr = new_q, new_pr
-        self._age_e, self._age_r = age_e, age_r
+            d_e = np.full(ne, delay.max_steps, dtype=np.int64)
+            d_r = np.full(m, delay.max_steps, dtype=np.int64)
+        drops = imp.drop_prob > 0
+        link_u = self._rng.random(ne + m) if drops else self._no_age
+        _km.receive(self._hist, self._hist_pr, self._head, self._edge_src, d_e.astype(np.int64, copy=False),
+                    d_r.astype(np.int64, copy=False), self._k, drops, link_u, float(imp.drop_prob),
+                    int(imp.drop_burst), self._down, self._recv_q, self._recv_pr, self._age_e, self._age_r)
 
-    def _sense(self, meas: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, tuple]:
+    def _sense(self, meas: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
         """Observations, true errors and the safety quantities (see :meth:`_infos`) of the current state.
 
-        What both the observations and the safety infos need (rotated slot offsets, cos/sin of the headings,
-        pairwise robot distances, obstacle offsets) is computed once; with perfect sensing (``meas is
-        self._q``) the measured and the true geometry coincide and are shared.
+        One kernel call (:func:`formation_env.kernels.sensing.sense`); this method gathers its inputs.
         """
         m = self.model
-        g = m.graph
         q, qr = self._q, self._q_r
-        exact = meas is q
         k_ref = min(self._k, len(self._ref_cos) - 1)       # the step model.reference(k) clamps to
         # R(theta_r) d_i, bitwise as formation._rotate: (c d0 + s (-d1), c d1 + s d0)
-        dr = self._ref_cos[k_ref] * m.offsets + self._ref_sin[k_ref] * self._offsets_perp
-        cs = (np.cos(meas[:, 2]), np.sin(meas[:, 2]))
-        # per-robot heading/speed targets of formation.reference = "slot" (None: the leader's, eq. 23)
-        tg = m.targets(self._k) if m.reference_mode == "slot" else None
-        tp = None if tg is None else (tg.heading, tg.speed)
-        if self._imperfect:
-            nbr_q, p_r = self._recv_q, self._recv_pr
-            e = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, nbr_q, cs, tp)
-            e_true = _fm._formation_error(q, qr[:2], qr[2], qr[3], dr, g, None, cs if exact else None, tp)
+        dr = _kf.rotate_offsets(self._offsets, self._ref_cos[k_ref], self._ref_sin[k_ref])
+        if m.reference_mode == "slot":
+            tg = m.targets(self._k)
+            plan = np.stack((tg.heading, tg.speed, tg.yaw_rate, tg.accel), -1)
         else:
-            nbr_q, p_r = meas[g.edge_src], qr[:2]
-            # the sum over in-neighbours of their true poses gives the same numbers as the per-edge sum
-            e = e_true = _fm._formation_error(meas, p_r, qr[2], qr[3], dr, g, None, cs, tp)
-        n = len(meas)
-        obs = self._obs_template.copy()
-        c_err, c_pose, c_lead, c_plan, c_inputs = self._obs_cols
-        obs[:, c_err] = e
-        obs[:, c_pose] = meas
-        obs[:, c_lead] = g._pin_col * p_r
-        if tg is None:
-            obs[:, c_plan] = qr[2:4]
-            obs[:, c_inputs] = m.reference_inputs[min(self._k, len(m.reference_inputs) - 1), ::-1]
-        else:
-            obs[:, c_plan] = np.stack(tp, -1)
-            obs[:, c_inputs] = np.stack((tg.yaw_rate, tg.accel), -1)
-        if g.num_edges:
-            np.put(obs, self._nb_flat, nbr_q)
-        sl = self._obs_slices
+            plan = self._leader_plan[k_ref]
         if self._imperfect:
-            a0 = sl["ages"].start
-            obs[:, a0] = g.pinning * self._age_r
-            obs[g.edge_dst, a0 + 1 + self._edge_slot] = self._age_e
-        p_meas = meas[:, :2]
-        # the sensing slots are written straight into (M, K, width) views of the observation rows
-        rb = obs[:, sl["robots"]].reshape(n, -1, 3)
-        ob = obs[:, sl["obstacles"]].reshape(n, -1, 4)
-        d_rob, n_rob = self._robot_geometry(p_meas, cs, rb, safety=exact)
-        clear, n_obs = self._obstacle_geometry(p_meas, cs, ob, safety=exact)
-        if not exact:
-            d_rob, n_rob = self._robot_geometry(q[:, :2], None, None, safety=True)
-            clear, n_obs = self._obstacle_geometry(q[:, :2], None, None, safety=True)
-        # (the constant arrays stand for "no obstacles" / "no violation": skip arithmetic on them)
-        cost = self._zeros if n_obs is self._zeros and n_rob is self._zeros else (n_obs + n_rob).astype(float)
-        collision = d_rob < 2 * m.constraints.robot_radius
-        if clear is not self._infs:
-            collision |= clear < 0
-        slot = q[:, :2] - (qr[:2] + dr)                      # world-frame slot errors (model.slot_errors)
-        safety = (clear, d_rob, cost, collision, np.hypot(slot[:, 0], slot[:, 1]))
-        return obs, e_true, safety
-
-    def _robot_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
-                        safety: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Robot-robot sensing and safety from one neighbour search.
-
-        Args:
-            p: (M, 2) positions. cs: (cos, sin) of the headings, (M,) each: the observation's body frame.
-            slots: (M, Kr, 3) zeroed view to fill with the nearest robots (valid, dx, dy), or None.
-            safety: compute the safety quantities.
-
-        Returns:
-            nearest-robot distance (M,) (inf when alone) and the number of robots closer than r_c (M,),
-            or (None, None) unless ``safety``.
-        """
-        cons = self.model.constraints
-        n = len(p)
-        kr = 0 if slots is None else slots.shape[1]
-        d_rob = n_viol = None
-        if n < 2:
-            return (self._infs, self._zeros) if safety else (None, None)
-        rc = cons.robot_constraint_radius
-        rs = cons.sensing_radius
-        if n <= _DENSE_MAX:
-            # (M, M) arrays, column by column: on tiny arrays numpy's cost is per call, not per element
-            x, y = p[:, 0], p[:, 1]
-            dx, dy = x - x[:, None], y - y[:, None]                # p_j - p_i
-            d2 = dx * dx + dy * dy + self._inf_diag                # as ConstraintSet: |p_i - p_j|^2, self = inf
-            if safety:
-                d_rob = np.sqrt(np.minimum.reduce(d2, axis=1))
-                # a Python min over <= 64 floats is cheaper than a numpy reduction
-                n_viol = (d2 < rc * rc).sum(axis=1) if min(d_rob.tolist()) < rc else self._zeros
-            if kr:
-                # nearest first, ties by ascending index (stable); robots beyond the sensing radius are invalid
-                kk = min(kr, n - 1)
-                flat = np.argsort(d2, axis=1, kind="stable")[:, :kk] + self._row_starts
-                valid = d2.take(flat) < rs * rs
-                rx, ry = dx.take(flat), dy.take(flat)              # (M, kk) world frame
-                c, s = cs[0].repeat(kk).reshape(n, kk), cs[1].repeat(kk).reshape(n, kk)
-                slots[:, :kk, 0] = valid
-                slots[:, :kk, 1] = np.where(valid, c * rx + s * ry, 0.0)
-                slots[:, :kk, 2] = np.where(valid, c * ry - s * rx, 0.0)
-            return d_rob, n_viol
-        # Large M: one KD-tree and one pair search (within the sensing radius) per step serve the
-        # observation, the nearest-robot distances and the constraint counts.
-        tree = cKDTree(p)
-        pairs = tree.query_pairs(rs, output_type="ndarray")
-        ii = np.concatenate((pairs[:, 0], pairs[:, 1]))
-        jj = np.concatenate((pairs[:, 1], pairs[:, 0]))
-        rel = p[jj] - p[ii]
-        if safety:
-            sq = rel * rel
-            d2 = sq[:, 0] + sq[:, 1]                 # the squared distance the KD-tree compares and returns
-            d2_min = np.full(n, np.inf)
-            np.minimum.at(d2_min, ii, d2)
-            d_rob = np.sqrt(d2_min)
-            lonely = np.flatnonzero(d2_min == np.inf)      # no robot within the sensing radius: ask the tree
-            if len(lonely):
-                d_rob[lonely] = tree.query(p[lonely], k=2)[0][:, 1]
-            n_viol = self._zeros
-            if (d_rob < rc).any():
-                # pairs with |p_i - p_j| <= r_c, as ConstraintSet.collision_pairs(p, r_c) finds them
-                n_viol = (np.bincount(ii[d2 <= rc * rc], minlength=n) if rc <= rs
-                          else np.bincount(cons.collision_pairs(p, rc)[0], minlength=n))
-        if kr and 0 < len(ii) < _LEXSORT_PAIRS:
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-            order = np.lexsort((jj, dist, ii))               # by robot, nearest first, ties by index
-            ii, rel = ii[order], rel[order]
-            counts = np.bincount(ii, minlength=n)
-            rank = np.arange(len(ii)) - (np.cumsum(counts) - counts)[ii]
-            sel = rank < kr
-            ii, rank, rel = ii[sel], rank[sel], rel[sel]
-            c, s = cs[0][ii], cs[1][ii]
-            slots[ii, rank, 0] = 1.0
-            slots[ii, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
-            slots[ii, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
-        elif kr and len(ii):
-            # the same order for many pairs: pairs grouped by robot (CSR, columns sorted), then a stable sort
-            # of each robot's few distances in an (M, max degree) block; O(P log deg), not a lexsort of all P
-            npair = len(ii)
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-            by_row = sp.csr_matrix((np.arange(1, npair + 1), (ii, jj)), shape=(n, n))
-            by_row.sort_indices()
-            e = by_row.data - 1                              # pair indices in (i, j) order
-            cnt = np.diff(by_row.indptr)
-            rows = np.repeat(np.arange(n), cnt)
-            col = np.arange(npair) - by_row.indptr[rows]
-            width = int(cnt.max())
-            block = np.full((n, width), np.inf)
-            block[rows, col] = dist[e]
-            pair_of = np.full((n, width), -1)
-            pair_of[rows, col] = e
-            order = np.argsort(block, axis=1, kind="stable")[:, :kr]
-            sel = np.take_along_axis(pair_of, order, axis=1)     # (M, <= Kr) pair index, -1 where none
-            r_i, rank = np.nonzero(sel >= 0)
-            rel = rel[sel[r_i, rank]]
-            c, s = cs[0][r_i], cs[1][r_i]
-            slots[r_i, rank, 0] = 1.0
-            slots[r_i, rank, 1] = c * rel[:, 0] + s * rel[:, 1]
-            slots[r_i, rank, 2] = c * rel[:, 1] - s * rel[:, 0]
-        return d_rob, n_viol
-
-    def _obstacle_geometry(self, p: np.ndarray, cs: tuple[np.ndarray, np.ndarray] | None, slots: np.ndarray | None,
-                           safety: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Obstacle sensing and safety from one (M, K) offset computation.
-
-        Args:
-            p, cs: as :meth:`_robot_geometry`. slots: (M, Ko, 4) zeroed view to fill with the nearest
-                obstacles (valid, dx, dy, radius), or None.
-
-        Returns:
-            clearance (M,) (inf without obstacles) and the number of violated obstacle constraints (M,),
-            or (None, None) unless ``safety``.
-        """
-        cons = self.model.constraints
-        n = len(p)
-        ko = 0 if slots is None else slots.shape[1]
-        if not cons.num_obstacles:
-            return (self._infs, self._zeros) if safety else (None, None)
-        rel = cons.obstacle_centers[None, :, :] - p[:, None, :]               # (M, K, 2)
-        clear = n_viol = None
-        if safety:
-            d_obs = np.sqrt(np.einsum("mkc,mkc->mk", rel, rel))               # as ConstraintSet
-            clear = (d_obs - cons.obstacle_radii - cons.robot_radius).min(axis=1)
-            n_viol = (d_obs < cons.obstacle_constraint_radii).sum(axis=1)
-        if ko:
-            dist = np.hypot(rel[..., 0], rel[..., 1])
-            kk = min(ko, cons.num_obstacles)
-            order = np.argsort(dist, axis=1)[:, :kk]
-            rows = self._rows
-            valid = dist[rows, order] < self.scenario.safety.obstacle_sensing_radius
-            rx, ry = rel[rows, order, 0], rel[rows, order, 1]
-            c, s = cs[0][:, None], cs[1][:, None]
-            slots[:, :kk, 0] = valid
-            slots[:, :kk, 1] = valid * (c * rx + s * ry)
-            slots[:, :kk, 2] = valid * (c * ry - s * rx)
-            slots[:, :kk, 3] = valid * cons.obstacle_radii[order]
-        return clear, n_viol
+            p_recv, recv_q, age_r, age_e = self._recv_pr, self._recv_q, self._age_r, self._age_e
+        else:
+            p_recv, recv_q, age_r, age_e = qr[None, :2], self._no_edges4, self._no_age, self._no_age
+        obs, e_true, clear, d_rob, cost, collision, slot = _ks.sense(
+            q, meas, meas is q, qr[:2].copy(), p_recv, plan, dr, self._in_ptr, self._edge_src, self._edge_dst,
+            self._edge_slot, self._eta, self._pinning, self._imperfect, recv_q, age_r, age_e, *self._layout,
+            *self._radius_args, self._centers, self._radii, self._constraint_radii, self._obstacle_sensing)
+        return obs, e_true, (clear, d_rob, cost, collision, slot)
 
     def _info_arrays(self, e, clear, d_rob, cost, collision, slot) -> dict[str, Any]:
         return {"step": self._k, "cost": cost, "collision": collision, "obstacle_clearance": clear,

@@ -18,6 +18,7 @@ import scipy.linalg
 from . import formation as _fm
 from .constraints import ConstraintSet
 from .graph import Graph
+from .kernels import formation as _kf
 from .kinematics import integrate
 from .scenario import Scenario
 
@@ -205,7 +206,7 @@ class FormationModel:
         return cls(
             scenario_name=scn.name, agents=tuple(f"robot_{i + 1}" for i in range(m)), dt=scn.dt,
             horizon=scn.horizon, num_steps=scn.num_steps, graph=graph, offsets=offsets, turn_preference=sigma,
-            q_weights=np.asarray(scn.cost.q, float), r_weights=np.asarray(scn.cost.r, float),
+            q_weights=np.ascontiguousarray(scn.cost.q, float), r_weights=np.ascontiguousarray(scn.cost.r, float),
             u_max=np.array([scn.limits.accel_max, scn.limits.yaw_rate_max]),
             speed_limits=(scn.limits.speed_min, scn.limits.speed_max),
             prediction_integrator="semi_implicit" if scn.integrator == "semi_implicit" else "euler",
@@ -235,8 +236,9 @@ class FormationModel:
 
     def stage_cost(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
         """r_i = ||x_Ni||^2_Q + ||u_i||^2_R for every robot (eq. 5), shape (M,)."""
-        own = (e * e) @ self.q_weights
-        return own + self.graph.neighbor_sum(own) + (u * u) @ self.r_weights
+        g = self.graph
+        return _kf.stage_cost(np.ascontiguousarray(e, np.float64), np.ascontiguousarray(u, np.float64),
+                              self.q_weights, self.r_weights, g._in_ptr, g.edge_src)
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """Clip inputs to [-u_max, u_max]."""

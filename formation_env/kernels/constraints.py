@@ -1,0 +1,152 @@
+"""Kernels of the safety geometry: robot-robot and robot-obstacle distances, violations, nearest neighbours.
+
+Positions ``p`` are (M, 2) float64 [m]. Robots within a radius are found through a grid of square cells as
+wide as the radius (the cells sorted by key, each row of 3 neighbouring cells one binary search), O(M log M)
+per step for any layout; nearest first, ties by ascending index.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_MAX_KEYS = 4.0e18      # largest cell-key range of the grid (int64); a wider spread is searched pair by pair
+
+
+@njit(cache=True)
+def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) -> None:
+    """Insert candidate (d, j) into row i of the sorted top-k buffers (ascending d, then j; j = -1: empty)."""
+    k = best_d.shape[1]
+    if k == 0:
+        return
+    last = k - 1
+    if best_j[i, last] >= 0 and (d > best_d[i, last] or (d == best_d[i, last] and j > best_j[i, last])):
+        return
+    t = last
+    while t > 0 and (best_j[i, t - 1] < 0 or d < best_d[i, t - 1] or (d == best_d[i, t - 1] and j < best_j[i, t - 1])):
+        best_d[i, t] = best_d[i, t - 1]
+        best_j[i, t] = best_j[i, t - 1]
+        t -= 1
+    best_d[i, t] = d
+    best_j[i, t] = j
+
+
+@njit(cache=True)
+def _visit(p: np.ndarray, i: int, j: int, r2: float, rc2: float, d2_min: np.ndarray, n_viol: np.ndarray,
+           best_d: np.ndarray, best_j: np.ndarray) -> None:
+    dx = p[j, 0] - p[i, 0]
+    dy = p[j, 1] - p[i, 1]
+    d2 = dx * dx + dy * dy
+    if d2 < d2_min[i]:
+        d2_min[i] = d2
+    if d2 < r2:
+        if d2 < rc2:
+            n_viol[i] += 1
+        _insert(best_d, best_j, i, d2, j)
+
+
+@njit(cache=True)
+def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest-robot distance, constraint violations and the k nearest robots within ``radius`` of each robot.
+
+    Args:
+        p: (M, 2) float64 positions [m]. radius: sensing radius r_s [m] (> 0).
+        constraint_radius: r_c [m], < ``radius``: robots closer than it violate the pair constraint.
+        k: how many nearest robots to return (>= 0).
+
+    Returns:
+        d_min (M,) float64 distance to the nearest other robot [m] (inf when alone), n_viol (M,) int64 robots
+        closer than r_c, nearest (M, k) int64 indices of the nearest robots within ``radius`` (nearest first,
+        ties by index; -1 where fewer), nearest_d2 (M, k) float64 their squared distances [m^2].
+    """
+    m = p.shape[0]
+    r2, rc2 = radius * radius, constraint_radius * constraint_radius
+    d2_min = np.full(m, np.inf)
+    n_viol = np.zeros(m, np.int64)
+    best_d = np.full((m, k), np.inf)
+    best_j = np.full((m, k), -1, np.int64)
+    if m < 2:
+        return d2_min, n_viol, best_j, best_d
+    x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+    for i in range(m):
+        x0, x1 = min(x0, p[i, 0]), max(x1, p[i, 0])
+        y0, y1 = min(y0, p[i, 1]), max(y1, p[i, 1])
+    nx, ny = (x1 - x0) / radius + 3.0, (y1 - y0) / radius + 3.0
+    if not (nx * ny < _MAX_KEYS) or m <= 16:
+        # few robots (or a spread too wide for int64 cell keys, or non-finite positions): every pair
+        for i in range(m):
+            for j in range(m):
+                if j != i:
+                    _visit(p, i, j, r2, rc2, d2_min, n_viol, best_d, best_j)
+    else:
+        rows = np.int64(ny)
+        cx = np.empty(m, np.int64)
+        cy = np.empty(m, np.int64)
+        keys = np.empty(m, np.int64)
+        for i in range(m):
+            cx[i] = np.int64(math.floor((p[i, 0] - x0) / radius))
+            cy[i] = np.int64(math.floor((p[i, 1] - y0) / radius))
+            keys[i] = cx[i] * rows + cy[i]
+        order = np.argsort(keys)
+        sorted_keys = keys[order]
+        for i in range(m):
+            for ddx in range(-1, 2):
+                base = (cx[i] + ddx) * rows + cy[i]
+                lo = np.searchsorted(sorted_keys, base - 1)
+                hi = np.searchsorted(sorted_keys, base + 2)
+                for t in range(lo, hi):
+                    j = order[t]
+                    if j != i:
+                        _visit(p, i, j, r2, rc2, d2_min, n_viol, best_d, best_j)
+        # robots with nobody within the radius: their nearest robot is farther, search all
+        for i in range(m):
+            if d2_min[i] == np.inf:
+                for j in range(m):
+                    if j != i:
+                        dx = p[j, 0] - p[i, 0]
+                        dy = p[j, 1] - p[i, 1]
+                        d2_min[i] = min(d2_min[i], dx * dx + dy * dy)
+    d_min = np.sqrt(d2_min)
+    return d_min, n_viol, best_j, best_d
+
+
+@njit(cache=True)
+def obstacle_safety(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, robot_radius: float,
+                    constraint_radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clearance to the nearest obstacle and the number of violated obstacle constraints of each robot.
+
+    Args:
+        p: (M, 2) float64 positions [m]. centers: (K, 2) float64, K >= 1. radii: (K,) float64 physical radii [m].
+        robot_radius: [m]. constraint_radii: (K,) float64 r_o [m] (violation: centre distance below it).
+
+    Returns:
+        clearance (M,) float64 min_k ||p - o_k|| - radius_k - robot_radius [m] (< 0: contact), n_viol (M,) int64.
+    """
+    m, kn = p.shape[0], centers.shape[0]
+    clear = np.full(m, np.inf)
+    n_viol = np.zeros(m, np.int64)
+    for i in range(m):
+        for k in range(kn):
+            rx = centers[k, 0] - p[i, 0]
+            ry = centers[k, 1] - p[i, 1]
+            d = math.sqrt(rx * rx + ry * ry)
+            clear[i] = min(clear[i], d - radii[k] - robot_radius)
+            if d < constraint_radii[k]:
+                n_viol[i] += 1
+    return clear, n_viol
+
+
+@njit(cache=True)
+def nearest_obstacles(p: np.ndarray, centers: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest obstacle centres of each robot: indices (M, k) int64 (-1 where fewer than k obstacles;
+    nearest first, ties by index) and centre distances (M, k) float64 [m] (``hypot``)."""
+    m, kn = p.shape[0], centers.shape[0]
+    best_d = np.full((m, k), np.inf)
+    best_j = np.full((m, k), -1, np.int64)
+    for i in range(m):
+        for o in range(kn):
+            _insert(best_d, best_j, i, math.hypot(centers[o, 0] - p[i, 0], centers[o, 1] - p[i, 1]), o)
+    return best_j, best_d

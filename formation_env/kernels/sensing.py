@@ -1,0 +1,85 @@
+"""One compiled call per env step: observations, true errors and the safety quantities of the current state.
+
+Composes :mod:`.formation`, :mod:`.constraints` and :mod:`.observation`. With perfect sensing (``exact``) the
+measured and the true geometry coincide and are computed once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .constraints import nearest_obstacles, obstacle_safety, robot_neighbors
+from .formation import formation_error, slot_error_norms
+from .observation import observe
+
+
+@njit(cache=True)
+def _cos_sin(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = q.shape[0]
+    c, s = np.empty(m), np.empty(m)
+    for i in range(m):
+        c[i] = math.cos(q[i, 2])
+        s[i] = math.sin(q[i, 2])
+    return c, s
+
+
+@njit(cache=True)
+def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv: np.ndarray, plan: np.ndarray,
+          dr: np.ndarray, in_ptr: np.ndarray, edge_src: np.ndarray, edge_dst: np.ndarray, edge_slot: np.ndarray,
+          eta: np.ndarray, pinning: np.ndarray, received: bool, recv_q: np.ndarray, age_r: np.ndarray,
+          age_e: np.ndarray, size: int, h: int, kr: int, ko: int, sensing_radius: float,
+          robot_constraint_radius: float, robot_radius: float, centers: np.ndarray, radii: np.ndarray,
+          constraint_radii: np.ndarray, obstacle_sensing_radius: float):
+    """Observations (M, size), true errors (M, 4) and the safety infos of the state (all float64 unless said).
+
+    Args:
+        q: (M, 4) true poses. meas: (M, 4) measured poses (``q`` itself when ``exact``).
+        p_r: (2,) true leader position [m]. p_recv: (1, 2) or (M, 2) leader position the robots hold.
+        plan: (1, 4) or (M, 4) targets (theta*, v*, omega*, a*) (see :func:`.observation.observe`).
+        dr: (M, 2) rotated slot offsets R(theta_r) d_i [m].
+        in_ptr (M + 1,), edge_src, edge_dst, edge_slot (E,): the graph's CSR arrays (int64). eta, pinning: (M,).
+        received: use the held messages ``recv_q`` (E, 4) for the neighbours (imperfect links); also writes the
+            ages ``age_r`` (M,) and ``age_e`` (E,) [steps].
+        size, h, kr, ko: the observation layout. sensing_radius, robot_constraint_radius, robot_radius: [m].
+        centers (K, 2), radii (K,), constraint_radii (K,): obstacles [m]. obstacle_sensing_radius: [m].
+
+    Returns:
+        obs (M, size), e_true (M, 4), clearance (M,) [m] (inf without obstacles), d_rob (M,) [m] (inf when
+        alone), cost (M,) violated constraints, collision (M,) bool, slot error norms (M,) [m].
+    """
+    c, s = _cos_sin(meas)
+    tht = plan[:, 0].copy()
+    vt = plan[:, 1].copy()
+    e = formation_error(meas, p_recv, tht, vt, dr, in_ptr, edge_src, eta, pinning, recv_q, received, c, s)
+    kr_eff = min(kr, max(q.shape[0] - 1, 0))
+    ko_eff = min(ko, centers.shape[0])
+    d_rob, nv_rob, robots, robot_d2 = robot_neighbors(meas[:, :2].copy(), sensing_radius, robot_constraint_radius,
+                                                      kr_eff)
+    obstacles, obstacle_d = nearest_obstacles(meas[:, :2].copy(), centers, ko_eff)
+    obs = observe(size, h, kr, ko, e, meas, p_recv, plan, pinning, edge_dst, edge_slot, recv_q, received, edge_src,
+                  c, s, robots, robot_d2, sensing_radius, obstacles, obstacle_d, centers, radii,
+                  obstacle_sensing_radius, received, age_r, age_e)
+    if exact and not received:
+        e_true = e
+    else:
+        ct, st = (c, s) if exact else _cos_sin(q)
+        p1 = np.empty((1, 2))
+        p1[0, 0], p1[0, 1] = p_r[0], p_r[1]
+        e_true = formation_error(q, p1, tht, vt, dr, in_ptr, edge_src, eta, pinning, recv_q, False, ct, st)
+    if not exact:
+        d_rob, nv_rob, no_j, no_d = robot_neighbors(q[:, :2].copy(), sensing_radius, robot_constraint_radius, 0)
+    m = q.shape[0]
+    p_true = q[:, :2].copy()
+    if centers.shape[0]:
+        clear, nv_obs = obstacle_safety(p_true, centers, radii, robot_radius, constraint_radii)
+    else:
+        clear, nv_obs = np.full(m, np.inf), np.zeros(m, np.int64)
+    cost = np.empty(m)
+    collision = np.empty(m, np.bool_)
+    for i in range(m):
+        cost[i] = float(nv_obs[i] + nv_rob[i])
+        collision[i] = d_rob[i] < 2.0 * robot_radius or clear[i] < 0.0
+    return obs, e_true, clear, d_rob, cost, collision, slot_error_norms(q, p_r, dr)
