@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .graph import Graph
+from .kernels import formation as _kf
 from .kinematics import wrap_angle
 
 __all__ = [
@@ -132,8 +133,19 @@ def formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, 
     Returns:
         (M, 4) errors, e_theta wrapped to [-pi, pi).
     """
-    return _formation_error(q, p_r, theta_r, v_r, _rotate(theta_r, offsets), graph, neighbor_q,
-                            targets=_target_pair(targets))
+    q = np.ascontiguousarray(q, np.float64)
+    th = np.float64(theta_r)
+    dr = _kf.rotate_offsets(np.ascontiguousarray(offsets, np.float64), np.cos(th), np.sin(th))
+    pair = _target_pair(targets)
+    if pair is None:
+        theta_t, v_t = np.array([th]), np.array([v_r], np.float64)
+    else:
+        theta_t, v_t = (np.ascontiguousarray(np.broadcast_to(t, q.shape[:1]), np.float64) for t in pair)
+    received = neighbor_q is not None
+    nbr = np.ascontiguousarray(neighbor_q, np.float64) if received else np.zeros((0, 4))
+    return _kf.formation_error(q, np.ascontiguousarray(p_r, np.float64).reshape(-1, 2), theta_t, v_t, dr,
+                               graph._in_ptr, graph.edge_src, graph.eta, graph.pinning, nbr, received,
+                               np.cos(q[:, 2]), np.sin(q[:, 2]))
 
 
 def _target_pair(targets) -> tuple[np.ndarray, np.ndarray] | None:
@@ -143,31 +155,6 @@ def _target_pair(targets) -> tuple[np.ndarray, np.ndarray] | None:
         return targets.heading, targets.speed
     t = np.asarray(targets, float)
     return t[:, 0], t[:, 1]
-
-
-def _formation_error(q: np.ndarray, p_r: np.ndarray, theta_r: float, v_r: float, dr: np.ndarray, graph: Graph,
-                     neighbor_q: np.ndarray | None = None, cos_sin: tuple[np.ndarray, np.ndarray] | None = None,
-                     targets: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """:func:`formation_error` given the rotated offsets ``dr = R(theta_r) d`` (M, 2) and optionally
-    ``(cos theta_i, sin theta_i)``, so that the env computes them once per step."""
-    y = q[:, :2] - dr                                  # robot position minus its rotated slot offset
-    if neighbor_q is None:
-        nbr = graph._adj_op @ y                        # == graph.neighbor_sum(y)
-    else:
-        nbr = graph.edge_sum(neighbor_q[:, :2] - dr[graph.edge_src])
-    eps = nbr - graph._eta_col * y + graph._pin_col * p_r
-    c, s = (np.cos(q[:, 2]), np.sin(q[:, 2])) if cos_sin is None else cos_sin
-    e0, e1 = eps[:, 0], eps[:, 1]
-    out = np.empty((q.shape[0], 4), np.result_type(eps, c))   # cheaper than np.stack for small M
-    out[:, 0] = c * e0 + s * e1
-    out[:, 1] = c * e1 - s * e0                        # == -s e0 + c e1, bitwise
-    if targets is None:
-        out[:, 2] = wrap_angle(theta_r - q[:, 2])
-        out[:, 3] = v_r - q[:, 3]
-    else:
-        out[:, 2] = wrap_angle(targets[0] - q[:, 2])
-        out[:, 3] = targets[1] - q[:, 3]
-    return out
 
 
 def error_model(e: np.ndarray, graph: Graph, dt: float, v_r: float, omega_r: float = 0.0, a_r: float = 0.0,

@@ -101,9 +101,9 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
                     j = order[t]
                     if j != i:
                         _visit(p, i, j, r2, rc2, d2_min, n_viol, best_d, best_j)
-        # robots with nobody within the radius: their nearest robot is farther, search all
+        # robots with nobody within the radius: their nearest robot may lie beyond the 3 x 3 cells, search all
         for i in range(m):
-            if d2_min[i] == np.inf:
+            if not d2_min[i] < r2:
                 for j in range(m):
                     if j != i:
                         dx = p[j, 0] - p[i, 0]
