@@ -8,7 +8,8 @@ with its own seed, the episode is long enough for the timed steps). Each configu
 ``--repeats`` times, interleaved with the others so that load on a shared machine hits all of them alike,
 and the median is reported.
 
-Targets checked at the end: (a) FormationEnv at M = 8 does >= 10x MPE2's agent-steps/s at N = 8;
+Targets checked at the end: (a) FormationEnv at M = 8 does >= 20x MPE2's agent-steps/s at N = 8 (issue 24;
+it was 10x before the env's per-step numerics were compiled);
 (b) FormationEnv at M = 1024 keeps >= 0.5x its agent-steps/s at M = 8.
 
 Usage::
@@ -141,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     print()
     if 8 in mpe:
         r = by_m[8] / mpe[8].agent_steps_per_s
-        passed = r >= 10.0
+        passed = r >= 20.0
         ok &= passed
-        print(f"(a) FormationEnv M=8 vs MPE2 N=8: {r:.1f}x (target >= 10x): {'PASS' if passed else 'FAIL'}")
+        print(f"(a) FormationEnv M=8 vs MPE2 N=8: {r:.1f}x (target >= 20x): {'PASS' if passed else 'FAIL'}")
     else:
         print("(a) FormationEnv M=8 vs MPE2 N=8: not measured")
     r = by_m[1024] / by_m[8]

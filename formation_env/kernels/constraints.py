@@ -1,8 +1,8 @@
 """Kernels of the safety geometry: robot-robot and robot-obstacle distances, violations, nearest neighbours.
 
 Positions ``p`` are (M, 2) float64 [m]. Robots within a radius are found through a grid of square cells as
-wide as the radius (the cells sorted by key, each row of 3 neighbouring cells one binary search), O(M log M)
-per step for any layout; nearest first, ties by ascending index.
+wide as the radius: a counting sort by cell when the team is compact (O(M) per step), a sort of the cell keys
+and binary searches when it is spread out (O(M log M)); nearest first, ties by ascending index.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from numba import njit
 _MAX_KEYS = 4.0e18      # largest cell-key range of the grid (int64); a wider spread is searched pair by pair
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) -> None:
     """Insert candidate (d, j) into row i of the sorted top-k buffers (ascending d, then j; j = -1: empty)."""
     k = best_d.shape[1]
@@ -34,17 +34,51 @@ def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) ->
 
 
 @njit(cache=True)
-def _visit(p: np.ndarray, i: int, j: int, r2: float, rc2: float, d2_min: np.ndarray, n_viol: np.ndarray,
-           best_d: np.ndarray, best_j: np.ndarray) -> None:
-    dx = p[j, 0] - p[i, 0]
-    dy = p[j, 1] - p[i, 1]
-    d2 = dx * dx + dy * dy
-    if d2 < d2_min[i]:
-        d2_min[i] = d2
-    if d2 < r2:
-        if d2 < rc2:
-            n_viol[i] += 1
-        _insert(best_d, best_j, i, d2, j)
+def _cells(keys: np.ndarray, m: int, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """Robots ordered by cell key, and where each key's run starts.
+
+    Few cells (a compact formation): a counting sort, ``start`` (n_keys + 1,) indexed by key. Many cells (a
+    spread-out team): a sort of the keys, ``start`` empty (the runs are then found by binary search).
+    """
+    if n_keys <= 4 * m + 1024:
+        start = np.zeros(n_keys + 1, np.int64)
+        for i in range(m):
+            start[keys[i] + 1] += 1
+        for c in range(n_keys):
+            start[c + 1] += start[c]
+        fill = start[:-1].copy()
+        order = np.empty(m, np.int64)
+        for i in range(m):
+            order[fill[keys[i]]] = i
+            fill[keys[i]] += 1
+        return order, start
+    order = np.argsort(keys, kind="mergesort")
+    return order, np.zeros(0, np.int64)
+
+
+@njit(cache=True, inline="always")
+def _lower_bound(sorted_keys: np.ndarray, order: np.ndarray, v: int) -> int:
+    lo, hi = 0, order.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sorted_keys[order[mid]] < v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int, k1: int) -> tuple[int, int]:
+    """Positions in ``order`` of the robots with cell keys in [k0, k1) (keys outside the grid hold nobody)."""
+    if start.shape[0]:
+        n = start.shape[0] - 1
+        k0, k1 = max(k0, 0), min(k1, n)
+        if k0 >= k1:
+            return 0, 0
+        return start[k0], start[k1]
+    return _lower_bound(keys, order, k0), _lower_bound(keys, order, k1)
+
 
 
 @njit(cache=True)
@@ -75,32 +109,44 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
         x0, x1 = min(x0, p[i, 0]), max(x1, p[i, 0])
         y0, y1 = min(y0, p[i, 1]), max(y1, p[i, 1])
     nx, ny = (x1 - x0) / radius + 3.0, (y1 - y0) / radius + 3.0
-    if not (nx * ny < _MAX_KEYS) or m <= 16:
-        # few robots (or a spread too wide for int64 cell keys, or non-finite positions): every pair
-        for i in range(m):
-            for j in range(m):
-                if j != i:
-                    _visit(p, i, j, r2, rc2, d2_min, n_viol, best_d, best_j)
-    else:
-        rows = np.int64(ny)
-        cx = np.empty(m, np.int64)
-        cy = np.empty(m, np.int64)
-        keys = np.empty(m, np.int64)
+    # few robots (or a spread too wide for int64 cell keys, or non-finite positions): every pair, as one cell
+    grid = nx * ny < _MAX_KEYS and m > 16
+    rows = np.int64(ny) if grid else np.int64(1)
+    cx = np.zeros(m, np.int64)
+    cy = np.zeros(m, np.int64)
+    keys = np.zeros(m, np.int64)
+    if grid:
         for i in range(m):
             cx[i] = np.int64(math.floor((p[i, 0] - x0) / radius))
             cy[i] = np.int64(math.floor((p[i, 1] - y0) / radius))
             keys[i] = cx[i] * rows + cy[i]
-        order = np.argsort(keys)
-        sorted_keys = keys[order]
-        for i in range(m):
-            for ddx in range(-1, 2):
-                base = (cx[i] + ddx) * rows + cy[i]
-                lo = np.searchsorted(sorted_keys, base - 1)
-                hi = np.searchsorted(sorted_keys, base + 2)
-                for t in range(lo, hi):
-                    j = order[t]
-                    if j != i:
-                        _visit(p, i, j, r2, rc2, d2_min, n_viol, best_d, best_j)
+        order, start = _cells(keys, m, np.int64(nx) * rows)
+        d_lo, d_hi = -1, 2
+    else:                                   # one cell holding everybody
+        order, start = np.arange(m), np.array([0, m])
+        d_lo, d_hi = 0, 1
+    for i in range(m):
+        d2_i = np.inf
+        nv_i = 0
+        for ddx in range(d_lo, d_hi):
+            base = (cx[i] + ddx) * rows + cy[i]
+            lo, hi = _cell_range(start, keys, order, base - 1, base + 2)
+            for t in range(lo, hi):
+                j = order[t]
+                if j == i:
+                    continue
+                dx = p[j, 0] - p[i, 0]
+                dy = p[j, 1] - p[i, 1]
+                d2 = dx * dx + dy * dy
+                d2_i = min(d2_i, d2)
+                if d2 < r2:
+                    if d2 < rc2:
+                        nv_i += 1
+                    if k:
+                        _insert(best_d, best_j, i, d2, j)
+        d2_min[i] = d2_i
+        n_viol[i] = nv_i
+    if grid:
         # robots with nobody within the radius: their nearest robot may lie beyond the 3 x 3 cells, search all
         for i in range(m):
             if not d2_min[i] < r2:

@@ -56,8 +56,16 @@ def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv:
     e = formation_error(meas, p_recv, tht, vt, dr, in_ptr, edge_src, eta, pinning, recv_q, received, c, s)
     kr_eff = min(kr, max(q.shape[0] - 1, 0))
     ko_eff = min(ko, centers.shape[0])
-    d_rob, nv_rob, robots, robot_d2 = robot_neighbors(meas[:, :2].copy(), sensing_radius, robot_constraint_radius,
-                                                      kr_eff)
+    # the measured geometry for the observation, then (with noise) the true one for the safety infos; one
+    # call site of robot_neighbors (with two, the compiled step measured 2-3x slower at 10,000 robots)
+    robots, robot_d2 = np.empty((0, 0), np.int64), np.empty((0, 0))
+    d_rob, nv_rob = np.empty(0), np.empty(0, np.int64)
+    for geometry in range(1 if exact else 2):
+        pos = (meas if geometry == 0 else q)[:, :2].copy()
+        d_rob, nv_rob, near, near_d2 = robot_neighbors(pos, sensing_radius, robot_constraint_radius,
+                                                       kr_eff if geometry == 0 else 0)
+        if geometry == 0:
+            robots, robot_d2 = near, near_d2
     obstacles, obstacle_d = nearest_obstacles(meas[:, :2].copy(), centers, ko_eff)
     obs = observe(size, h, kr, ko, e, meas, p_recv, plan, pinning, edge_dst, edge_slot, recv_q, received, edge_src,
                   c, s, robots, robot_d2, sensing_radius, obstacles, obstacle_d, centers, radii,
@@ -69,8 +77,6 @@ def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv:
         p1 = np.empty((1, 2))
         p1[0, 0], p1[0, 1] = p_r[0], p_r[1]
         e_true = formation_error(q, p1, tht, vt, dr, in_ptr, edge_src, eta, pinning, recv_q, False, ct, st)
-    if not exact:
-        d_rob, nv_rob, no_j, no_d = robot_neighbors(q[:, :2].copy(), sensing_radius, robot_constraint_radius, 0)
     m = q.shape[0]
     p_true = q[:, :2].copy()
     if centers.shape[0]:
