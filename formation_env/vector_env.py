@@ -4,10 +4,11 @@
 returns :class:`FormationVectorEnv`; ``baselines.sb3_vec_env.NativeVecEnv`` gives Stable-Baselines3
 ``VecEnv`` views of it (centralised: one slot per copy; parameter sharing: one slot per robot of every copy).
 
-One step of all K copies is a fixed number of numpy calls, whatever K, where ``SyncVectorEnv`` makes K
-Python-level ``step`` calls. The physics, sensing, costs and episode ends are those of
-:class:`formation_env.FormationEnv` with the RL view of :mod:`formation_env.rl` (checked against K
-independent env instances in ``tests/env/test_vector_env.py``). Resets are rare (one per episode) and go
+One step of all K copies is a fixed number of calls (the sensing of every copy one compiled call,
+:func:`formation_env.kernels.sensing.sense_copies`), whatever K, where ``SyncVectorEnv`` makes K Python-level
+``step`` calls. The physics, sensing, costs and episode ends are those of :class:`formation_env.FormationEnv`
+(the same kernels) with the RL view of :mod:`formation_env.rl` (checked against K independent env instances
+in ``tests/env/test_vector_env.py``). Resets are rare (one per episode) and go
 through one FormationEnv per copy, so starts are drawn exactly as FormationEnv draws them.
 
 Scope: perfect sensing (``imperfections`` off: no noise, delays or drops) and at most 64 robots (the dense
@@ -25,8 +26,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from .constraints import _DENSE_MAX
 from .env import FormationEnv, check_reset_args, real_array
-from .kinematics import integrate, wrap_angle
-from .rl import RLConfig, feature_scales, rl_feature_size
+from .kernels import formation as _kf
+from .kernels import sensing as _ks
+from .kinematics import integrate
+from .rl import RLConfig, feature_scales, rl_feature_size, rl_features
 from .scenario import Scenario, ScenarioError
 
 __all__ = ["FormationVectorEnv"]
@@ -129,31 +132,24 @@ class FormationVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ constants
     def _setup_constants(self) -> None:
-        mdl, scn = self.model, self.scenario
+        mdl = self.model
         g = mdl.graph
-        m = mdl.num_robots
-        self._adj = np.asarray(g.adjacency, float)
-        self._pin = np.asarray(g.pinning, float)
-        self._eta = self._adj.sum(axis=1) + self._pin
-        lay = mdl.observation
-        self._h, self._kr, self._ko = lay.max_neighbors, lay.max_robots, lay.max_obstacles
-        # in-neighbour slot h of robot i: sender index (0 where invalid) and valid mask, ascending sender
-        src = np.zeros((m, max(self._h, 1)), dtype=int)
-        valid = np.zeros((m, max(self._h, 1)))
-        for i in range(m):   # once per env, at construction
-            nb = np.flatnonzero(self._adj[i])
-            src[i, :len(nb)], valid[i, :len(nb)] = nb, 1.0
-        self._nb_src, self._nb_valid = src[:, :self._h], valid[:, :self._h]
+        single = self._envs[0]           # the arrays its kernels read: the same for every copy
+        self._kernel_graph = (single._in_ptr, single._edge_src, single._edge_dst, single._edge_slot, single._eta,
+                              single._pinning)
+        self._kernel_world = (*single._layout, *single._radius_args, single._centers, single._radii,
+                              single._constraint_radii, single._obstacle_sensing)
+        self._leader_plan = single._leader_plan
+        # the K copies' graphs as one block-diagonal graph (robot c M + i), for the stage cost kernel
+        k, m, ne = self.num_envs, mdl.num_robots, g.num_edges
+        ptr = (g._in_ptr[None, 1:] + ne * np.arange(k)[:, None]).ravel()
+        self._copies_graph = (np.concatenate(([0], ptr)).astype(np.int64),
+                              (g.edge_src[None, :] + m * np.arange(k)[:, None]).ravel().astype(np.int64))
         self._offsets = mdl.offsets
         self._offsets_perp = np.stack((-mdl.offsets[:, 1], mdl.offsets[:, 0]), -1)
         ref = mdl.reference_states
         self._ref = ref
         self._ref_cos, self._ref_sin = np.cos(ref[:, 2]), np.sin(ref[:, 2])
-        self._ref_u = mdl.reference_inputs
-        self._inf_diag = np.where(np.eye(m, dtype=bool), np.inf, 0.0)
-        cons = mdl.constraints
-        self._cons = cons
-        self._ros = scn.safety.obstacle_sensing_radius
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
@@ -196,9 +192,9 @@ class FormationVectorEnv(VectorEnv):
             raise ValueError(f"actions of copy {c} are not finite: {a[c][:6]}...")
         u = self.model.saturate(a.reshape(k, m, 2) * self.model.u_max)
         mdl, scn = self.model, self.scenario
-        # stage cost of eq. 5 with the errors at the start of the step: own + in-neighbours' own, + input
-        own = (self._e * self._e) @ mdl.q_weights
-        stage = own + own @ self._adj.T + (u * u) @ mdl.r_weights
+        # stage cost of eq. 5 with the errors at the start of the step, all copies as one graph of K M robots
+        stage = _kf.stage_cost(self._e.reshape(-1, 4), np.ascontiguousarray(u.reshape(-1, 2)), mdl.q_weights,
+                               mdl.r_weights, *self._copies_graph).reshape(k, m)
         self._q = integrate(self._q, u, scn.dt, scn.integrator, scn.rk4_substeps, mdl.speed_limits)
         self._k += 1
         was_done = self._done.copy()
@@ -240,76 +236,23 @@ class FormationVectorEnv(VectorEnv):
         return obs, reward, term, trunc, info
 
     def _observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """Features, termination, truncation and info of the current state of every copy."""
+        """Features, termination, truncation and info of the current state of every copy.
+
+        The raw observations, errors and safety quantities are FormationEnv's, from the same compiled kernel
+        (:func:`formation_env.kernels.sensing.sense_copies`); the features are :func:`formation_env.rl.rl_features`
+        of them, as in the centralised adapter.
+        """
         mdl = self.model
-        cons = self._cons
         q = self._q
         kk = np.minimum(self._k, len(self._ref) - 1)
         qr = self._ref[kk]                                            # (K, 4)
+        # R(theta_r) d_i of each copy, bitwise as kernels.formation.rotate_offsets: (c d0 + s (-d1), c d1 + s d0)
         dr = self._ref_cos[kk, None, None] * self._offsets + self._ref_sin[kk, None, None] * self._offsets_perp
-        th = q[..., 2]
-        c, s = np.cos(th), np.sin(th)                                 # (K, M)
-        # formation error (corrected eq. 23), batched: sum_j c_ij (p_j - dr_j) - eta_i (p_i - dr_i) + s_i p_r
-        y = q[..., :2] - dr
-        eps = self._adj @ y - self._eta[:, None] * y + self._pin[:, None] * qr[:, None, :2]
-        e = np.empty(q.shape)
-        e[..., 0] = c * eps[..., 0] + s * eps[..., 1]
-        e[..., 1] = c * eps[..., 1] - s * eps[..., 0]
-        e[..., 2] = wrap_angle(qr[:, None, 2] - th)
-        e[..., 3] = qr[:, None, 3] - q[..., 3]
+        raw, e, _, _, n_viol, collision, slot_err = _ks.sense_copies(
+            q, np.ascontiguousarray(qr[:, :2]), self._leader_plan[kk], dr, *self._kernel_graph, *self._kernel_world)
         self._e = e
-        kn, m = q.shape[:2]
-        ui = self._ref_u[np.minimum(self._k, len(self._ref_u) - 1)]  # (K, 2) = (a_r, omega_r)
-        # in-neighbours: received = true poses (perfect sensing), relative in the body frame
-        nq = q[:, self._nb_src]                                       # (K, M, H, 4)
-        vh = self._nb_valid
-        rx, ry = nq[..., 0] - q[..., None, 0], nq[..., 1] - q[..., None, 1]
-        cc, ss = c[..., None], s[..., None]
-        nb = np.stack((np.broadcast_to(vh, rx.shape), vh * (cc * rx + ss * ry), vh * (cc * ry - ss * rx),
-                       vh * wrap_angle(nq[..., 2] - th[..., None]), vh * (nq[..., 3] - q[..., None, 3])), -1)
-        # robots: dense (K, M, M) distances; nearest first, ties by index, beyond the sensing radius invalid
-        px, py = q[..., 0], q[..., 1]
-        dx, dy = px[:, None, :] - px[:, :, None], py[:, None, :] - py[:, :, None]
-        d2 = dx * dx + dy * dy + self._inf_diag
-        rb = np.zeros((kn, m, self._kr, 3))
-        if self._kr and m > 1:
-            kr = min(self._kr, m - 1)
-            order = np.argsort(d2, axis=-1, kind="stable")[..., :kr]
-            rs = cons.sensing_radius
-            valid = np.take_along_axis(d2, order, -1) < rs * rs
-            rxx, ryy = np.take_along_axis(dx, order, -1), np.take_along_axis(dy, order, -1)
-            rb[..., :kr, 0] = valid
-            rb[..., :kr, 1] = np.where(valid, cc * rxx + ss * ryy, 0.0)
-            rb[..., :kr, 2] = np.where(valid, cc * ryy - ss * rxx, 0.0)
-        d_rob = np.sqrt(d2.min(axis=-1)) if m > 1 else np.full((kn, m), np.inf)
-        n_viol = (d2 < cons.robot_constraint_radius ** 2).sum(axis=-1).astype(float)
-        ob = np.zeros((kn, m, self._ko, 4))
-        collision = d_rob < 2 * cons.robot_radius
-        if cons.num_obstacles:
-            rel = cons.obstacle_centers - q[..., None, :2]            # (K, M, No, 2)
-            dist = np.hypot(rel[..., 0], rel[..., 1])
-            d_obs = np.sqrt(np.einsum("...c,...c->...", rel, rel))   # as ConstraintSet
-            clear = (d_obs - cons.obstacle_radii - cons.robot_radius).min(axis=-1)
-            n_viol = n_viol + (d_obs < cons.obstacle_constraint_radii).sum(axis=-1)
-            collision |= clear < 0
-            if self._ko:
-                ko = min(self._ko, cons.num_obstacles)
-                order = np.argsort(dist, axis=-1)[..., :ko]
-                valid = np.take_along_axis(dist, order, -1) < self._ros
-                ox = np.take_along_axis(rel[..., 0], order, -1)
-                oy = np.take_along_axis(rel[..., 1], order, -1)
-                ob[..., :ko, 0] = valid
-                ob[..., :ko, 1] = valid * (cc * ox + ss * oy)
-                ob[..., :ko, 2] = valid * (cc * oy - ss * ox)
-                ob[..., :ko, 3] = valid * cons.obstacle_radii[order]
-        slot = q[..., :2] - (qr[:, None, :2] + dr)
-        slot_err = np.hypot(slot[..., 0], slot[..., 1])
-        feats = np.concatenate((
-            e, q[..., 3:4], np.broadcast_to(qr[:, None, 3:4], (kn, m, 1)),
-            np.broadcast_to(ui[:, None, ::-1], (kn, m, 2)), np.broadcast_to(self._pin[:, None], (kn, m, 1)),
-            nb.reshape(kn, m, -1), rb.reshape(kn, m, -1), ob.reshape(kn, m, -1)), axis=-1)
-        obs = np.clip(feats / self.scales, -self.config.obs_clip, self.config.obs_clip).astype(np.float32)
-        obs = obs.reshape(kn, -1)
+        kn = q.shape[0]
+        obs = rl_features(mdl.observation, raw, self.scales, self.config.obs_clip).reshape(kn, -1)
         lost = slot_err.max(axis=1) > self.config.max_formation_error
         term = np.zeros(kn, dtype=bool)
         if self.scenario.terminate_on_collision:

@@ -89,3 +89,36 @@ def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv:
         cost[i] = float(nv_obs[i] + nv_rob[i])
         collision[i] = d_rob[i] < 2.0 * robot_radius or clear[i] < 0.0
     return obs, e_true, clear, d_rob, cost, collision, slot_error_norms(q, p_r, dr)
+
+
+@njit(cache=True)
+def sense_copies(q: np.ndarray, p_r: np.ndarray, plan: np.ndarray, dr: np.ndarray, in_ptr: np.ndarray,
+                 edge_src: np.ndarray, edge_dst: np.ndarray, edge_slot: np.ndarray, eta: np.ndarray,
+                 pinning: np.ndarray, size: int, h: int, kr: int, ko: int, sensing_radius: float,
+                 robot_constraint_radius: float, robot_radius: float, centers: np.ndarray, radii: np.ndarray,
+                 constraint_radii: np.ndarray, obstacle_sensing_radius: float):
+    """:func:`sense` of K copies of one scenario with perfect sensing, stacked on a leading axis.
+
+    Args:
+        q: (K, M, 4) true poses. p_r: (K, 2) leader positions [m]. plan: (K, 1, 4) leader targets (theta_r,
+            v_r, omega_r, a_r). dr: (K, M, 2) rotated slot offsets [m]. The rest: as :func:`sense`.
+
+    Returns:
+        obs (K, M, size), errors (K, M, 4), clearance, d_rob, cost (K, M), collision (K, M) bool, slot error
+        norms (K, M), as :func:`sense` per copy.
+    """
+    kn, m = q.shape[0], q.shape[1]
+    obs = np.empty((kn, m, size))
+    err = np.empty((kn, m, 4))
+    clear, d_rob, cost, slot = np.empty((kn, m)), np.empty((kn, m)), np.empty((kn, m)), np.empty((kn, m))
+    collision = np.empty((kn, m), np.bool_)
+    none4, none1 = np.zeros((0, 4)), np.zeros(0)
+    for c in range(kn):
+        qc = q[c].copy()
+        o, e, cl, d, co, col, sl = sense(qc, qc, True, p_r[c].copy(), p_r[c:c + 1].copy(), plan[c].copy(),
+                                         dr[c].copy(), in_ptr, edge_src, edge_dst, edge_slot, eta, pinning, False,
+                                         none4, none1, none1, size, h, kr, ko, sensing_radius,
+                                         robot_constraint_radius, robot_radius, centers, radii, constraint_radii,
+                                         obstacle_sensing_radius)
+        obs[c], err[c], clear[c], d_rob[c], cost[c], collision[c], slot[c] = o, e, cl, d, co, col, sl
+    return obs, err, clear, d_rob, cost, collision, slot
