@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 _MAX_KEYS = 4.0e18      # largest cell-key range of the grid (int64); a wider spread is searched pair by pair
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) -> None:
     """Insert candidate (d, j) into row i of the sorted top-k buffers (ascending d, then j; j = -1: empty)."""
     k = best_d.shape[1]
@@ -33,7 +34,7 @@ def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) ->
     best_j[i, t] = j
 
 
-@njit(cache=True)
+@kernel
 def _cells(keys: np.ndarray, m: int, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
     """Robots ordered by cell key, and where each key's run starts.
 
@@ -56,7 +57,7 @@ def _cells(keys: np.ndarray, m: int, n_keys: int) -> tuple[np.ndarray, np.ndarra
     return order, np.zeros(0, np.int64)
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _lower_bound(sorted_keys: np.ndarray, order: np.ndarray, v: int) -> int:
     lo, hi = 0, order.shape[0]
     while lo < hi:
@@ -68,7 +69,7 @@ def _lower_bound(sorted_keys: np.ndarray, order: np.ndarray, v: int) -> int:
     return lo
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int, k1: int) -> tuple[int, int]:
     """Positions in ``order`` of the robots with cell keys in [k0, k1) (keys outside the grid hold nobody)."""
     if start.shape[0]:
@@ -81,7 +82,7 @@ def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int,
 
 
 
-@njit(cache=True)
+@kernel
 def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Nearest-robot distance, constraint violations and the k nearest robots within ``radius`` of each robot.
@@ -159,7 +160,7 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
     return d_min, n_viol, best_j, best_d
 
 
-@njit(cache=True)
+@kernel
 def obstacle_safety(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, robot_radius: float,
                     constraint_radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Clearance to the nearest obstacle and the number of violated obstacle constraints of each robot.
@@ -185,7 +186,7 @@ def obstacle_safety(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, robot
     return clear, n_viol
 
 
-@njit(cache=True)
+@kernel
 def nearest_obstacles(p: np.ndarray, centers: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest obstacle centres of each robot: indices (M, k) int64 (-1 where fewer than k obstacles;
     nearest first, ties by index) and centre distances (M, k) float64 [m] (``hypot``)."""

@@ -10,12 +10,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from ._jit import kernel
 from .kinematics import wrap
 
 
-@njit(cache=True)
+@kernel
 def formation_error(q: np.ndarray, p_r: np.ndarray, theta_t: np.ndarray, v_t: np.ndarray, dr: np.ndarray,
                     in_ptr: np.ndarray, edge_src: np.ndarray, eta: np.ndarray, pinning: np.ndarray,
                     neighbor_q: np.ndarray, received: bool, cos_th: np.ndarray, sin_th: np.ndarray) -> np.ndarray:
@@ -67,7 +67,7 @@ def formation_error(q: np.ndarray, p_r: np.ndarray, theta_t: np.ndarray, v_t: np
     return out
 
 
-@njit(cache=True)
+@kernel
 def stage_cost(e: np.ndarray, u: np.ndarray, q_weights: np.ndarray, r_weights: np.ndarray, in_ptr: np.ndarray,
                edge_src: np.ndarray) -> np.ndarray:
     """r_i = ||x_Ni||^2_Q + ||u_i||^2_R (eq. 5): own weighted squared error, the in-neighbours', the input's.
@@ -96,7 +96,7 @@ def stage_cost(e: np.ndarray, u: np.ndarray, q_weights: np.ndarray, r_weights: n
     return out
 
 
-@njit(cache=True)
+@kernel
 def slot_error_norms(q: np.ndarray, p_r: np.ndarray, dr: np.ndarray) -> np.ndarray:
     """||delta_i|| = ||p_i - (p_r + dr_i)|| [m], (M,) float64, from poses q (M, 4), p_r (2,), dr (M, 2)."""
     m = q.shape[0]
@@ -106,7 +106,7 @@ def slot_error_norms(q: np.ndarray, p_r: np.ndarray, dr: np.ndarray) -> np.ndarr
     return out
 
 
-@njit(cache=True)
+@kernel
 def rotate_offsets(offsets: np.ndarray, cos_r: float, sin_r: float) -> np.ndarray:
     """R(theta_r) d_i for every slot: offsets (M, 2) float64 [m] and cos, sin of theta_r -> (M, 2) float64 [m]."""
     m = offsets.shape[0]

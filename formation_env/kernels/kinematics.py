@@ -9,19 +9,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 EULER, SEMI_IMPLICIT, RK4 = 0, 1, 2
 """Integrator codes of :func:`integrate` (``formation_env.kinematics.INTEGRATORS`` in this order)."""
 
 
-@njit(cache=True)
+@kernel
 def wrap(a: float) -> float:
     """One angle [rad] mapped to [-pi, pi) (the float modulo of Python and NumPy: bitwise ``wrap_angle``)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True)
+@kernel
 def wrap_array(a: np.ndarray) -> np.ndarray:
     """Angles (n,) float64 [rad] -> (n,) float64 wrapped to [-pi, pi)."""
     out = np.empty(a.shape[0])
@@ -30,7 +31,7 @@ def wrap_array(a: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def integrate(q: np.ndarray, u: np.ndarray, dt: float, method: int, substeps: int, v_min: float,
               v_max: float) -> np.ndarray:
     """One interval of eq. (22) for n robots.

@@ -8,12 +8,12 @@ whose row ``head`` is the newest measurement: row ``(head - d) % (D + 1)`` is th
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from ._jit import kernel
 from .kinematics import wrap
 
 
-@njit(cache=True)
+@kernel
 def add_noise(q: np.ndarray, z: np.ndarray, std: np.ndarray) -> np.ndarray:
     """Measured poses q + z * std, theta wrapped: q (M, 4), z (M, 4) standard normal draws, std (4,) float64
     (sigma_p, sigma_p, sigma_theta, sigma_v) -> (M, 4) float64."""
@@ -26,7 +26,7 @@ def add_noise(q: np.ndarray, z: np.ndarray, std: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def receive(hist: np.ndarray, hist_pr: np.ndarray, head: int, edge_src: np.ndarray, delay_e: np.ndarray,
             delay_r: np.ndarray, step: int, drops: bool, link_u: np.ndarray, drop_prob: float, drop_burst: int,
             down: np.ndarray, recv_q: np.ndarray, recv_pr: np.ndarray, age_e: np.ndarray, age_r: np.ndarray

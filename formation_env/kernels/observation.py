@@ -7,10 +7,11 @@ Kr x (valid, dx, dy) | Ko x (valid, dx, dy, radius) | ages (1 + H)]``, float64, 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 
-@njit(cache=True)
+@kernel
 def observe(size: int, h: int, kr: int, ko: int, e: np.ndarray, meas: np.ndarray, p_r: np.ndarray,
             plan: np.ndarray, pinning: np.ndarray, edge_dst: np.ndarray, edge_slot: np.ndarray,
             neighbor_q: np.ndarray, received: bool, edge_src: np.ndarray, cos_th: np.ndarray, sin_th: np.ndarray,

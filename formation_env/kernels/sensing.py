@@ -9,14 +9,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from ._jit import kernel
 from .constraints import nearest_obstacles, obstacle_safety, robot_neighbors
 from .formation import formation_error, slot_error_norms
 from .observation import observe
 
 
-@njit(cache=True)
+@kernel
 def _cos_sin(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     m = q.shape[0]
     c, s = np.empty(m), np.empty(m)
@@ -26,7 +26,7 @@ def _cos_sin(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, s
 
 
-@njit(cache=True)
+@kernel
 def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv: np.ndarray, plan: np.ndarray,
           dr: np.ndarray, in_ptr: np.ndarray, edge_src: np.ndarray, edge_dst: np.ndarray, edge_slot: np.ndarray,
           eta: np.ndarray, pinning: np.ndarray, received: bool, recv_q: np.ndarray, age_r: np.ndarray,
@@ -91,7 +91,7 @@ def sense(q: np.ndarray, meas: np.ndarray, exact: bool, p_r: np.ndarray, p_recv:
     return obs, e_true, clear, d_rob, cost, collision, slot_error_norms(q, p_r, dr)
 
 
-@njit(cache=True)
+@kernel
 def sense_copies(q: np.ndarray, p_r: np.ndarray, plan: np.ndarray, dr: np.ndarray, in_ptr: np.ndarray,
                  edge_src: np.ndarray, edge_dst: np.ndarray, edge_slot: np.ndarray, eta: np.ndarray,
                  pinning: np.ndarray, size: int, h: int, kr: int, ko: int, sensing_radius: float,

@@ -58,3 +58,40 @@ def test_env_tests_pass_as_plain_python():
     out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
     assert " passed" in out.stdout and "failed" not in out.stdout
+
+
+_CACHE_PROBE = """
+import sys
+from numba.core import caching
+def refuse(self):
+    raise OSError("read-only (simulated)")
+for name in sys.argv[1:]:
+    setattr(getattr(caching, name), "ensure_cache_path", refuse)
+import numpy as np
+from formation_env.kernels import kinematics
+assert kinematics.wrap_array(np.array([4.0])).tolist() == [4.0 - 2 * np.pi]
+cache = kinematics.wrap_array._cache
+print("cache:", getattr(cache, "_cache_path", None))
+"""
+
+
+def _probe(tmp_path, *refused: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(tmp_path), HOME=str(tmp_path), NUMBA_DISABLE_JIT="0")
+    return subprocess.run([sys.executable, "-c", _CACHE_PROBE, *refused], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_read_only_sources_cache_in_the_user_cache_dir(tmp_path):
+    """A read-only install (the kernels' ``__pycache__`` not writable): Numba caches under ~/.cache/numba."""
+    out = _probe(tmp_path, "InTreeCacheLocator")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"cache: {tmp_path}" in out.stdout
+    assert list(tmp_path.rglob("*.nbi")), "no cache index written in the user cache dir"
+
+
+def test_no_writable_cache_dir_still_runs_with_a_warning(tmp_path):
+    out = _probe(tmp_path, "_CacheLocator")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "compile on every start" in out.stderr and "NUMBA_CACHE_DIR" in out.stderr
+    assert "cache: None" in out.stdout
