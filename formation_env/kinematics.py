@@ -50,10 +50,14 @@ def integrate(q: np.ndarray, u: np.ndarray, dt: float, method: str = "euler", su
     """
     code = integrator_code(method)
     q, u = np.asarray(q, dtype=np.float64), np.asarray(u, dtype=np.float64)
+    if q.shape[-1:] != (4,) or u.shape[-1:] != (2,):
+        raise ValueError(f"integrate needs states (..., 4) and inputs (..., 2), got {q.shape} and {u.shape}")
+    lo, hi = speed_limits
+    limits = (-math.inf if lo is None else float(lo), math.inf if hi is None else float(hi))
+    if (q.ndim == 2 and u.ndim == 2 and q.shape[1] == 4 and u.shape == (q.shape[0], 2) and q.flags.c_contiguous
+            and u.flags.c_contiguous):
+        return _kin.integrate(q, u, float(dt), code, int(substeps), *limits)      # (M, 4): no reshaping
     lead = np.broadcast_shapes(q.shape[:-1], u.shape[:-1])
     qb = np.ascontiguousarray(np.broadcast_to(q, lead + (4,))).reshape(-1, 4)
     ub = np.ascontiguousarray(np.broadcast_to(u, lead + (2,))).reshape(-1, 2)
-    lo, hi = speed_limits
-    out = _kin.integrate(qb, ub, float(dt), code, int(substeps), -math.inf if lo is None else float(lo),
-                         math.inf if hi is None else float(hi))
-    return out.reshape(lead + (4,))
+    return _kin.integrate(qb, ub, float(dt), code, int(substeps), *limits).reshape(lead + (4,))
