@@ -82,6 +82,34 @@ def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int,
 
 
 
+@kernel(inline="always")
+def _ring_search(p: np.ndarray, i: int, cx: int, cy: int, rows: int, start: np.ndarray, order: np.ndarray,
+                 radius: float, best: float) -> float:
+    """Squared distance from robot i to its nearest robot, scanning rings of cells R = 2, 3, ... around its
+    cell (cx, cy) of the counted grid until no robot farther out can be nearer: every robot in ring R is more
+    than (R - 1) radius away. ``best``: the minimum over the 3 x 3 cells already searched."""
+    n_cols = (start.shape[0] - 1) // rows
+    r = 2
+    while best > ((r - 1) * radius) ** 2 and r <= max(n_cols, rows):
+        for a in range(cx - r, cx + r + 1):
+            if a < 0 or a >= n_cols:
+                continue
+            edge = a == cx - r or a == cx + r
+            # the ring's first and last columns in full, in between its top and bottom cells only
+            step = 1 if edge else 2 * r
+            for b in range(cy - r, cy + r + 1, step):
+                if b < 0 or b >= rows:
+                    continue
+                key = a * rows + b
+                for t in range(start[key], start[key + 1]):
+                    j = order[t]
+                    dx = p[j, 0] - p[i, 0]
+                    dy = p[j, 1] - p[i, 1]
+                    best = min(best, dx * dx + dy * dy)
+        r += 1
+    return best
+
+
 @kernel
 def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -148,14 +176,17 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
         d2_min[i] = d2_i
         n_viol[i] = nv_i
     if grid:
-        # robots with nobody within the radius: their nearest robot may lie beyond the 3 x 3 cells, search all
+        # robots with nobody within the radius: their nearest robot may lie beyond the 3 x 3 cells
         for i in range(m):
             if not d2_min[i] < r2:
-                for j in range(m):
-                    if j != i:
-                        dx = p[j, 0] - p[i, 0]
-                        dy = p[j, 1] - p[i, 1]
-                        d2_min[i] = min(d2_min[i], dx * dx + dy * dy)
+                if start.shape[0]:
+                    d2_min[i] = _ring_search(p, i, cx[i], cy[i], rows, start, order, radius, d2_min[i])
+                else:                       # a spread-out team (sorted keys): every robot
+                    for j in range(m):
+                        if j != i:
+                            dx = p[j, 0] - p[i, 0]
+                            dy = p[j, 1] - p[i, 1]
+                            d2_min[i] = min(d2_min[i], dx * dx + dy * dy)
     d_min = np.sqrt(d2_min)
     return d_min, n_viol, best_j, best_d
 
