@@ -58,11 +58,12 @@ def _cells(keys: np.ndarray, m: int, n_keys: int) -> tuple[np.ndarray, np.ndarra
 
 
 @kernel(inline="always")
-def _lower_bound(sorted_keys: np.ndarray, order: np.ndarray, v: int) -> int:
+def _lower_bound(keys: np.ndarray, order: np.ndarray, v: int) -> int:
+    """The first position t in ``order`` (robots sorted by key) with ``keys[order[t]] >= v``."""
     lo, hi = 0, order.shape[0]
     while lo < hi:
         mid = (lo + hi) // 2
-        if sorted_keys[order[mid]] < v:
+        if keys[order[mid]] < v:
             lo = mid + 1
         else:
             hi = mid
@@ -79,7 +80,6 @@ def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int,
             return 0, 0
         return start[k0], start[k1]
     return _lower_bound(keys, order, k0), _lower_bound(keys, order, k1)
-
 
 
 @kernel(inline="always")
