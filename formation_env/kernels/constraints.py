@@ -1,8 +1,8 @@
 """Kernels of the safety geometry: robot-robot and robot-obstacle distances, violations, nearest neighbours.
 
-Positions ``p`` are (M, 2) float64 [m]. Robots within a radius are found through a grid of square cells as
-wide as the radius: a counting sort by cell when the team is compact (O(M) per step), a sort of the cell keys
-and binary searches when it is spread out (O(M log M)); nearest first, ties by ascending index.
+Positions ``p`` are (M, 2) float64 [m]. Robots within a radius are found through a grid of square cells at
+least as wide as the radius (a counting sort by cell, O(M) per step for a formation); nearest first, ties by
+ascending index.
 """
 
 from __future__ import annotations
@@ -12,9 +12,6 @@ import math
 import numpy as np
 
 from ._jit import kernel
-
-_MAX_KEYS = 4.0e18      # largest cell-key range of the grid (int64); a wider spread is searched pair by pair
-
 
 @kernel(inline="always")
 def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) -> None:
@@ -35,72 +32,46 @@ def _insert(best_d: np.ndarray, best_j: np.ndarray, i: int, d: float, j: int) ->
 
 
 @kernel
-def _cells(keys: np.ndarray, m: int, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
-    """Robots ordered by cell key, and where each key's run starts.
+def _cells(cx: np.ndarray, cy: np.ndarray, n_cols: int, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Robots ordered by cell (counting sort) and where each cell's run starts.
 
-    Few cells (a compact formation): a counting sort, ``start`` (n_keys + 1,) indexed by key. Many cells (a
-    spread-out team): a sort of the keys, ``start`` empty (the runs are then found by binary search).
+    Args:
+        cx, cy: (M,) int64 column and row of each robot's cell. n_cols, n_rows: the grid's size.
+
+    Returns:
+        order (M,) int64 robot indices by cell key ``cx * n_rows + cy`` (ascending index within a cell), start
+        (n_cols n_rows + 1,) int64: cell key c holds ``order[start[c]:start[c + 1]]``.
     """
-    if n_keys <= 4 * m + 1024:
-        start = np.zeros(n_keys + 1, np.int64)
-        for i in range(m):
-            start[keys[i] + 1] += 1
-        for c in range(n_keys):
-            start[c + 1] += start[c]
-        fill = start[:-1].copy()
-        order = np.empty(m, np.int64)
-        for i in range(m):
-            order[fill[keys[i]]] = i
-            fill[keys[i]] += 1
-        return order, start
-    order = np.argsort(keys, kind="mergesort")
-    return order, np.zeros(0, np.int64)
+    m = cx.shape[0]
+    start = np.zeros(n_cols * n_rows + 1, np.int64)
+    for i in range(m):
+        start[cx[i] * n_rows + cy[i] + 1] += 1
+    for c in range(n_cols * n_rows):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(m, np.int64)
+    for i in range(m):
+        key = cx[i] * n_rows + cy[i]
+        order[fill[key]] = i
+        fill[key] += 1
+    return order, start
 
 
-@kernel(inline="always")
-def _lower_bound(keys: np.ndarray, order: np.ndarray, v: int) -> int:
-    """The first position t in ``order`` (robots sorted by key) with ``keys[order[t]] >= v``."""
-    lo, hi = 0, order.shape[0]
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if keys[order[mid]] < v:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-@kernel(inline="always")
-def _cell_range(start: np.ndarray, keys: np.ndarray, order: np.ndarray, k0: int, k1: int) -> tuple[int, int]:
-    """Positions in ``order`` of the robots with cell keys in [k0, k1) (keys outside the grid hold nobody)."""
-    if start.shape[0]:
-        n = start.shape[0] - 1
-        k0, k1 = max(k0, 0), min(k1, n)
-        if k0 >= k1:
-            return 0, 0
-        return start[k0], start[k1]
-    return _lower_bound(keys, order, k0), _lower_bound(keys, order, k1)
-
-
-@kernel(inline="always")
-def _ring_search(p: np.ndarray, i: int, cx: int, cy: int, rows: int, start: np.ndarray, order: np.ndarray,
-                 radius: float, best: float) -> float:
+@kernel
+def _ring_search(p: np.ndarray, i: int, cx: int, cy: int, n_cols: int, n_rows: int, start: np.ndarray,
+                 order: np.ndarray, cell: float, best: float) -> float:
     """Squared distance from robot i to its nearest robot, scanning rings of cells R = 2, 3, ... around its
-    cell (cx, cy) of the counted grid until no robot farther out can be nearer: every robot in ring R is more
-    than (R - 1) radius away. ``best``: the minimum over the 3 x 3 cells already searched."""
-    n_cols = (start.shape[0] - 1) // rows
+    cell (cx, cy) until no robot farther out can be nearer: every robot in ring R is more than (R - 1) cell
+    widths away. ``best``: the minimum over the 3 x 3 cells already searched."""
     r = 2
-    while best > ((r - 1) * radius) ** 2 and r <= max(n_cols, rows):
-        for a in range(cx - r, cx + r + 1):
-            if a < 0 or a >= n_cols:
-                continue
-            edge = a == cx - r or a == cx + r
+    while best > ((r - 1) * cell) ** 2 and r <= max(n_cols, n_rows):
+        for a in range(max(cx - r, 0), min(cx + r, n_cols - 1) + 1):
             # the ring's first and last columns in full, in between its top and bottom cells only
-            step = 1 if edge else 2 * r
+            step = 1 if a == cx - r or a == cx + r else 2 * r
             for b in range(cy - r, cy + r + 1, step):
-                if b < 0 or b >= rows:
+                if b < 0 or b >= n_rows:
                     continue
-                key = a * rows + b
+                key = a * n_rows + b
                 for t in range(start[key], start[key + 1]):
                     j = order[t]
                     dx = p[j, 0] - p[i, 0]
@@ -114,6 +85,9 @@ def _ring_search(p: np.ndarray, i: int, cx: int, cy: int, rows: int, start: np.n
 def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: int
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Nearest-robot distance, constraint violations and the k nearest robots within ``radius`` of each robot.
+
+    Robots are sorted into square cells at least ``radius`` wide (wider when the team is spread out, so that
+    there are at most 4 M + 1024 cells), so a robot's neighbours within the radius lie in its 3 x 3 cells.
 
     Args:
         p: (M, 2) float64 positions [m]. radius: sensing radius r_s [m] (> 0).
@@ -137,29 +111,27 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
     for i in range(m):
         x0, x1 = min(x0, p[i, 0]), max(x1, p[i, 0])
         y0, y1 = min(y0, p[i, 1]), max(y1, p[i, 1])
-    nx, ny = (x1 - x0) / radius + 3.0, (y1 - y0) / radius + 3.0
-    # few robots (or a spread too wide for int64 cell keys, or non-finite positions): every pair, as one cell
-    grid = nx * ny < _MAX_KEYS and m > 16
-    rows = np.int64(ny) if grid else np.int64(1)
+    cell = radius
+    grid = m > 16 and math.isfinite(x1 - x0) and math.isfinite(y1 - y0)
+    if grid:
+        while (math.floor((x1 - x0) / cell) + 1.0) * (math.floor((y1 - y0) / cell) + 1.0) > 4.0 * m + 1024.0:
+            cell *= 2.0
+    # few robots (or non-finite positions): every pair, as one cell holding everybody
+    n_cols = np.int64(math.floor((x1 - x0) / cell)) + 1 if grid else np.int64(1)
+    n_rows = np.int64(math.floor((y1 - y0) / cell)) + 1 if grid else np.int64(1)
     cx = np.zeros(m, np.int64)
     cy = np.zeros(m, np.int64)
-    keys = np.zeros(m, np.int64)
     if grid:
         for i in range(m):
-            cx[i] = np.int64(math.floor((p[i, 0] - x0) / radius))
-            cy[i] = np.int64(math.floor((p[i, 1] - y0) / radius))
-            keys[i] = cx[i] * rows + cy[i]
-        order, start = _cells(keys, m, np.int64(nx) * rows)
-        d_lo, d_hi = -1, 2
-    else:                                   # one cell holding everybody
-        order, start = np.arange(m), np.array([0, m])
-        d_lo, d_hi = 0, 1
+            cx[i] = min(np.int64(math.floor((p[i, 0] - x0) / cell)), n_cols - 1)
+            cy[i] = min(np.int64(math.floor((p[i, 1] - y0) / cell)), n_rows - 1)
+    order, start = _cells(cx, cy, n_cols, n_rows)
     for i in range(m):
         d2_i = np.inf
         nv_i = 0
-        for ddx in range(d_lo, d_hi):
-            base = (cx[i] + ddx) * rows + cy[i]
-            lo, hi = _cell_range(start, keys, order, base - 1, base + 2)
+        for a in range(max(cx[i] - 1, 0), min(cx[i] + 1, n_cols - 1) + 1):
+            lo = start[a * n_rows + max(cy[i] - 1, 0)]
+            hi = start[a * n_rows + min(cy[i] + 1, n_rows - 1) + 1]
             for t in range(lo, hi):
                 j = order[t]
                 if j == i:
@@ -175,20 +147,11 @@ def robot_neighbors(p: np.ndarray, radius: float, constraint_radius: float, k: i
                         _insert(best_d, best_j, i, d2, j)
         d2_min[i] = d2_i
         n_viol[i] = nv_i
-    if grid:
-        # robots with nobody within the radius: their nearest robot may lie beyond the 3 x 3 cells
-        for i in range(m):
-            if not d2_min[i] < r2:
-                if start.shape[0]:
-                    d2_min[i] = _ring_search(p, i, cx[i], cy[i], rows, start, order, radius, d2_min[i])
-                else:                       # a spread-out team (sorted keys): every robot
-                    for j in range(m):
-                        if j != i:
-                            dx = p[j, 0] - p[i, 0]
-                            dy = p[j, 1] - p[i, 1]
-                            d2_min[i] = min(d2_min[i], dx * dx + dy * dy)
-    d_min = np.sqrt(d2_min)
-    return d_min, n_viol, best_j, best_d
+    for i in range(m):
+        if not d2_min[i] < r2:
+            # nobody within the radius: the nearest robot may lie beyond the 3 x 3 cells
+            d2_min[i] = _ring_search(p, i, cx[i], cy[i], n_cols, n_rows, start, order, cell, d2_min[i])
+    return np.sqrt(d2_min), n_viol, best_j, best_d
 
 
 @kernel

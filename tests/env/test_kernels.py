@@ -95,3 +95,28 @@ def test_no_writable_cache_dir_still_runs_with_a_warning(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert "compile on every start" in out.stderr and "NUMBA_CACHE_DIR" in out.stderr
     assert "cache: None" in out.stdout
+
+
+def test_a_changed_callee_recompiles_its_cached_callers(tmp_path):
+    """Numba alone would keep a cached caller's copy of a callee from another file after that file changed."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from formation_env.kernels._jit import kernel\n\n\n@kernel\ndef callee(x):\n"
+                              "    return x + 1\n")
+    (pkg / "b.py").write_text("from formation_env.kernels._jit import kernel\n\nfrom .a import callee\n\n\n"
+                              "@kernel\ndef caller(x):\n    return callee(x) * 10\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "NUMBA_DISABLE_JIT": "0"}
+
+    def caller() -> str:
+        out = subprocess.run([sys.executable, "-c", "from pkg.b import caller; print(caller(1), "
+                              "sum(caller.stats.cache_hits.values()))"], cwd=tmp_path, env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return out.stdout.split()
+
+    assert caller() == ["20", "0"]                    # compiled and cached
+    assert caller() == ["20", "1"]                    # loaded from the cache
+    (pkg / "a.py").write_text((pkg / "a.py").read_text().replace("x + 1", "x + 2"))
+    assert caller() == ["30", "0"]                    # the callee's file changed: recompiled, not the stale 20
