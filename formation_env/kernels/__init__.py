@@ -17,3 +17,7 @@ Compilation is lazy (on the first call) and cached on disk (``cache=True``): nex
 ``__pycache__``, or, when that directory is not writable (a read-only install), in Numba's user cache
 directory; ``NUMBA_CACHE_DIR`` overrides both.
 """
+
+from ._jit import kernel, package_stamp  # noqa: E402  (the one decorator, also for sldmpc_agents' kernels)
+
+__all__ = ["kernel", "package_stamp"]

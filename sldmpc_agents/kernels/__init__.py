@@ -23,12 +23,14 @@ functions as plain Python (slow, for debugging and coverage).
 
 from __future__ import annotations
 
-from numba import njit as _njit
+from formation_env.kernels import kernel as _kernel
 
 __all__ = ["jit"]
 
 
 def jit(fn):
-    """``numba.njit`` with the project's settings: cached on disk, no fastmath (the results must not depend on
-    the compiler's reassociation), bounds unchecked."""
-    return _njit(cache=True, fastmath=False, nogil=True)(fn)
+    """The env's kernel decorator (:func:`formation_env.kernels.kernel`): ``numba.njit(cache=True)`` with every
+    cache entry stamped by a hash of this package's kernel sources, so that a kernel calling one from another
+    file (the rollout calls the barrier, the policy stage and the prediction) recompiles when that file changes
+    — Numba alone checks a cached kernel against its own file only and would keep the callee's old code."""
+    return _kernel(fn)

@@ -35,8 +35,10 @@ import formation_env
 ROOT = Path(formation_env.__file__).resolve().parent.parent
 CONTROLLER_PACKAGES = ("sldmpc_agents", "baselines")
 LAYERS = ("formation_env", "sldmpc_agents", "baselines")          # lowest first
+# ``kernels``: pure compiled functions of arrays (no env state) and the one kernel decorator, which the
+# controllers' kernels share so that every cache is stamped the same way
 PUBLIC_MODULES = {"evaluation", "families", "metrics", "plotting", "formation", "registry", "runner", "report",
-                  "randomization"}
+                  "randomization", "kernels"}
 PUBLIC_NAMES = set(formation_env.__all__)
 
 
