@@ -38,8 +38,8 @@ def integrate(q: np.ndarray, u: np.ndarray, dt: float, method: int, substeps: in
 
     Args:
         q: (n, 4) float64 states. u: (n, 2) float64 inputs (already saturated).
-        dt: interval [s]. method: :data:`EULER` (the scheme whose error dynamics are exactly eq. 25),
-            :data:`SEMI_IMPLICIT` (speed first, then position with the new speed) or :data:`RK4` (``substeps``
+        dt: interval [s]. method: ``EULER`` (0) (the scheme whose error dynamics are exactly eq. 25),
+            ``SEMI_IMPLICIT`` (1) (speed first, then position with the new speed) or ``RK4`` (2) (``substeps``
             classical Runge-Kutta sub-steps).
         v_min, v_max: speed bounds applied after the step [m/s] (-inf / inf: none).
 
