@@ -47,7 +47,7 @@ bench: $(STAMP)
 bench-scale: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/scale.py --plot docs/scale.png
 
-# The learning targets, the paper's acceptance checks, offline deployment and ablations (about 16 minutes on 2 cores) -> runs/reproduce/results.md
+# The learning targets, the paper's acceptance checks, offline deployment and ablations (about 20-40 minutes on 2 cores, most of it DMPC) -> runs/reproduce/results.md
 reproduce: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/sldmpc reproduce --out runs/reproduce
 
