@@ -86,6 +86,7 @@ nav:
       - "sldmpc reproduce: results.md": reproduce_results.md
       - "mixed sweep: results.md": sweep_mixed_results.md
       - Benchmarks: benchmarks.md
+      - "RL baselines: rl_marl_table.md": rl_marl_table.md
   - Reference:
       - Command line: reference/cli.md
       - metrics.json: metrics.md

@@ -151,7 +151,7 @@ def cmd_report(args) -> None:
         lines.append(f"| {r['algo']} ({r['seeds']}) | {r.get('eps_p', 'not evaluated')} | {r.get('free', '-')} | "
                      f"{r.get('eps_p_free', '-')} | {r['robot_steps']:,} | {r['wall_min']:.0f} min | {r['machine']} | "
                      f"{r['flat']} |")
-    text = "\n".join(lines) + ("\n\nIQM over seeds [95% percentile-bootstrap interval]; per seed: the median over "
+    text = "# RL baselines over seeds (`benchmarks/rl_baselines.py report`)\n\n" + "\n".join(lines) + ("\n\nIQM over seeds [95% percentile-bootstrap interval]; per seed: the median over "
                                "the 11 starts.\n")
     print(text)
     if args.table:
