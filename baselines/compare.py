@@ -365,6 +365,8 @@ _SUMMARY_COLUMNS = (
     ("min_robot_distance_m", "min_robot_distance_m", "min"),
     ("final_formation_error_m", "final_formation_error_m", "max"),
     ("rms_formation_error_m", "rms_formation_error_m", "max"),
+    ("max_stall_s", "max_stall_s", "max"),
+    ("robots_far_at_end", "robots_far_at_end", "max"),
     ("closed_loop_cost", "closed_loop_cost", "max"),
     ("compute_ms_median", "compute_ms_per_step.median", "max"),
     ("compute_ms_p95", "compute_ms_per_step.p95", "max"),
@@ -477,11 +479,14 @@ def _markdown(scenario_name: str, info: dict, summary: dict[str, dict], options:
     lines += ["", "## Formation, cost and compute", "",
               "Compute: wall time of one `act` call for all robots (one process), each run's median and p95, "
               "then mean ± std over runs; per agent = per step / M.", "",
-              "| controller | final formation error [m] | RMS formation error [m] | J_cl | "
-              "ms/step median | ms/step p95 | ms/agent/step median |",
-              "|---|---|---|---|---|---|---|"]
+              "Longest stall: the longest time a robot stood (< 0.05 m/s) more than 0.5 m from its slot; left "
+              "behind: robots ending more than 1 m from their slot.", "",
+              "| controller | final formation error [m] | RMS formation error [m] | longest stall [s] | "
+              "robots left behind | J_cl | ms/step median | ms/step p95 | ms/agent/step median |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
         lines.append(f"| {name} | {_cell(s['final_formation_error_m'])} | {_cell(s['rms_formation_error_m'])} | "
+                     f"{_cell(s['max_stall_s'], 2, True)} | {_cell(s['robots_far_at_end'], 1, True)} | "
                      f"{_cell(s['closed_loop_cost'], 1)} | {_cell(s['compute_ms_median'])} | "
                      f"{_cell(s['compute_ms_p95'])} | {_cell(s['agent_ms_median'], 4)} |")
     learners = [n for n in summary if _is_learner(n)]

@@ -85,16 +85,21 @@ def _markdown(family: str, seeds: Sequence[int], names: list[str], rows: list[di
     lines = [f"# sldmpc sweep: family `{family}`, seeds {min(seeds)}-{max(seeds)} ({len(seeds)} scenarios)", ""]
     lines += [f"* {k}: {v}" for k, v in info.items()] + [""]
     lines += ["| controller | runs | success | runs with collisions | collisions | violations | halts "
-              "| median final eps_p [m] |", "|---|---|---|---|---|---|---|---|"]
+              "| median final eps_p [m] | longest stall [s] | robots left behind |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for n in names:
         rs = [r for r in rows if r["controller"] == n]
         fe = [r["final_formation_error_m"] for r in rs if r.get("final_formation_error_m") is not None]
+        stall = max((float(r.get("max_stall_s") or 0.0) for r in rs), default=0.0)
         lines.append(f"| {n} | {len(rs)} | {_pct([bool(r['success']) for r in rs])} | "
                      f"{sum(1 for r in rs if r['collisions'])} | {sum(int(r['collisions']) for r in rs)} | "
                      f"{sum(int(r.get('constraint_violations') or 0) for r in rs)} | "
-                     f"{sum(1 for r in rs if r['halted'])} | {np.median(fe) if fe else math.nan:.3f} |")
+                     f"{sum(1 for r in rs if r['halted'])} | {np.median(fe) if fe else math.nan:.3f} | "
+                     f"{stall:.2f} | {sum(int(r.get('robots_far_at_end') or 0) for r in rs)} |")
     lines += ["", "Success = no collision and final eps_p <= the success tolerance (0.10 m); a halt = final "
-              f"eps_p > {HALT_THRESHOLD_M:g} m with no collision.", ""]
+              f"eps_p > {HALT_THRESHOLD_M:g} m with no collision. Longest stall: the longest time any robot stood "
+              "(< 0.05 m/s) more than 0.5 m from its slot; robots left behind: robots ending more than 1 m from "
+              "their slot, summed over runs.", ""]
     for feat in ("reference", "robots", "obstacles", "imperfect"):
         values = sorted({_bucket(r)[feat] for r in rows})
         lines += [f"## success by {feat}", "", f"| {feat} | " + " | ".join(names) + " |",

@@ -25,6 +25,9 @@ from .kinematics import wrap_angle
 
 __all__ = [
     "DIVERGENCE_THRESHOLD",
+    "FAR_AT_END",
+    "STALL_ERROR",
+    "STALL_SPEED",
     "divergence",
     "closed_loop_cost",
     "episode_metrics",
@@ -37,6 +40,8 @@ __all__ = [
     "slot_error_series",
     "slot_error_vectors",
     "speed_error_series",
+    "stall_series",
+    "longest_runs",
 ]
 
 
@@ -75,6 +80,33 @@ def slot_error_vectors(traj, model) -> np.ndarray:
     """
     return slot_errors(np.asarray(traj.poses, float), np.asarray(traj.reference, float),
                        np.asarray(model.offsets, float))
+
+
+STALL_SPEED = 0.05
+"""[m/s] A robot slower than this, with its slot farther than :data:`STALL_ERROR`, is stalled."""
+STALL_ERROR = 0.5
+"""[m] The slot distance beyond which standing still is a stall (not a robot waiting in its slot)."""
+FAR_AT_END = 1.0
+"""[m] A robot that ends farther than this from its slot is left behind."""
+
+
+def stall_series(traj, model) -> np.ndarray:
+    """(K + 1, M) bool: robot i stalled at snapshot k — speed below :data:`STALL_SPEED` while its slot error
+    ``||delta_i||`` exceeds :data:`STALL_ERROR` (a robot held in front of an obstacle it cannot pass)."""
+    delta = slot_error_vectors(traj, model)
+    speed = np.abs(np.asarray(traj.poses, float)[..., 3])
+    return (speed < STALL_SPEED) & (np.hypot(delta[..., 0], delta[..., 1]) > STALL_ERROR)
+
+
+def longest_runs(flags: np.ndarray) -> np.ndarray:
+    """(M,) the longest run of consecutive True entries of each column of ``flags`` (T, M), in entries."""
+    flags = np.asarray(flags, bool)
+    best = np.zeros(flags.shape[1], dtype=int)
+    run = np.zeros(flags.shape[1], dtype=int)
+    for row in flags:
+        run = np.where(row, run + 1, 0)
+        np.maximum(best, run, out=best)
+    return best
 
 
 def slot_error_series(traj, model) -> np.ndarray:
@@ -263,6 +295,10 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
           ``formation_error_between_obstacles_m`` (max eps_p over [t_clear(o_a) + recover_after,
           t_enter(o_b)] for consecutive encountered obstacles a, b), ``formation_error_after_obstacles_m``
           (max eps_p for t >= t_clear(last) + recover_after; None if that is past the episode end);
+        * stalls (robots left behind): ``stall_time_s`` (per robot, the time spent slower than
+          :data:`STALL_SPEED` while farther than :data:`STALL_ERROR` from its slot), ``max_stall_s`` (the longest
+          such interval of any robot), ``stalled_robots`` (robots with any stall), ``robots_far_at_end`` (robots
+          ending farther than :data:`FAR_AT_END` from their slot);
         * cost and compute: ``closed_loop_cost`` (J_cl), ``total_reward``, ``total_safety_cost``,
           ``compute_ms_per_step`` (median, p95, max of the whole ``act`` call) and
           ``compute_ms_per_agent_step`` (the same divided by M: the per-agent CPU load when every agent
@@ -333,6 +369,11 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
         if t_rec <= t_end + 1e-9:
             after = _window_max(eps_p, times, t_rec, None)
 
+    stalled = stall_series(traj, model)                                  # (T, M)
+    delta_end = slot_error_vectors(traj, model)[-1]
+    stall_time = stalled.sum(axis=0) * float(traj.dt)
+    longest = longest_runs(stalled) * float(traj.dt)
+
     compute = np.asarray(traj.compute_s, float)
     stats = dict(traj.controller_stats or {})
     final_err = float(eps_p[final_mask].mean())
@@ -366,6 +407,10 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
         "max_formation_error_during_avoidance_m": max(during_all) if during_all else None,
         "formation_error_between_obstacles_m": max(between) if between else None,
         "formation_error_after_obstacles_m": after,
+        "stall_time_s": [float(x) for x in stall_time],
+        "max_stall_s": float(longest.max(initial=0.0)),
+        "stalled_robots": int(np.count_nonzero(stall_time > 0)),
+        "robots_far_at_end": int(np.count_nonzero(np.hypot(delta_end[:, 0], delta_end[:, 1]) > FAR_AT_END)),
         "closed_loop_cost": closed_loop_cost(traj),
         "total_reward": float(np.sum(traj.rewards)),
         "total_safety_cost": float(np.sum(traj.costs)),

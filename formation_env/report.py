@@ -340,6 +340,8 @@ def summary(metrics: dict) -> str:
         f"  final formation error: {_fmt(metrics['final_formation_error_m'], 'm')} | "
         f"min obstacle clearance: {_fmt(metrics['min_obstacle_clearance_m'], 'm')} | "
         f"min robot distance: {_fmt(metrics['min_robot_distance_m'], 'm')}",
+        *([f"  stalls: longest {_fmt(metrics['max_stall_s'], 's')}, {metrics['stalled_robots']} robot(s) stalled, "
+           f"{metrics['robots_far_at_end']} ending > 1 m from their slot"] if "max_stall_s" in metrics else []),
         f"  compute per step: median {_fmt(c['median'], 'ms')}, p95 {_fmt(c['p95'], 'ms')}, "
         f"max {_fmt(c['max'], 'ms')}",
     ])

@@ -245,3 +245,28 @@ def test_rollout_metrics_agree_with_env_infos():
     slot = metrics.slot_error_vectors(traj, env.model)
     _, infos = env.reset(seed=0)
     assert np.hypot(*slot[0].T) == pytest.approx([infos[a]["formation_error"] for a in env.possible_agents])
+
+
+def test_stall_metrics_count_a_robot_standing_far_from_its_slot(free_model):
+    """Robot 3 stops 2 m beside its slot for steps 10-29 and again for 31-35 (it creeps at 0.5 m/s in between),
+    robot 5 stands in its slot from step 20 (waiting in its slot is no stall), robot 7 ends 1.5 m off its slot
+    while moving: the stall time, the longest stall, the stalled robots and the robots far at the end follow."""
+    steps = 50
+    traj = in_formation(free_model, steps)
+    poses = traj.poses.copy()
+    poses[10:30, 2, 1] += 2.0
+    poses[10:30, 2, 3] = 0.01
+    poses[30, 2, 1] += 2.0
+    poses[30, 2, 3] = 0.5
+    poses[31:36, 2, 1] += 2.0
+    poses[31:36, 2, 3] = 0.0
+    poses[20:, 4, 3] = 0.0
+    poses[-1, 6, 0] -= 1.5
+    traj = make_traj(free_model, poses, traj.reference)
+    met = metrics.episode_metrics(traj, free_model)
+    assert met["stall_time_s"][2] == pytest.approx(25 * DT)
+    assert met["max_stall_s"] == pytest.approx(20 * DT)
+    assert met["stalled_robots"] == 1
+    assert sum(met["stall_time_s"]) == pytest.approx(25 * DT)
+    assert met["robots_far_at_end"] == 1
+    np.testing.assert_array_equal(metrics.longest_runs(np.array([[1, 0], [1, 1], [0, 1], [1, 1]], bool)), [2, 3])
