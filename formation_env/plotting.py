@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import obstacle_distance_series, obstacle_timing
+from .metrics import obstacle_distance_series, obstacle_timing, stall_series
 
 __all__ = ["default_snapshot_times", "plot_compare_trajectories", "plot_errors", "plot_trajectories"]
 
@@ -140,6 +140,14 @@ def _draw_paths(ax, traj, model, snapshot_times, legend: bool = True) -> None:
             ax.annotate(str(i + 1), poses[0, i, :2], xytext=(-7, 0), textcoords="offset points", fontsize=6,
                         ha="right", va="center", color=colors[i])
     _draw_obstacles(ax, model, label=legend)
+    # Stalls: where a robot stood (< 0.05 m/s) more than 0.5 m from its slot, one mark per second of it
+    stalled = stall_series(traj, model)
+    if stalled.any():
+        every = max(int(round(1.0 / traj.dt)), 1)
+        kk, ii = np.nonzero(stalled)
+        keep = (kk % every) == 0
+        ax.scatter(poses[kk[keep], ii[keep], 0], poses[kk[keep], ii[keep], 1], s=28, marker="x", color="crimson",
+                   linewidths=1.0, zorder=7, label="stalled (< 0.05 m/s, > 0.5 m from slot)" if legend else None)
     g = model.graph
     times = traj.times
     for n, t in enumerate(snapshot_times):

@@ -411,14 +411,16 @@ def _table(rows) -> list[str]:
 
 def _summary_rows(groups: dict[str, list[dict]]) -> list[str]:
     lines = ["| runs | controller | collisions | violations | min obs dist [m] | min robot dist [m] | final ε_p [m] "
-             "(worst) | J_cl (mean) | guard rej/fallback/plans | ms/step (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "(worst) | longest stall [s] | robots left behind | J_cl (mean) | guard rej/fallback/plans | "
+             "ms/step (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rs in groups.items():
         cs = [r.get("controller_stats", {}) for r in rs]
         lines.append(
             f"| {len(rs)} | {name} | {sum(r['collisions'] for r in rs)} | {sum(r['constraint_violations'] for r in rs)} "
             f"| {_fmt(min(r.get('min_obstacle_distance_m') or 9 for r in rs))} "
             f"| {_fmt(min(r['min_robot_distance_m'] for r in rs))} | {_fmt(max(r['final_formation_error_m'] for r in rs))} "
+            f"| {_fmt(max(r.get('max_stall_s', 0.0) for r in rs), 2)} | {sum(r.get('robots_far_at_end', 0) for r in rs)} "
             f"| {_fmt(_mean(rs), 1)} | {sum(c.get('guard_rejections', 0) for c in cs)}/"
             f"{sum(c.get('guard_fallbacks', 0) for c in cs)}/{sum(c.get('guard_plans', 0) for c in cs)} "
             f"| {_fmt(float(np.median([r['compute_ms_per_step']['median'] for r in rs])), 2)} |")

@@ -247,7 +247,7 @@ def test_rollout_metrics_agree_with_env_infos():
     assert np.hypot(*slot[0].T) == pytest.approx([infos[a]["formation_error"] for a in env.possible_agents])
 
 
-def test_stall_metrics_count_a_robot_standing_far_from_its_slot(free_model):
+def test_stall_metrics_count_a_robot_standing_far_from_its_slot(free_model, tmp_path):
     """Robot 3 stops 2 m beside its slot for steps 10-29 and again for 31-35 (it creeps at 0.5 m/s in between),
     robot 5 stands in its slot from step 20 (waiting in its slot is no stall), robot 7 ends 1.5 m off its slot
     while moving: the stall time, the longest stall, the stalled robots and the robots far at the end follow."""
@@ -270,3 +270,8 @@ def test_stall_metrics_count_a_robot_standing_far_from_its_slot(free_model):
     assert sum(met["stall_time_s"]) == pytest.approx(25 * DT)
     assert met["robots_far_at_end"] == 1
     np.testing.assert_array_equal(metrics.longest_runs(np.array([[1, 0], [1, 1], [0, 1], [1, 1]], bool)), [2, 3])
+    # the trajectory plot marks the stall (one mark per second of it)
+    from formation_env.plotting import plot_trajectories
+
+    out = plot_trajectories(traj, free_model, tmp_path / "stall.png")
+    assert out.exists() and out.stat().st_size > 0
