@@ -85,6 +85,18 @@ robot-steps in all) returns every run's trajectory; a larger one only the first 
 exceed it (each run's ``trajectory.npz`` is on disk), so its memory does not grow with the runs."""
 
 DEFAULT_CONTROLLERS = ("sldmpc", "sldmpc-u0", "dmpc", "cbf", "ppo", "shaped-ac", "lqr")
+
+RL_BASELINES = ("ippo", "mappo", "ppo-lag", "mappo-lag")
+"""The multi-robot PPO baselines (:mod:`baselines.marl_ppo`); ``sldmpc compare`` adds to its default
+controllers those with a published policy for the scenario (:func:`published_policy`)."""
+
+POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
+
+
+def published_policy(name: str, scenario_name: str) -> Path | None:
+    """``policies/<name>_<scenario>.pt`` (a published, evaluated checkpoint with its ``.json`` record), if any."""
+    path = POLICIES_DIR / f"{name}_{scenario_name}.pt"
+    return path if name in RL_BASELINES and path.is_file() else None
 """The ``sldmpc compare`` default."""
 
 

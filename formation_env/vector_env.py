@@ -51,7 +51,8 @@ class FormationVectorEnv(VectorEnv):
     arrays (each with its ``_name`` mask, Gymnasium's vector convention): ``stage_cost`` (raw Σ_i r_i of
     eq. 5), ``cost`` (safety violations counted as FormationEnv's ``info["cost"]``, summed over robots),
     ``collision`` (any robot in contact), ``formation_error`` (largest slot error ``||δ_i||`` [m]),
-    ``step``; and ``robot_cost`` (K, M) and ``robot_stage_cost`` (K, M) per robot.
+    ``step``; and ``robot_cost`` (K, M), ``robot_stage_cost`` (K, M) and ``robot_slot_error`` (K, M, each
+    robot's ``||δ_i||`` [m], the per-robot reward of :mod:`baselines.marl_ppo`) per robot.
 
     ## Episode end and autoreset
 
@@ -171,6 +172,23 @@ class FormationVectorEnv(VectorEnv):
         obs, _, _, info = self._observe()
         return obs, info
 
+    def reset_copies(self, copies) -> np.ndarray:
+        """Reset the given copies now, mid-episode (each continues its own generator, as an autoreset does).
+
+        Used by trainers to spread the copies' episodes over the episode's phases. Returns the observations
+        (K, M F) float32 of all copies (the others unchanged).
+        """
+        if not self._started:
+            raise RuntimeError("reset_copies() called before reset()")
+        idx = np.asarray(copies, dtype=int).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_envs):
+            raise ValueError(f"copies must lie in [0, {self.num_envs}), got {idx.tolist()}")
+        for c in idx:
+            self._reset_copy(int(c), None)
+        self._done[idx] = False
+        obs, _, _, _ = self._observe()
+        return obs
+
     def _reset_copy(self, c: int, seed: int | None) -> None:
         env = self._envs[c]
         env.reset(seed=seed)
@@ -262,7 +280,8 @@ class FormationVectorEnv(VectorEnv):
         trunc = (self._k >= mdl.num_steps) & ~term
         self._mask = np.ones(kn, dtype=bool)
         info = {"cost": n_viol.sum(axis=1), "collision": collision.any(axis=1),
-                "formation_error": slot_err.max(axis=1), "step": self._k.copy(), "robot_cost": n_viol}
+                "formation_error": slot_err.max(axis=1), "step": self._k.copy(), "robot_cost": n_viol,
+                "robot_slot_error": slot_err}
         for key in list(info):
             info["_" + key] = self._mask
         return obs, term, trunc, info
