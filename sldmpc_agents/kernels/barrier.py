@@ -49,6 +49,19 @@ def beta_array(s: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 @jit
+def _circle_term(dx: float, dy: float, r: float, rho: float, delta: float) -> tuple[float, float, float]:
+    """(s, β(s), dβ/dw) of one circle constraint of radius r and activation radius ρ at offset (dx, dy) from its
+    centre, w = dx² + dy²; β and its slope are 0 from the activation circle on (s ≥ 1)."""
+    r2 = r * r
+    span = rho * rho - r2
+    s = (dx * dx + dy * dy - r2) / span
+    if s >= 1.0:
+        return s, 0.0, 0.0
+    b, db = beta(s, delta)
+    return s, b, 2.0 * db / span
+
+
+@jit
 def _feature_terms(dx: float, dy: float, w: float, radius: float, span: float, c: float, sn: float,
                    out: np.ndarray, col: int) -> None:
     """Add one constraint's a·[1, b_x, b_y, b_x b_y, b_x²] to ``out[col:col + 5]`` (zero beyond ``span``)."""
@@ -127,18 +140,13 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
         for t in range(k):
             dx = px - oc[t, 0]
             dy = py - oc[t, 1]
-            w = dx * dx + dy * dy
-            r2 = r_o[t] * r_o[t]
-            span = rho_o[t] * rho_o[t] - r2
-            s = (w - r2) / span
+            s, b, coef = _circle_term(dx, dy, r_o[t], rho_o[t], delta)
             ms_obs = min(ms_obs, s)
             if use_features:
-                _feature_terms(dx, dy, w, r_o[t], f_obs, c, sn, features[i], 0)
+                _feature_terms(dx, dy, dx * dx + dy * dy, r_o[t], f_obs, c, sn, features[i], 0)
             if s < 1.0:
-                b, db = beta(s, delta)
                 any_active = True
                 val += b
-                coef = 2.0 * db / span
                 gpx += coef * dx
                 gpy += coef * dy
         if lookahead > 0.0 and k > 0:
@@ -149,17 +157,10 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
             for t in range(k):
                 dx = lx - oc[t, 0]
                 dy = ly - oc[t, 1]
-                w = dx * dx + dy * dy
-                rl = r_o[t] + lookahead
-                rhol = rho_o[t] + lookahead
-                r2 = rl * rl
-                span = rhol * rhol - r2
-                s = (w - r2) / span
+                s, b, coef = _circle_term(dx, dy, r_o[t] + lookahead, rho_o[t] + lookahead, delta)
                 if s < 1.0:
-                    b, db = beta(s, delta)
                     any_active = True
                     val += b
-                    coef = 2.0 * db / span
                     gpx += coef * dx
                     gpy += coef * dy
                     glx += coef * dx
