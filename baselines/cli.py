@@ -796,6 +796,26 @@ def _close_bars() -> None:
         bar.close()
 
 
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C: recorded (see :func:`formation_env.report.note_interrupt`), then raised as usual."""
+    report.note_interrupt()
+    raise KeyboardInterrupt
+
+
+def _catch_sigint():
+    """Install :func:`_on_sigint` where Python's own handler is (main thread only); returns what to restore."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is not signal.default_int_handler:        # ignored or taken by an embedding program: leave it
+        return None
+    signal.signal(signal.SIGINT, _on_sigint)
+    return previous
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sldmpc`` console script.
 
@@ -805,7 +825,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         0 on success, 2 for a user's mistake (one line on stderr), 1 for an I/O failure, 130 on Ctrl-C.
     """
-    from formation_env import ScenarioError
+    import signal
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv:
@@ -814,29 +834,49 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: a command is required ({', '.join(_commands())}); see `{PROG} --help`",
               file=sys.stderr)
         return 2
+    report.note_interrupt(False)
+    previous = _catch_sigint()
+    try:
+        return _dispatch(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _dispatch(argv: list[str]) -> int:
+    from formation_env import ScenarioError
+
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, ScenarioError, registry.ControllerError, report.OutputError) as err:
-        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
-        return 2
-    except ModuleNotFoundError as err:
-        # the baselines need the optional extra (torch, SB3, CasADi, OSQP); anything else is a bug
-        if (err.name or "").split(".")[0] not in _EXTRA_MODULES:
-            raise
-        print(f"{PROG}: error: this needs the '{err.name}' package of the baselines extra: "
-              f"pip install torch==2.13.0 && pip install -e '.[baselines]' (or `make setup`)", file=sys.stderr)
-        return 2
-    except OSError as err:
-        _close_bars()
-        print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
-        _close_bars()
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0
+    except Exception as err:
+        if report.interrupt_requested():                  # a library turned the Ctrl-C into another error
+            return _interrupted()
+        if isinstance(err, (UsageError, ScenarioError, registry.ControllerError, report.OutputError)):
+            print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+            return 2
+        if isinstance(err, ModuleNotFoundError):
+            # the baselines need the optional extra (torch, SB3, CasADi, OSQP); anything else is a bug
+            if (err.name or "").split(".")[0] not in _EXTRA_MODULES:
+                raise
+            print(f"{PROG}: error: this needs the '{err.name}' package of the baselines extra: "
+                  f"pip install torch==2.13.0 && pip install -e '.[baselines]' (or `make setup`)", file=sys.stderr)
+            return 2
+        if isinstance(err, OSError):
+            _close_bars()
+            print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
+            return 1
+        raise
+
+
+def _interrupted() -> int:
+    _close_bars()
+    print(f"{PROG}: interrupted", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,8 +27,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 __all__ = ["GIF_SPEEDUP", "HEARTBEAT_S", "MAX_GIF_FRAMES", "OutputError", "RunStatus", "STALE_AFTER_S",
-           "atomic_paths", "atomic_write", "clean_message", "gif_every", "prepare_out_dir", "read_status",
-           "remove_temporaries", "summary", "write_episode_files", "write_json", "write_text"]
+           "atomic_paths", "atomic_write", "clean_message", "gif_every", "interrupt_requested", "note_interrupt",
+           "prepare_out_dir", "read_status", "remove_temporaries", "summary", "write_episode_files", "write_json",
+           "write_text"]
 
 MAX_GIF_FRAMES = 300
 """The GIF keeps at most this many frames; longer episodes keep every n-th step."""
@@ -38,6 +39,26 @@ GIF_SPEEDUP = 2.0
 
 class OutputError(ValueError):
     """An output path is unusable (empty, not a folder, not writable)."""
+
+
+# A Ctrl-C does not always arrive as KeyboardInterrupt: a library can catch it mid-call and raise something else
+# (numpy's structured-array comparison turns it into "TypeError: Cannot compare structured arrays", CasADi into a
+# RuntimeError). The SIGINT handler of the command line records that it fired, so whatever exception follows is
+# reported as the interruption it is, not as a failed run.
+_INTERRUPTED = threading.Event()
+
+
+def note_interrupt(seen: bool = True) -> None:
+    """Record that the user asked to stop (Ctrl-C) — or, with ``seen=False``, clear the record."""
+    if seen:
+        _INTERRUPTED.set()
+    else:
+        _INTERRUPTED.clear()
+
+
+def interrupt_requested() -> bool:
+    """Whether :func:`note_interrupt` was called (and not cleared) in this process."""
+    return _INTERRUPTED.is_set()
 
 
 # ------------------------------------------------------------------------------------------ atomic writes
@@ -132,8 +153,8 @@ class RunStatus:
 
     Writes ``{"status": "running", "started": ..., "pid": ..., "host": ..., "heartbeat": ...}`` on entry,
     refreshes ``heartbeat`` every :data:`HEARTBEAT_S` seconds from a background thread while the run lasts,
-    and on exit writes ``"complete"``, ``"interrupted"`` (KeyboardInterrupt) or ``"failed"`` (any other
-    exception, with its one-line message, terminal escapes removed). Extra fields (e.g. the command) are kept
+    and on exit writes ``"complete"``, ``"interrupted"`` (KeyboardInterrupt, or any exception after
+    :func:`note_interrupt`) or ``"failed"`` (any other exception, with its one-line message, terminal escapes removed). Extra fields (e.g. the command) are kept
     in every version. A run killed outright (SIGKILL, power loss) leaves ``running``: :func:`read_status`
     reports it as ``interrupted`` once its process is gone or its heartbeat is older than
     :data:`STALE_AFTER_S`.
@@ -185,7 +206,7 @@ class RunStatus:
             self._thread.join()
         if exc_type is None:
             self._write("complete", finished=_now())
-        elif issubclass(exc_type, KeyboardInterrupt):
+        elif issubclass(exc_type, KeyboardInterrupt) or interrupt_requested():
             self._write("interrupted", finished=_now())
         else:
             self._write("failed", finished=_now(), error=clean_message(exc) or exc_type.__name__)

@@ -153,3 +153,38 @@ def test_ctrl_c_inside_a_casadi_solve_is_an_interrupt(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 130 and "Traceback" not in err and err.strip().splitlines()[-1] == "sldmpc: interrupted"
     assert report.read_status(out)["status"] == "interrupted"
+
+
+def test_ctrl_c_that_a_library_turns_into_another_error_is_still_an_interrupt(tmp_path, capsys, monkeypatch):
+    """numpy's structured-array comparison catches a Ctrl-C mid-call and raises "TypeError: Cannot compare
+    structured arrays" instead (seen once in CI, inside ``np.unique(axis=0)`` of ``model.lqr``): once SIGINT has
+    fired, whatever the command raises is reported as the interruption, and status.json says so."""
+    import argparse
+
+    out = tmp_path / "run"
+    out.mkdir()
+
+    def command(_args):
+        with report.RunStatus(out, command="test"):
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except KeyboardInterrupt:
+                raise TypeError("Cannot compare structured arrays unless they have a common dtype.") from None
+        return 0
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("name")
+    parser.set_defaults(func=command)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main(["anything"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == "sldmpc: interrupted" and "Traceback" not in err
+    assert report.read_status(out)["status"] == "interrupted"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler      # the handler is put back
+
+    # without a Ctrl-C the same error is a bug and propagates (the record of the last one is cleared)
+    def failing(_args):
+        raise TypeError("a real bug")
+    parser.set_defaults(func=failing)
+    with pytest.raises(TypeError, match="a real bug"):
+        cli.main(["anything"])
