@@ -184,6 +184,20 @@ class SLDMPCConfig:
     the detour (u⁰'s mean validation J_cl 186 against 177 on ``paper_sim``, 57 against 39 on ``paper_real``)."""
     preview_clearance: float = 0.15
     """Lane preview: the shifted lane passes this far [m] outside the obstacle's constraint circle."""
+    route: bool = True
+    """Routes round obstacle clusters (:mod:`sldmpc_agents.route`): a robot whose lane runs into a group of
+    obstacles with no passable gap shifts its lane past the group's end, on a side it keeps until it is past.
+    Runs where the lane preview does (``preview_distance`` > 0: online by default)."""
+    route_range: float = 5.0
+    """Route: the range [m] within which a robot senses obstacles (to their constraint circles) and looks ahead
+    for clusters (the env's default ``obstacle_sensing_radius``)."""
+    route_gap: float = 0.1
+    """Route: two obstacles whose constraint circles are less than this far apart [m] (a physical gap below a
+    robot's width plus both margins plus this) close the gap between them: one cluster."""
+    route_clearance: float = 0.3
+    """Route: the routed lane and the route's waypoints pass this far [m] outside the constraint circles."""
+    route_max_shift: float = 8.0
+    """Route: the largest lateral lane shift [m] a route may take; a side needing more is infeasible."""
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
     neighbor_release: float | None = 1.0
@@ -224,6 +238,11 @@ class SLDMPCConfig:
                                                       and self.neighbor_release > 0):
             raise ValueError(f"SLDMPCConfig.neighbor_release must be a positive number or None, "
                              f"got {self.neighbor_release!r}")
+        for name in ("route_range", "route_clearance", "route_max_shift"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
+                raise ValueError(f"SLDMPCConfig.{name} must be a positive number, got {getattr(self, name)!r}")
+        if not (isinstance(self.route_gap, (int, float)) and self.route_gap >= 0):
+            raise ValueError(f"SLDMPCConfig.route_gap must be a number >= 0 [m], got {self.route_gap!r}")
         for name in ("preview_distance", "preview_clearance"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and value >= 0):

@@ -189,6 +189,7 @@ class SLDMPC:
     def stats(self) -> dict:
         s = dict(self.learner.stats)
         s.update(self.detour.stats)
+        s.update(self.detour.route.stats)
         s.update(self.release.stats)
         s.update({f"max_abs_{k}": v for k, v in self.learner.w.max_abs().items()})
         s["weights_finite"] = self.learner.w.finite()

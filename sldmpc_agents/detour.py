@@ -30,6 +30,7 @@ import numpy as np
 from .config import PREVIEW_DISTANCE
 from .kernels.detour import stall_shifts
 from .learner import _c, shifted_error
+from .route import RoutePlanner
 
 __all__ = ["Detour"]
 
@@ -44,10 +45,12 @@ class Detour:
 
     def __init__(self, model, config) -> None:
         self.cfg = config
+        self.route = RoutePlanner(model, config)
         self.set_model(model)
 
     def set_model(self, model) -> None:
         self.model = model
+        self.route.set_model(model)
         self._stall_steps = max(int(round(self.cfg.stall_time / model.dt)), 1)
         self._timeout_steps = int(round(self.cfg.detour_timeout / model.dt))
         cons = model.constraints
@@ -66,6 +69,7 @@ class Detour:
         self.age = np.zeros(m, dtype=np.int64)    # steps since the detour began
         self.flipped = np.zeros(m, dtype=bool)
         self.stats = {"detours": 0, "detour_flips": 0}
+        self.route.reset()
 
     def apply(self, pose: np.ndarray, error: np.ndarray, ref_heading: np.ndarray, plan: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -77,12 +81,16 @@ class Detour:
         it, and enters each robot's own error term η_i(p*_i − p_i) in the world frame. ``plan`` is the leader's
         plan over the same stages, (N + 1, 4) (how far the slots advance; None: stage 0 only).
         """
+        routed = self.route.shifts(pose, self._slot(pose, error)[0], ref_heading[0], plan) \
+            if self.route.enabled else None
         shift = self.shifts(pose, error, ref_heading[0])
         ahead = self.preview(pose, error, ref_heading[0], plan)
-        if shift is None and ahead is None:
+        if shift is None and ahead is None and routed is None:
             return error, None
         eta = self.model.graph.eta[:, None]
         slot_shift = np.zeros(ref_heading.shape + (2,))
+        if routed is not None:         # (the stall detour and the preview skip the robots on a route)
+            slot_shift += routed[:len(slot_shift)]
         if shift is not None:
             rot = ref_heading - ref_heading[0]
             c, s = np.cos(rot)[..., None], np.sin(rot)[..., None]
@@ -130,7 +138,7 @@ class Detour:
         lat = (d * n[:, None]).sum(-1)
         clear = cons.obstacle_constraint_radii[None] + cfg.preview_clearance           # (1, K)
         on = (np.abs(lat) < clear) & (along > -clear - 0.5 * span) & (along < clear + span)
-        on &= (self.obstacle < 0)[:, None]                                              # not on a stall detour
+        on &= ((self.obstacle < 0) & ~self.route.active)[:, None]          # not on a stall detour or a route
         if not on.any():
             return None
         rows = np.flatnonzero(on.any(axis=1))
@@ -171,7 +179,7 @@ class Detour:
             _c(pose), _c(error), self._eta, _c(ref_heading), self._pref, self._oc, self._r_c, self._r_a,
             float(cfg.stall_speed), float(cfg.stall_error), self._stall_steps, self._timeout_steps,
             float(cfg.detour_clearance), float(cfg.detour_reach), self.count, self.obstacle, self.side, self.age,
-            self.flipped, out)
+            self.flipped, self.route.active, out)
         self.stats["detours"] += started
         self.stats["detour_flips"] += flips
         return out if nonzero else None

@@ -22,7 +22,7 @@ def stall_shifts(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, ref_headi
                  turn_preference: np.ndarray, oc: np.ndarray, r_c: np.ndarray, r_a: np.ndarray,
                  stall_speed: float, stall_error: float, stall_steps: int, timeout_steps: int, clearance: float,
                  reach_radii: float, count: np.ndarray, obstacle: np.ndarray, side: np.ndarray, age: np.ndarray,
-                 flipped: np.ndarray, out: np.ndarray) -> tuple[int, int, bool]:
+                 flipped: np.ndarray, skip: np.ndarray, out: np.ndarray) -> tuple[int, int, bool]:
     """One step of every robot's stall detour.
 
     Args:
@@ -33,6 +33,9 @@ def stall_shifts(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, ref_headi
 
     State (updated in place): count (M,) consecutive stalled steps, obstacle (M,) the obstacle being passed
     (−1: none), side (M,) ±1, age (M,) steps since the detour began, flipped (M,) bool.
+
+    skip: (M,) bool, robots on a route round a cluster (:mod:`sldmpc_agents.route`): no stall detour for them
+    (their counters and detours are cleared, their shift is zero).
 
     Output: out (M, 2) the world-frame shift of each robot's slot.
 
@@ -45,6 +48,12 @@ def stall_shifts(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, ref_headi
     flips = 0
     nonzero = False
     for i in range(m):
+        if skip[i]:
+            count[i] = 0
+            obstacle[i] = -1
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            continue
         px, py, th, v = pose[i, 0], pose[i, 1], pose[i, 2], pose[i, 3]
         c = math.cos(th)
         s = math.sin(th)

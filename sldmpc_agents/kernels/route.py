@@ -1,0 +1,248 @@
+"""Dead-end detection and route planning round obstacle clusters (:mod:`sldmpc_agents.route`), compiled.
+
+Two kernels, per robot:
+
+* :func:`sensed_clusters` — which obstacles the robot senses (constraint circle within ``sense`` of it) and how
+  they group into blocking clusters: two sensed discs whose constraint circles are less than ``gap`` apart (so
+  their physical clearance is below a robot's width plus both margins plus ``gap``) are one cluster; clusters
+  are the connected components (union-find). Recomputed only for robots whose sensed set changed (a signature
+  of the set is kept per robot).
+* :func:`route_shifts` — for a robot whose lane (through its slot along its reference heading) or whose own
+  position lies in the lateral shadow of a cluster of two or more discs ahead, the lane shift that passes the
+  cluster's hull (extended over every cluster beside it), the side committed until the cluster is passed, and
+  the waypoint phases that take a robot in front of or inside the hull to the hull's corner first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import jit
+
+__all__ = ["route_shifts", "sensed_clusters"]
+
+_MIX = 0x9E3779B97F4A7C15 >> 2       # an odd 62-bit multiplier: signatures of index sets stay within int64
+
+
+@jit
+def sensed_clusters(pos: np.ndarray, oc: np.ndarray, r_c: np.ndarray, sense: float, gap: float,
+                    signature: np.ndarray, label: np.ndarray) -> int:
+    """Update each robot's sensed blocking clusters where its sensed set changed.
+
+    Args:
+        pos: (M, 2) robot positions [m]. oc, r_c: (K, 2), (K,) obstacle centres and constraint radii [m].
+        sense: sensing range [m] (from the robot to a constraint circle). gap: the smallest gap [m] between two
+            constraint circles that a robot may pass through.
+
+    State (updated in place): signature (M,) int64, a hash of each robot's sensed set (−1: never computed);
+    label (M, K) int64, the cluster of each sensed obstacle (the smallest obstacle index in it), −1 unsensed.
+
+    Returns:
+        how many robots' clusters were recomputed.
+    """
+    m = pos.shape[0]
+    k = oc.shape[0]
+    replans = 0
+    parent = np.empty(k, dtype=np.int64)
+    for i in range(m):
+        sig = np.int64(k)
+        for t in range(k):
+            if math.hypot(oc[t, 0] - pos[i, 0], oc[t, 1] - pos[i, 1]) - r_c[t] < sense:
+                sig = (sig * np.int64(31) + np.int64(t + 1) * np.int64(_MIX)) & np.int64(0x3FFFFFFFFFFFFFFF)
+        if sig == signature[i]:
+            continue
+        signature[i] = sig
+        replans += 1
+        for t in range(k):
+            inside = math.hypot(oc[t, 0] - pos[i, 0], oc[t, 1] - pos[i, 1]) - r_c[t] < sense
+            parent[t] = t if inside else -1
+        for a in range(k):
+            if parent[a] < 0:
+                continue
+            for b in range(a + 1, k):
+                if parent[b] < 0:
+                    continue
+                if math.hypot(oc[a, 0] - oc[b, 0], oc[a, 1] - oc[b, 1]) - r_c[a] - r_c[b] < gap:
+                    ra = a
+                    while parent[ra] != ra:
+                        ra = parent[ra]
+                    rb = b
+                    while parent[rb] != rb:
+                        rb = parent[rb]
+                    if ra != rb:        # the smaller index is the root: labels do not depend on the order
+                        parent[max(ra, rb)] = min(ra, rb)
+        for t in range(k):
+            if parent[t] < 0:
+                label[i, t] = -1
+            else:
+                r = t
+                while parent[r] != r:
+                    r = parent[r]
+                label[i, t] = r
+    return replans
+
+
+@jit
+def _extend(y: float, up: bool, a0: float, a1: float, amin: np.ndarray, amax: np.ndarray, lmin: np.ndarray,
+            lmax: np.ndarray, size: np.ndarray) -> float:
+    """The lateral offset nearest ``y`` on side ``up`` that no cluster hull overlapping [a0, a1] covers."""
+    k = size.shape[0]
+    for _ in range(k + 1):
+        moved = False
+        for r in range(k):
+            if size[r] == 0 or amax[r] < a0 or amin[r] > a1:
+                continue
+            if lmin[r] < y < lmax[r]:
+                y = lmax[r] if up else lmin[r]
+                moved = True
+        if not moved:
+            break
+    return y
+
+
+@jit
+def _ramp(a: float, a0: float, a1: float, span: float) -> float:
+    """1 beside [a0, a1], smoothstep to 0 over ``span`` before a0 and ``span`` / 2 after a1."""
+    if a < a0:
+        x = 1.0 - (a0 - a) / span
+    elif a > a1:
+        x = 1.0 - (a - a1) / (0.5 * span)
+    else:
+        x = 1.0
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+@jit
+def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, label: np.ndarray, oc: np.ndarray,
+                 r_c: np.ndarray, clearance: float, span: float, ahead: float, max_shift: float,
+                 moved: np.ndarray, stall_speed: float, stall_steps: int, count: np.ndarray, commit: np.ndarray,
+                 side: np.ndarray, phase: np.ndarray, out: np.ndarray, active: np.ndarray) -> tuple[int, int, int]:
+    """One step of every robot's route round the blocking clusters it senses.
+
+    Args:
+        pose: (M, 4) own poses. slot: (M, 2) own slot positions (from the own error). ref_heading: (M,) reference
+            headings [rad]. label: (M, K) the sensed clusters (:func:`sensed_clusters`). oc, r_c: obstacles.
+        clearance: how far [m] outside the constraint circles the routed lane passes. span: ramp length [m].
+        ahead: how far [m] ahead of the robot (or its slot) a cluster is looked for. max_shift: the largest
+            lateral lane shift [m] a route may take (a side needing more is infeasible).
+        moved: (N + 1, 2) the plan's displacement from stage 0 per stage (how far the slots advance) [m].
+        stall_speed [m/s], stall_steps: a robot on a route whose speed along its reference stays below
+            ``stall_speed`` for ``stall_steps`` steps has stalled: its waypoint phase is derived afresh.
+
+    State (in place): count (M,) int64 consecutive slow steps on a route; commit (M,) int64 an obstacle of the
+    cluster the robot is committed to pass (−1: none); side (M,) ±1 the committed side (+1: left of the reference heading); phase (M,) int64 the waypoint phase
+    (2: backing out of the hull, 1: to the hull's corner, 0: along the shifted lane), which never increases
+    while a commitment holds unless the robot stalls.
+
+    Output: out (N + 1, M, 2) world-frame slot shifts (zero where no route); active (M,) bool.
+
+    Returns:
+        (new commitments, side changes, stalls on a route).
+    """
+    m = pose.shape[0]
+    k = oc.shape[0]
+    stages = out.shape[0]
+    amin = np.empty(k)
+    amax = np.empty(k)
+    lmin = np.empty(k)
+    lmax = np.empty(k)
+    size = np.zeros(k, dtype=np.int64)
+    commits = 0
+    flips = 0
+    stalls = 0
+    for i in range(m):
+        active[i] = False
+        for l in range(stages):
+            out[l, i, 0] = 0.0
+            out[l, i, 1] = 0.0
+        tx, ty = math.cos(ref_heading[i]), math.sin(ref_heading[i])
+        nx, ny = -ty, tx
+        sx, sy = slot[i, 0], slot[i, 1]
+        ar = (pose[i, 0] - sx) * tx + (pose[i, 1] - sy) * ty        # the robot in the lane frame of its slot
+        lr = (pose[i, 0] - sx) * nx + (pose[i, 1] - sy) * ny
+        for r in range(k):
+            size[r] = 0
+        for t in range(k):
+            r = label[i, t]
+            if r < 0:
+                continue
+            a = (oc[t, 0] - sx) * tx + (oc[t, 1] - sy) * ty
+            b = (oc[t, 0] - sx) * nx + (oc[t, 1] - sy) * ny
+            rad = r_c[t] + clearance
+            if size[r] == 0:
+                amin[r], amax[r], lmin[r], lmax[r] = a - rad, a + rad, b - rad, b + rad
+            else:
+                amin[r] = min(amin[r], a - rad)
+                amax[r] = max(amax[r], a + rad)
+                lmin[r] = min(lmin[r], b - rad)
+                lmax[r] = max(lmax[r], b + rad)
+            size[r] += 1
+        # the cluster to pass: the committed one while it still lies ahead, else the nearest blocking one
+        best = -1
+        if commit[i] >= 0 and label[i, commit[i]] >= 0:
+            r = label[i, commit[i]]
+            if size[r] >= 2 and amax[r] > ar:
+                best = r
+        if best < 0:
+            near = np.inf
+            for r in range(k):
+                if size[r] < 2 or amax[r] <= ar or amin[r] > max(ar, 0.0) + ahead:
+                    continue
+                if (lmin[r] < 0.0 < lmax[r]) or (lmin[r] < lr < lmax[r]):
+                    if amin[r] < near:
+                        near = amin[r]
+                        best = r
+        if best < 0:
+            commit[i] = -1
+            count[i] = 0
+            continue
+        slow = pose[i, 3] * math.cos(pose[i, 2] - ref_heading[i]) < stall_speed
+        count[i] = count[i] + 1 if slow else 0
+        stalled = count[i] >= stall_steps
+        if stalled:
+            count[i] = 0
+            stalls += 1
+        a0, a1 = amin[best], amax[best]
+        up = _extend(lmax[best], True, a0, a1, amin, amax, lmin, lmax, size)
+        down = _extend(lmin[best], False, a0, a1, amin, amax, lmin, lmax, size)
+        ok_up = abs(up) <= max_shift
+        ok_down = abs(down) <= max_shift
+        if not (ok_up or ok_down):
+            commit[i] = -1
+            continue
+        fresh = commit[i] < 0 or label[i, commit[i]] != best
+        if fresh:
+            cost_up = abs(up) + abs(up - lr) if ok_up else np.inf
+            cost_down = abs(down) + abs(down - lr) if ok_down else np.inf
+            side[i] = 1.0 if cost_up <= cost_down else -1.0
+            commit[i] = best
+            phase[i] = 2
+            commits += 1
+        elif (side[i] > 0 and not ok_up) or (side[i] < 0 and not ok_down):
+            side[i] = -side[i]          # the committed side closed (the hull grew past max_shift): the other
+            flips += 1
+        y = up if side[i] > 0 else down
+        inside = a0 < ar < a1 and lmin[best] < lr < lmax[best]
+        tol = 0.5 * clearance
+        shadow = ar <= a0 and ((side[i] > 0 and lr < y - tol) or (side[i] < 0 and lr > y + tol))
+        want = 2 if inside else (1 if shadow else 0)
+        phase[i] = want if (fresh or stalled) else min(phase[i], want)
+        active[i] = True
+        if phase[i] == 0:
+            for l in range(stages):
+                prog = moved[l, 0] * tx + moved[l, 1] * ty
+                x = max(_ramp(prog, a0, a1, span), _ramp(ar + prog, a0, a1, span))
+                out[l, i, 0] = x * y * nx
+                out[l, i, 1] = x * y * ny
+        else:
+            # a waypoint held still in the world: in front of the hull, beside it (phase 1) or straight back
+            # from where the robot stands (phase 2), never ahead of the slot itself
+            wa = min(0.0, a0 - clearance)
+            wl = y if phase[i] == 1 else lr
+            for l in range(stages):
+                out[l, i, 0] = wa * tx + wl * nx - moved[l, 0]
+                out[l, i, 1] = wa * ty + wl * ny - moved[l, 1]
+    return commits, flips, stalls
