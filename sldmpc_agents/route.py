@@ -61,6 +61,11 @@ class RoutePlanner:
         self._oc = _c(cons.obstacle_centers).reshape(-1, 2)
         self._r_c = _c(cons.obstacle_constraint_radii).reshape(-1)
         self._stall_steps = max(int(round(self.cfg.stall_time / model.dt)), 1)
+        # whether any two published discs close a gap: if none do, no robot ever senses a cluster, and the
+        # per-step kernels are skipped (the same decisions, no cost on layouts of lone obstacles)
+        d = np.hypot(*(self._oc[:, None] - self._oc[None]).transpose(2, 0, 1)) - self._r_c[:, None] - self._r_c[None]
+        np.fill_diagonal(d, np.inf)
+        self._closed_gaps = bool((d < self.cfg.route_gap).any())
         self.reset()
 
     def reset(self) -> None:
@@ -78,7 +83,7 @@ class RoutePlanner:
     def enabled(self) -> bool:
         """Routes run where the lane preview does (online; see ``SLDMPCConfig.route``)."""
         span = self.cfg.preview_distance
-        return bool(self.cfg.detour and self.cfg.route and span and len(self._r_c) > 1)
+        return bool(self.cfg.detour and self.cfg.route and span and self._closed_gaps)
 
     def shifts(self, pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, plan: np.ndarray | None
                ) -> np.ndarray | None:
@@ -99,7 +104,7 @@ class RoutePlanner:
         out = np.empty((len(moved), len(pose), 2))
         commits, flips, stalls = route_shifts(
             _c(pose), _c(slot), _c(ref_heading), self.label, self._oc, self._r_c, float(cfg.route_clearance),
-            float(cfg.preview_distance), float(cfg.route_range), float(cfg.route_max_shift), moved,
+            float(cfg.preview_distance), float(cfg.preview_distance), float(cfg.route_max_shift), moved,
             float(cfg.stall_speed), self._stall_steps, self.count, self.commit, self.side, self.phase, out,
             self.active)
         self.stats["routes"] += commits
