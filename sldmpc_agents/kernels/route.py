@@ -85,21 +85,43 @@ def sensed_clusters(pos: np.ndarray, oc: np.ndarray, r_c: np.ndarray, sense: flo
 
 
 @jit
-def _extend(y: float, up: bool, a0: float, a1: float, amin: np.ndarray, amax: np.ndarray, lmin: np.ndarray,
-            lmax: np.ndarray, size: np.ndarray) -> float:
-    """The lateral offset nearest ``y`` on side ``up`` that no cluster hull overlapping [a0, a1] covers."""
+def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray, amax: np.ndarray, lmin: np.ndarray,
+               lmax: np.ndarray, size: np.ndarray, clearance: float, gap: float) -> float:
+    """The lateral offset nearest the hull edge ``edge`` on side ``sign`` (+1: towards +lateral) where a lane
+    passes every cluster overlapping [a0, a1] along: ``clearance`` outside the hulls (``lmin``, ``lmax``: the
+    constraint-circle hulls) where the free interval is wide enough, else the centre line of the first gap at
+    least ``gap`` wide (a gate passable in single file)."""
     k = size.shape[0]
-    for _ in range(k + 1):
+    y = edge
+    for _ in range(2 * k + 2):
+        # inside a hull: go on to its far edge
         moved = False
         for r in range(k):
             if size[r] == 0 or amax[r] < a0 or amin[r] > a1:
                 continue
-            if lmin[r] < y < lmax[r]:
-                y = lmax[r] if up else lmin[r]
+            lo, hi = (lmin[r], lmax[r]) if sign > 0 else (-lmax[r], -lmin[r])
+            if lo < sign * y < hi:
+                y = sign * hi
                 moved = True
-        if not moved:
-            break
-    return y
+        if moved:
+            continue
+        # free at y: how wide is the free interval beyond it
+        nxt = np.inf
+        far = 0.0
+        for r in range(k):
+            if size[r] == 0 or amax[r] < a0 or amin[r] > a1:
+                continue
+            lo, hi = (lmin[r], lmax[r]) if sign > 0 else (-lmax[r], -lmin[r])
+            if lo >= sign * y and lo < nxt:
+                nxt = lo
+                far = hi
+        width = nxt - sign * y
+        if width >= 2.0 * clearance:
+            return y + sign * clearance
+        if width >= gap:
+            return y + sign * 0.5 * width
+        y = sign * far                      # too narrow: past the next hull
+    return y + sign * clearance
 
 
 @jit
@@ -117,15 +139,18 @@ def _ramp(a: float, a0: float, a1: float, span: float) -> float:
 
 @jit
 def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, label: np.ndarray, oc: np.ndarray,
-                 r_c: np.ndarray, clearance: float, span: float, ahead: float, max_shift: float,
+                 r_c: np.ndarray, clearance: float, gap: float, span: float, ahead: float, max_shift: float,
                  moved: np.ndarray, stall_speed: float, stall_steps: int, count: np.ndarray, commit: np.ndarray,
-                 side: np.ndarray, phase: np.ndarray, out: np.ndarray, active: np.ndarray) -> tuple[int, int, int]:
+                 side: np.ndarray, flipped: np.ndarray, phase: np.ndarray, out: np.ndarray, active: np.ndarray
+                 ) -> tuple[int, int, int]:
     """One step of every robot's route round the blocking clusters it senses.
 
     Args:
         pose: (M, 4) own poses. slot: (M, 2) own slot positions (from the own error). ref_heading: (M,) reference
             headings [rad]. label: (M, K) the sensed clusters (:func:`sensed_clusters`). oc, r_c: obstacles.
-        clearance: how far [m] outside the constraint circles the routed lane passes. span: ramp length [m].
+        clearance: how far [m] outside the constraint circles the routed lane passes (where the free interval
+            is at least twice as wide; else along the centre of a gap at least ``gap`` [m] wide). span: ramp
+            length [m].
         ahead: how far [m] ahead of the robot (or its slot) a cluster is looked for. max_shift: the largest
             lateral lane shift [m] a route may take (a side needing more is infeasible).
         moved: (N + 1, 2) the plan's displacement from stage 0 per stage (how far the slots advance) [m].
@@ -171,7 +196,7 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
                 continue
             a = (oc[t, 0] - sx) * tx + (oc[t, 1] - sy) * ty
             b = (oc[t, 0] - sx) * nx + (oc[t, 1] - sy) * ny
-            rad = r_c[t] + clearance
+            rad = r_c[t]                    # hulls of the constraint circles (clearance added where used)
             if size[r] == 0:
                 amin[r], amax[r], lmin[r], lmax[r] = a - rad, a + rad, b - rad, b + rad
             else:
@@ -184,14 +209,15 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
         best = -1
         if commit[i] >= 0 and label[i, commit[i]] >= 0:
             r = label[i, commit[i]]
-            if size[r] >= 2 and amax[r] > ar:
+            if size[r] >= 2 and amax[r] + clearance > ar:
                 best = r
         if best < 0:
             near = np.inf
             for r in range(k):
-                if size[r] < 2 or amax[r] <= ar or amin[r] > max(ar, 0.0) + ahead:
+                if size[r] < 2 or amax[r] + clearance <= ar or amin[r] - clearance > max(ar, 0.0) + ahead:
                     continue
-                if (lmin[r] < 0.0 < lmax[r]) or (lmin[r] < lr < lmax[r]):
+                lo, hi = lmin[r] - clearance, lmax[r] + clearance
+                if (lo < 0.0 < hi) or (lo < lr < hi):
                     if amin[r] < near:
                         near = amin[r]
                         best = r
@@ -205,9 +231,9 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
         if stalled:
             count[i] = 0
             stalls += 1
-        a0, a1 = amin[best], amax[best]
-        up = _extend(lmax[best], True, a0, a1, amin, amax, lmin, lmax, size)
-        down = _extend(lmin[best], False, a0, a1, amin, amax, lmin, lmax, size)
+        a0, a1 = amin[best] - clearance, amax[best] + clearance
+        up = _free_lane(lmax[best], 1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
+        down = _free_lane(lmin[best], -1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
         ok_up = abs(up) <= max_shift
         ok_down = abs(down) <= max_shift
         if not (ok_up or ok_down):
@@ -218,14 +244,19 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             cost_up = abs(up) + abs(up - lr) if ok_up else np.inf
             cost_down = abs(down) + abs(down - lr) if ok_down else np.inf
             side[i] = 1.0 if cost_up <= cost_down else -1.0
+            flipped[i] = False
             commit[i] = best
             phase[i] = 2
             commits += 1
         elif (side[i] > 0 and not ok_up) or (side[i] < 0 and not ok_down):
-            side[i] = -side[i]          # the committed side closed (the hull grew past max_shift): the other
+            if flipped[i]:              # both sides have closed: no route round this cluster (the guard holds)
+                commit[i] = -1
+                continue
+            side[i] = -side[i]          # the committed side closed (the hull grew past max_shift): the other,
+            flipped[i] = True           # once per commitment
             flips += 1
         y = up if side[i] > 0 else down
-        inside = a0 < ar < a1 and lmin[best] < lr < lmax[best]
+        inside = a0 < ar < a1 and lmin[best] - clearance < lr < lmax[best] + clearance
         tol = 0.5 * clearance
         shadow = ar <= a0 and ((side[i] > 0 and lr < y - tol) or (side[i] < 0 and lr > y + tol))
         want = 2 if inside else (1 if shadow else 0)

@@ -99,15 +99,27 @@ def test_a_blocked_wall_is_routed_round_its_nearer_end_via_the_corner_in_front_o
 
 
 def test_the_routed_lane_is_extended_past_a_cluster_beside_the_wall():
-    # a second cluster just above the wall's end (its gap to the wall is passable, but the shifted lane would
-    # run into it): the lane goes above both, or below the wall if that is shorter
-    rp, _ = _planner(WALL + [(6.5, 2.3, 0.3), (6.5, 2.9, 0.3)])
-    pose = np.array([[1.5, 0.3, 0.0, 0.7]])
+    # a disc just above and behind the wall's end (not in the wall's cluster, but beside the shifted lane and
+    # leaving no passable gap in the lateral hull): the lane goes above both, or below the wall if that is shorter
+    rp, _ = _planner(WALL + [(7.3, 2.0, 0.3)])
+    pose = np.array([[2.5, 0.3, 0.0, 0.7]])                          # (all four discs sensed)
     out = rp.shifts(pose, np.array([[3.0, 0.3]]), np.zeros(1), None)
     assert out is not None
     target_y = 0.3 + out[0, 0, 1]
     below = -(1.0 + 0.4 + ROBOT + rp.cfg.route_clearance)
     assert rp.side[0] == -1.0 and target_y == pytest.approx(below)
+
+
+def test_a_lane_beside_a_passable_gate_is_routed_through_the_gate_not_round_the_wall():
+    # two halves of a wall with a 0.7 m gap between their constraint circles; the lane clips the upper half
+    rp, model = _planner([(6.0, 1.0, 0.4), (6.0, 2.0, 0.4), (6.0, -1.0, 0.4), (6.0, -2.0, 0.4)])
+    pose = np.array([[5.0, 0.9, 0.0, 0.7]])
+    slot = np.array([[5.5, 0.9]])
+    out = rp.shifts(pose, slot, np.zeros(1), None)
+    assert out is not None and rp.side[0] == -1.0
+    lane = slot[0, 1] + out[0, 0, 1]
+    assert lane == pytest.approx(1.0 - (0.4 + ROBOT) - rp.cfg.route_clearance)     # 0.3 m inside the gate
+    assert (_inflated_gap(np.array([6.0, lane]), model, rp.cfg.route_clearance - 1e-9) > 0).all()
 
 
 def test_a_passable_gap_and_a_lone_obstacle_get_no_route():
