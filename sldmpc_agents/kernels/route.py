@@ -90,7 +90,7 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
     """The lateral offset nearest the hull edge ``edge`` on side ``sign`` (+1: towards +lateral) where a lane
     passes every cluster overlapping [a0, a1] along: ``clearance`` outside the hulls (``lmin``, ``lmax``: the
     constraint-circle hulls) where the free interval is wide enough, else the centre line of the first gap at
-    least ``gap`` wide (a gate passable in single file)."""
+    least ``gap`` wide (a gate passable in single file) if that lies within ``clearance`` of the lane (offset 0)."""
     k = size.shape[0]
     y = edge
     for _ in range(2 * k + 2):
@@ -118,7 +118,9 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
         width = nxt - sign * y
         if width >= 2.0 * clearance:
             return y + sign * clearance
-        if width >= gap:
+        # a gate narrower than that: only for a lane already in it (within ``clearance`` of its centre line), so
+        # that the lanes of several columns are not all drawn into one single-file gap at once
+        if width >= gap and abs(y + sign * 0.5 * width) <= clearance:
             return y + sign * 0.5 * width
         y = sign * far                      # too narrow: past the next hull
     return y + sign * clearance

@@ -122,6 +122,22 @@ def test_a_lane_beside_a_passable_gate_is_routed_through_the_gate_not_round_the_
     assert (_inflated_gap(np.array([6.0, lane]), model, rp.cfg.route_clearance - 1e-9) > 0).all()
 
 
+def test_a_single_file_gate_takes_only_the_lane_already_in_it():
+    # a gate 0.3 m wide between constraint circles (narrower than twice the clearance): the lane 0.1 m off its
+    # centre line goes through its centre; a lane 1 m off it is not drawn into it (the route goes round a wall end)
+    wall = [(6.0, 0.8, 0.4), (6.0, 1.8, 0.4), (6.0, -0.8, 0.4), (6.0, -1.8, 0.4)]
+    r_c = 0.4 + ROBOT
+    half = 0.8 - r_c                                       # the gate: |y| < 0.15 between constraint circles
+    rp, _ = _planner(wall)
+    out = rp.shifts(np.array([[5.0, 0.1, 0.0, 0.7]]), np.array([[5.5, 0.1]]), np.zeros(1), None)
+    assert out is not None and half < 0.3
+    assert 0.1 + out[0, 0, 1] == pytest.approx(0.0)
+    rp, _ = _planner(wall)
+    out = rp.shifts(np.array([[5.0, 1.1, 0.0, 0.7]]), np.array([[5.5, 1.1]]), np.zeros(1), None)
+    lane = 1.1 + out[0, 0, 1]
+    assert abs(lane) > 1.8 + r_c                           # past an end of the wall, not in the gate
+
+
 def test_a_passable_gap_and_a_lone_obstacle_get_no_route():
     rp, _ = _planner([(6.0, 1.0, 0.3), (6.0, -1.0, 0.3)])           # a 1.4 m gap on the lane
     pose = np.array([[1.5, 0.0, 0.0, 0.7]])
