@@ -189,8 +189,9 @@ class SLDMPCConfig:
     obstacles with no passable gap shifts its lane past the group's end, on a side it keeps until it is past.
     Runs where the lane preview does (``preview_distance`` > 0: online by default)."""
     route_range: float = 5.0
-    """Route: the range [m] within which a robot senses obstacles (to their constraint circles) and looks ahead
-    for clusters (the env's default ``obstacle_sensing_radius``)."""
+    """Route: the range [m] within which a robot senses obstacles (to their constraint circles; the env's default
+    ``obstacle_sensing_radius``). It looks for blocking clusters up to ``preview_distance`` ahead of itself or its
+    slot."""
     route_gap: float = 0.1
     """Route: two obstacles whose constraint circles are less than this far apart [m] (a physical gap below a
     robot's width plus both margins plus this) close the gap between them: one cluster."""

@@ -104,7 +104,8 @@ class RoutePlanner:
         moved = np.zeros((1, 2)) if plan is None else _c(plan[:, :2] - plan[0, :2])
         out = np.empty((len(moved), len(pose), 2))
         commits, flips, stalls = route_shifts(
-            _c(pose), _c(slot), _c(ref_heading), self.label, self._oc, self._r_c, float(cfg.route_clearance),
+            _c(pose), _c(slot), _c(ref_heading), self.label, self._oc, self._r_c, float(cfg.route_range),
+            float(cfg.route_clearance),
             float(cfg.route_gap), float(cfg.preview_distance), float(cfg.preview_distance), float(cfg.route_max_shift), moved,
             float(cfg.stall_speed), self._stall_steps, self.count, self.commit, self.side, self.flipped, self.phase, out,
             self.active)

@@ -141,7 +141,8 @@ def _ramp(a: float, a0: float, a1: float, span: float) -> float:
 
 @jit
 def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, label: np.ndarray, oc: np.ndarray,
-                 r_c: np.ndarray, clearance: float, gap: float, span: float, ahead: float, max_shift: float,
+                 r_c: np.ndarray, sense: float, clearance: float, gap: float, span: float, ahead: float,
+                 max_shift: float,
                  moved: np.ndarray, stall_speed: float, stall_steps: int, count: np.ndarray, commit: np.ndarray,
                  side: np.ndarray, flipped: np.ndarray, phase: np.ndarray, out: np.ndarray, active: np.ndarray
                  ) -> tuple[int, int, int]:
@@ -150,6 +151,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
     Args:
         pose: (M, 4) own poses. slot: (M, 2) own slot positions (from the own error). ref_heading: (M,) reference
             headings [rad]. label: (M, K) the sensed clusters (:func:`sensed_clusters`). oc, r_c: obstacles.
+        sense: the sensing range [m] the labels were computed with (a side of a hull with a disc near its
+            boundary is open: the cluster may go on there, so no route is planned round that side).
         clearance: how far [m] outside the constraint circles the routed lane passes (where the free interval
             is at least twice as wide; else along the centre of a gap at least ``gap`` [m] wide). span: ramp
             length [m].
@@ -177,6 +180,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
     lmin = np.empty(k)
     lmax = np.empty(k)
     size = np.zeros(k, dtype=np.int64)
+    open_lo = np.zeros(k, dtype=np.bool_)
+    open_hi = np.zeros(k, dtype=np.bool_)
     commits = 0
     flips = 0
     stalls = 0
@@ -207,6 +212,21 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
                 lmin[r] = min(lmin[r], b - rad)
                 lmax[r] = max(lmax[r], b + rad)
             size[r] += 1
+        # a cluster may go on beyond what the robot senses only through a disc whose constraint circle comes
+        # within gap of the sensing boundary: the hull's side of such a disc is open (its end is not known)
+        for r in range(k):
+            open_lo[r] = False
+            open_hi[r] = False
+        for t in range(k):
+            r = label[i, t]
+            if r < 0:
+                continue
+            if math.hypot(oc[t, 0] - pose[i, 0], oc[t, 1] - pose[i, 1]) + r_c[t] + gap >= sense:
+                b = (oc[t, 0] - sx) * nx + (oc[t, 1] - sy) * ny
+                if b >= 0.5 * (lmin[r] + lmax[r]):
+                    open_hi[r] = True
+                else:
+                    open_lo[r] = True
         # the cluster to pass: the committed one while it still lies ahead, else the nearest blocking one
         best = -1
         if commit[i] >= 0 and label[i, commit[i]] >= 0:
@@ -236,16 +256,22 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
         a0, a1 = amin[best] - clearance, amax[best] + clearance
         up = _free_lane(lmax[best], 1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
         down = _free_lane(lmin[best], -1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
-        ok_up = abs(up) <= max_shift
-        ok_down = abs(down) <= max_shift
-        if not (ok_up or ok_down):
-            commit[i] = -1
-            continue
+        fit_up = abs(up) <= max_shift
+        fit_down = abs(down) <= max_shift
+        ok_up = fit_up and not open_hi[best]
+        ok_down = fit_down and not open_lo[best]
         fresh = commit[i] < 0 or label[i, commit[i]] != best
         if fresh:
-            cost_up = abs(up) + abs(up - lr) if ok_up else np.inf
-            cost_down = abs(down) + abs(down - lr) if ok_down else np.inf
-            side[i] = 1.0 if cost_up <= cost_down else -1.0
+            # the shorter side; while its end lies beyond what the robot senses, no route yet (it sees more as it
+            # comes closer; a wall it never sees the end of is left to the barrier, the guard and the stall detour)
+            cost_up = abs(up) + abs(up - lr) if fit_up else np.inf
+            cost_down = abs(down) + abs(down - lr) if fit_down else np.inf
+            pick = 1.0 if cost_up <= cost_down else -1.0
+            if not ((pick > 0 and ok_up) or (pick < 0 and ok_down)):
+                commit[i] = -1
+                count[i] = 0
+                continue
+            side[i] = pick
             flipped[i] = False
             commit[i] = best
             phase[i] = 2
@@ -271,9 +297,9 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
                 out[l, i, 0] = x * y * nx
                 out[l, i, 1] = x * y * ny
         else:
-            # a waypoint held still in the world: in front of the hull, beside it (phase 1) or straight back
-            # from where the robot stands (phase 2), never ahead of the slot itself
-            wa = min(0.0, a0 - clearance)
+            # a waypoint held still in the world: in front of the hull beside it (phase 1; a slot behind that
+            # corner only moves sideways) or straight back from where the robot stands (phase 2)
+            wa = min(0.0, a0 - clearance) if phase[i] == 1 else a0 - clearance
             wl = y if phase[i] == 1 else lr
             for l in range(stages):
                 out[l, i, 0] = wa * tx + wl * nx - moved[l, 0]

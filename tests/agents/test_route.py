@@ -72,7 +72,7 @@ WALL = [(6.0, -1.0, 0.4), (6.0, 0.0, 0.4), (6.0, 1.0, 0.4)]
 def test_a_blocked_wall_is_routed_round_its_nearer_end_via_the_corner_in_front_of_it():
     rp, model = _planner(WALL)
     clr = rp.cfg.route_clearance
-    pose = np.array([[1.5, 0.3, 0.0, 0.7]])
+    pose = np.array([[3.0, 0.3, 0.0, 0.7]])
     slot = np.array([[8.0, 0.3]])                         # (a robot lagging its slot, which is past the wall)
     out = rp.shifts(pose, slot, np.zeros(1), None)
     assert out is not None and rp.active[0] and rp.stats["routes"] == 1
@@ -108,6 +108,18 @@ def test_the_routed_lane_is_extended_past_a_cluster_beside_the_wall():
     target_y = 0.3 + out[0, 0, 1]
     below = -(1.0 + 0.4 + ROBOT + rp.cfg.route_clearance)
     assert rp.side[0] == -1.0 and target_y == pytest.approx(below)
+
+
+def test_no_route_is_committed_round_an_end_the_robot_does_not_see():
+    # from 5 m away the wall's ends lie at the edge of the sensing range (the wall may go on beyond them): no
+    # route is committed yet; from 2.5 m, with both ends in view, the robot commits to the nearer end
+    wall = [(6.0, y, 0.4) for y in (1.0, 0.0, -1.0, -2.0, -3.0)]
+    rp, _ = _planner(wall)
+    slot = np.array([[4.0, -0.5]])
+    assert rp.shifts(np.array([[1.0, -0.5, 0.0, 0.7]]), slot, np.zeros(1), None) is None
+    assert rp.commit[0] == -1
+    assert rp.shifts(np.array([[3.5, -0.5, 0.0, 0.7]]), slot, np.zeros(1), None) is not None
+    assert rp.side[0] == 1.0                              # the upper end is the nearer one (1.0 against 3.0)
 
 
 def test_a_lane_beside_a_passable_gate_is_routed_through_the_gate_not_round_the_wall():
