@@ -258,7 +258,7 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
                     mode: str | None = None, seed: int | None = None, lookahead: float = 0.3,
                     clear_distance: float = 1.5, recover_after: float = 10.0, final_window: float = 5.0,
                     close_distance: float = 0.5, relaxation: float = 0.05,
-                    success_tolerance: float = 0.10) -> dict[str, Any]:
+                    success_tolerance: float = 0.10, early_window: float = 5.0) -> dict[str, Any]:
     """Every number spec §6 reports for one episode, as a JSON-ready dict.
 
     Args:
@@ -273,6 +273,8 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
         relaxation: delta of the relaxed barrier; a constraint is in the relaxation zone when
             ``0 < s <= delta`` with ``s = (d^2 - r^2) / (rho^2 - r^2)`` (spec §3.2).
         success_tolerance: largest ``final_formation_error_m`` that counts as success [m].
+        early_window: an avoidance window that opens before this time [s] is reported apart
+            (``*_early_m``): the formation may not be formed yet, so what avoidance adds is not separable.
 
     Returns:
         A dict of plain Python values (None where a quantity does not exist, e.g. no obstacles). Keys:
@@ -295,6 +297,10 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
           ``formation_error_between_obstacles_m`` (max eps_p over [t_clear(o_a) + recover_after,
           t_enter(o_b)] for consecutive encountered obstacles a, b), ``formation_error_after_obstacles_m``
           (max eps_p for t >= t_clear(last) + recover_after; None if that is past the episode end);
+          ``formation_error_added_during_avoidance_m``: what avoidance adds, the max over obstacles entered at or
+          after ``early_window`` of max over [t_enter, t_clear] of eps_p(t) - eps_p(t_enter), floored at 0
+          (per obstacle as ``formation_error_added_m``); ``formation_error_added_early_m``: the same over the
+          obstacles entered before ``early_window`` (None if there are none);
         * stalls (robots left behind): ``stall_time_s`` (per robot, the time spent slower than
           :data:`STALL_SPEED` while farther than :data:`STALL_ERROR` from its slot), ``max_stall_s`` (the longest
           such interval of any robot), ``stalled_robots`` (robots with any stall), ``robots_far_at_end`` (robots
@@ -345,17 +351,23 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
     per_obstacle = []
     for info in timing:
         o = info["index"]
-        during = None
+        during = added = None
         if info["t_enter_s"] is not None:
             during = _window_max(eps_p, times, info["t_enter_s"], info["t_clear_s"])
+            # the error already there when the robots reach the obstacle is the start's, not the avoidance's
+            added = max(0.0, during - float(eps_p[info["k_enter"]])) if during is not None else None
         per_obstacle.append({
             "index": o, "center": info["center"], "radius_m": float(cons.obstacle_radii[o]),
             "t_enter_s": info["t_enter_s"], "t_clear_s": info["t_clear_s"],
             "min_distance_m": _opt(d_obs[:, :, o].min()), "min_clearance_m": _opt(gap[:, :, o].min()),
-            "max_formation_error_during_avoidance_m": during})
+            "max_formation_error_during_avoidance_m": during, "formation_error_added_m": added})
     encountered = sorted((p for p in per_obstacle if p["t_enter_s"] is not None), key=lambda p: p["t_enter_s"])
     during_all = [p["max_formation_error_during_avoidance_m"] for p in encountered
                   if p["max_formation_error_during_avoidance_m"] is not None]
+    added_late = [p["formation_error_added_m"] for p in encountered
+                  if p["formation_error_added_m"] is not None and p["t_enter_s"] >= early_window - 1e-9]
+    added_early = [p["formation_error_added_m"] for p in encountered
+                   if p["formation_error_added_m"] is not None and p["t_enter_s"] < early_window - 1e-9]
     between = []
     for a, b in zip(encountered, encountered[1:]):
         if a["t_clear_s"] is None:
@@ -405,6 +417,8 @@ def episode_metrics(traj, model, *, scenario: str | None = None, controller: str
         "max_formation_error_m": float(eps_p.max()),
         "obstacles": per_obstacle,
         "max_formation_error_during_avoidance_m": max(during_all) if during_all else None,
+        "formation_error_added_during_avoidance_m": max(added_late) if added_late else None,
+        "formation_error_added_early_m": max(added_early) if added_early else None,
         "formation_error_between_obstacles_m": max(between) if between else None,
         "formation_error_after_obstacles_m": after,
         "stall_time_s": [float(x) for x in stall_time],

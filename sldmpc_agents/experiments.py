@@ -38,7 +38,7 @@ from formation_env.runner import run_episode as _run_registered
 
 from .controller import SLDMPC, TRAINING_RADII, VALIDATION_MARGIN, train_offline, training_record
 
-__all__ = ["acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
+__all__ = ["acceptance_ac12", "acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
            "run_episode"]
 
 
@@ -102,11 +102,19 @@ def acceptance_s1(runs: list[dict], reference: list[dict] | None = None) -> list
     ok5 = sum(1 for v in between if v is not None and v <= 0.15)
     rows.append(("AC5", "ε_p ≤ 0.15 m between obstacles (all runs but one)",
                  f"{ok5}/{n}; worst {_fmt(max((v for v in between if v is not None), default=None))} m", ok5 >= n - 1))
-    worst6 = _worst(runs, "max_formation_error_during_avoidance_m")
+    # AC6 measures what the avoidance adds (spec §7, as decided in issue 25): the rise of ε_p over
+    # [t_enter, t_clear] above its value at t_enter; on a random start the formation may not be formed yet
+    # when the first obstacle comes within reach, and that error is the start's. Windows that open in the
+    # first 5 s are shown beside, not counted.
+    worst6 = _worst(runs, "formation_error_added_during_avoidance_m")
+    early6 = _worst(runs, "formation_error_added_early_m")
+    absolute6 = _worst(runs, "max_formation_error_during_avoidance_m")
     ref6 = "" if reference is None else \
-        f" (DMPC, same starts: {_fmt(_worst(reference, 'max_formation_error_during_avoidance_m'))} m)"
-    rows.append(("AC6", "max ε_p during avoidance ≤ 1.0 m", f"worst {_fmt(worst6)} m{ref6}",
-                 worst6 is not None and worst6 <= 1.0))
+        f"; DMPC, same starts: {_fmt(_worst(reference, 'formation_error_added_during_avoidance_m'))} m"
+    rows.append(("AC6", "ε_p added during avoidance (max over [t_enter, t_clear] of ε_p − ε_p(t_enter)) ≤ 1.0 m",
+                 f"worst {_fmt(worst6)} m (windows opening in the first 5 s, not counted: {_fmt(early6)} m; "
+                 f"max ε_p during avoidance {_fmt(absolute6)} m{ref6})",
+                 worst6 is None or worst6 <= 1.0))
     after = col("formation_error_after_obstacles_m")
     ok7 = sum(1 for v in after if v is not None and v <= 0.15)
     rows.append(("AC7", "ε_p ≤ 0.15 m from 10 s after the last obstacle (all runs but one)",
@@ -392,16 +400,47 @@ def learning_targets(s1: list[dict], u0: list[dict], dmpc: list[dict]) -> list[t
             ("L4", "mean J_cl ≤ 1.15 × DMPC's", f"{j:.1f} vs {jd:.1f}: ratio {j / jd:.3f}", j <= 1.15 * jd)]
 
 
-def deployment_targets(dep: dict[str, list[dict]]) -> list[tuple[str, str, str, bool]]:
-    """Offline targets: the frozen policy alone (no learning, no guard) on unseen starts and obstacles."""
+def deployment_targets(dep: dict[str, list[dict]], dmpc_ratio: float = 1.15) -> list[tuple[str, str, str, bool]]:
+    """Offline targets: the frozen policy alone (no learning, no guard) on unseen starts and obstacles; D5 (issue
+    25) compares its mean J_cl with DMPC's on the same layouts (1.15× on ``paper_sim``, 1.3× on ``paper_real``)."""
     tr, u0 = dep["trained, frozen"], dep["u0, frozen"]
     coll = sum(r["collisions"] for r in tr)
+    viol = sum(r["constraint_violations"] for r in tr)
     worst = max(r["final_formation_error_m"] for r in tr)
     j, j0 = _mean(tr), _mean(u0)
-    ref = f"; DMPC {_mean(dep[DMPC_REFERENCE]):.1f}" if dep.get(DMPC_REFERENCE) else ""
-    return [("D1", "0 collisions", f"{coll} robot-steps (u⁰ frozen: {sum(r['collisions'] for r in u0)})", coll == 0),
+    ref = dep.get(DMPC_REFERENCE)
+    rows = [("D1", "0 collisions", f"{coll} robot-steps (u⁰ frozen: {sum(r['collisions'] for r in u0)})", coll == 0),
             ("D2", "final ε_p ≤ 0.10 m in every run", f"worst {worst:.3f} m", worst <= 0.10),
-            ("D3", "mean J_cl ≤ u⁰ deployed the same way", f"{j:.1f} vs {j0:.1f}{ref}", j <= j0)]
+            ("D3", "mean J_cl ≤ u⁰ deployed the same way", f"{j:.1f} vs {j0:.1f}", j <= j0),
+            ("D4", "0 constraint violations", f"{viol} robot-steps (u⁰ frozen: "
+                   f"{sum(r['constraint_violations'] for r in u0)})", viol == 0)]
+    if ref:
+        jd = _mean(ref)
+        rows.append(("D5", f"mean J_cl ≤ {dmpc_ratio:g} × DMPC's (same layouts)",
+                     f"{j:.1f} vs {jd:.1f}: ratio {j / jd:.3f}", j <= dmpc_ratio * jd))
+    return rows
+
+
+def acceptance_ac12(frozen: list[dict], reference: list[dict] | None = None) -> tuple[str, str, str, bool]:
+    """AC12 (``paper_real``, the frozen policy; spec §7 as decided in issue 25): 0 collisions and 0 constraint
+    violations; worst ε_p during avoidance ≤ max(0.5 m, 1.25 × DMPC's worst on the same layouts) — with delays,
+    noise and the RK4 plant the numerical optimum itself leaves 0.5 m on some layouts, so the bound follows the
+    yardstick; ≤ 0.15 m from 10 s after clearing; weights finite. DMPC's own violations are shown beside."""
+    coll = sum(r["collisions"] for r in frozen)
+    viol = sum(r["constraint_violations"] for r in frozen)
+    during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in frozen)
+    ref_during = None if not reference else _worst(reference, "max_formation_error_during_avoidance_m")
+    bound = max(0.5, 1.25 * ref_during) if ref_during is not None else 0.5
+    after = _worst(frozen, "formation_error_after_obstacles_m")
+    fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in frozen)
+    ref = "" if not reference else (
+        f" (DMPC, same layouts: during {_fmt(ref_during)} m, collisions {sum(r['collisions'] for r in reference)}, "
+        f"violations {sum(r['constraint_violations'] for r in reference)})")
+    ok = coll == 0 and viol == 0 and during <= bound and (after is None or after <= 0.15) and fin
+    return ("AC12", "0 collisions, 0 violations; ε_p during avoidance ≤ max(0.5 m, 1.25 × DMPC's); ≤ 0.15 m from 10 s "
+                    "after clearing; finite",
+            f"collisions {coll}, violations {viol}; worst during {during:.3f} m (bound {bound:.3f} m); worst after "
+            f"{_fmt(after)} m; finite={fin}{ref}", ok)
 
 
 def _table(rows) -> list[str]:
@@ -462,20 +501,9 @@ def _write_markdown(path: Path, results: dict, args) -> None:
     lines += _table(deployment_targets(dep)) + [""] + _summary_rows(dep)
     lines += _validation_lines(results.get("offline_sim_validation_history"))
     s2 = results["S2"]
-    tr = s2["trained, frozen"]
-    coll = sum(r["collisions"] for r in tr)
-    during = max((r.get("max_formation_error_during_avoidance_m") or 0.0) for r in tr)
-    ref = s2.get(DMPC_REFERENCE)
-    ref12 = "" if ref is None else \
-        f" (DMPC, same layouts: {_fmt(_worst(ref, 'max_formation_error_during_avoidance_m'))} m)"
-    after_v = _worst(tr, "formation_error_after_obstacles_m")
-    fin = all(r.get("controller_stats", {}).get("weights_finite", True) for r in tr)
-    ok = coll == 0 and during <= 0.5 and (after_v is None or after_v <= 0.15) and fin
     lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed frozen with delay 0-2 steps, noise, RK4 "
               "plant, %d seeds, unseen obstacle positions" % (args.episodes, args.deploy_seeds), ""]
-    lines += _table(deployment_targets(s2) + [
-        ("AC12", "0 collisions; ε_p ≤ 0.5 m during avoidance; ≤ 0.15 m from 10 s after clearing; finite",
-         f"collisions {coll}; worst during {during:.3f} m{ref12}; worst after {_fmt(after_v)} m; finite={fin}", ok)])
+    lines += _table(deployment_targets(s2, dmpc_ratio=1.3) + [acceptance_ac12(s2["trained, frozen"], s2.get(DMPC_REFERENCE))])
     lines += [""] + _summary_rows(s2)
     lines += _validation_lines(results.get("S2_validation_history"))
     msgs = results["AC14_messages_per_agent"]

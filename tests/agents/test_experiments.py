@@ -17,6 +17,7 @@ def _run(**over):
            "controller_stats": {"predicted_violations_accepted": 0, "max_abs_actor": 10.0, "max_abs_critic": 20.0,
                                 "max_abs_gain": 1.0, "weights_finite": True, "nonfinite_events": 0},
            "formation_error_between_obstacles_m": 0.05, "max_formation_error_during_avoidance_m": 0.5,
+           "formation_error_added_during_avoidance_m": 0.3, "formation_error_added_early_m": None,
            "formation_error_after_obstacles_m": 0.05, "final_formation_error_m": 0.01,
            "final_heading_error_rad": 0.01, "final_speed_error_mps": 0.0}
     run.update(over)
@@ -48,11 +49,17 @@ def test_thresholds_of_the_formation_checks():
     assert one_bad["AC5"][3] and one_bad["AC7"][3]            # at least 10 of 11
     two_bad = _checks([_run(formation_error_between_obstacles_m=0.2)] * 2 + [_run()] * 9)
     assert not two_bad["AC5"][3]
-    assert not _checks([_run(max_formation_error_during_avoidance_m=1.2)])["AC6"][3]
+    # AC6 counts what avoidance adds, not the error a random start brings to the first obstacle
+    assert not _checks([_run(formation_error_added_during_avoidance_m=1.2)])["AC6"][3]
+    late_start = _checks([_run(max_formation_error_during_avoidance_m=3.0, formation_error_added_during_avoidance_m=0.4)])
+    assert late_start["AC6"][3] and "max ε_p during avoidance 3.000 m" in late_start["AC6"][2]
+    # a window opening in the first 5 s is reported beside, not counted
+    early = _checks([_run(formation_error_added_during_avoidance_m=None, formation_error_added_early_m=2.5)])
+    assert early["AC6"][3] and "not counted: 2.500 m" in early["AC6"][2]
     # the reference (DMPC on the same starts) is shown beside the measurement, it does not change the verdict
-    ref = {ac[0]: ac for ac in acceptance_s1([_run(max_formation_error_during_avoidance_m=1.2)],
-                                             [_run(max_formation_error_during_avoidance_m=1.3), _run()])}
-    assert not ref["AC6"][3] and ref["AC6"][2] == "worst 1.200 m (DMPC, same starts: 1.300 m)"
+    ref = {ac[0]: ac for ac in acceptance_s1([_run(formation_error_added_during_avoidance_m=1.2)],
+                                             [_run(formation_error_added_during_avoidance_m=1.3), _run()])}
+    assert not ref["AC6"][3] and ref["AC6"][2].startswith("worst 1.200 m") and "DMPC, same starts: 1.300 m" in ref["AC6"][2]
     assert not _checks([_run(final_heading_error_rad=0.06)])["AC8"][3]
     big = _run()
     big["controller_stats"] = {**big["controller_stats"], "max_abs_critic": 2e3}
@@ -77,12 +84,30 @@ def test_learning_targets_compare_with_u0_and_dmpc_on_the_same_starts():
 def test_deployment_targets_need_no_collision_and_no_worse_than_u0():
     from sldmpc_agents.experiments import deployment_targets
     ok = deployment_targets({"trained, frozen": [_cost(90.0)] * 2, "u0, frozen": [_cost(100.0, collisions=5)] * 2})
-    assert [r[3] for r in ok] == [True, True, True] and "u⁰ frozen: 10" in ok[0][2]
+    assert [r[3] for r in ok] == [True, True, True, True] and "u⁰ frozen: 10" in ok[0][2]
     worse = deployment_targets({"trained, frozen": [_cost(110.0)], "u0, frozen": [_cost(100.0)]})
     assert not worse[2][3]
-    ref = deployment_targets({"trained, frozen": [_cost(90.0)], "u0, frozen": [_cost(100.0)],
-                              experiments.DMPC_REFERENCE: [_cost(40.0), _cost(60.0)]})
-    assert ref[2][3] and ref[2][2] == "90.0 vs 100.0; DMPC 50.0"
+    touched = deployment_targets({"trained, frozen": [_cost(90.0, constraint_violations=3)],
+                                  "u0, frozen": [_cost(100.0)]})
+    assert touched[3][0] == "D4" and not touched[3][3] and touched[3][2].startswith("3 robot-steps")
+    # D5: J_cl against DMPC's on the same layouts, with the scenario's bound
+    ref = {"trained, frozen": [_cost(90.0)], "u0, frozen": [_cost(100.0)],
+           experiments.DMPC_REFERENCE: [_cost(70.0), _cost(90.0)]}
+    d5 = deployment_targets(ref)[4]
+    assert d5[0] == "D5" and d5[3] and d5[2] == "90.0 vs 80.0: ratio 1.125"
+    assert not deployment_targets(ref, dmpc_ratio=1.1)[4][3]
+
+
+def test_ac12_bound_follows_dmpc_and_counts_violations():
+    from sldmpc_agents.experiments import acceptance_ac12
+    run = _run(max_formation_error_during_avoidance_m=0.6)
+    # alone the bound is 0.5 m; DMPC at 0.56 m on the same layouts lifts it to 0.7 m
+    assert not acceptance_ac12([run])[3]
+    lifted = acceptance_ac12([run], [_run(max_formation_error_during_avoidance_m=0.56, constraint_violations=2)])
+    assert lifted[3] and "bound 0.700 m" in lifted[2] and "violations 2)" in lifted[2]
+    assert not acceptance_ac12([_run(constraint_violations=1)])[3]
+    assert not acceptance_ac12([_run(formation_error_after_obstacles_m=0.2)])[3]
+    assert acceptance_ac12([_run()])[3]
 
 
 def test_learning_curve_figure_is_written(tmp_path):

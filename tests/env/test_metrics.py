@@ -275,3 +275,29 @@ def test_stall_metrics_count_a_robot_standing_far_from_its_slot(free_model, tmp_
 
     out = plot_trajectories(traj, free_model, tmp_path / "stall.png")
     assert out.exists() and out.stat().st_size > 0
+
+
+def test_what_avoidance_adds_starts_from_the_error_at_t_enter(model):
+    """AC6's measure: a formation still 0.6 m off when it reaches the first obstacle (t_enter ≈ 6.2 s) and 0.9 m off
+    during its avoidance has 0.3 m added by the avoidance; an obstacle entered in the first ``early_window`` seconds
+    is reported apart."""
+    steps = model.num_steps
+    t = DT * np.arange(steps + 1)
+    shift = np.zeros(steps + 1)
+    shift[t < 8.0] = 0.6
+    shift[(t >= 8.0) & (t <= 10.0)] = 0.9
+    shift[(t >= 33.0) & (t <= 34.0)] = 0.4          # during obstacle 2, from 0 at its t_enter
+    traj = in_formation(model, steps, shift_y=shift)
+    res = metrics.episode_metrics(traj, model)
+    o1, o2 = res["obstacles"]
+    assert o1["max_formation_error_during_avoidance_m"] == pytest.approx(0.9)
+    assert o1["formation_error_added_m"] == pytest.approx(0.3)
+    assert o2["formation_error_added_m"] == pytest.approx(0.4)
+    assert res["formation_error_added_during_avoidance_m"] == pytest.approx(0.4)
+    assert res["formation_error_added_early_m"] is None
+    late = metrics.episode_metrics(traj, model, early_window=7.0)       # obstacle 1 (6.2 s) now counts as early
+    assert late["formation_error_added_early_m"] == pytest.approx(0.3)
+    assert late["formation_error_added_during_avoidance_m"] == pytest.approx(0.4)
+    # a falling error is not added error
+    falling = metrics.episode_metrics(in_formation(model, steps, shift_y=np.where(t < 9.0, 1.0, 0.0)), model)
+    assert falling["obstacles"][0]["formation_error_added_m"] == pytest.approx(0.0)
