@@ -71,10 +71,13 @@ def _bucket(row: dict) -> dict[str, str]:
     m = int(row["robots"])
     size = "2-5" if m <= 5 else "6-11" if m <= 11 else "12-16" if m <= 16 else "17+"
     k = int(row["obstacles"])
-    return {"reference": str(row["reference"]), "robots": size,
-            "obstacles": "0" if k == 0 else "1-2" if k <= 2 else "3+",
-            "imperfect": "yes" if (row["delay_steps"] or row["drop_prob"] or row["noise"]
-                                   or row["integrator"] == "rk4") else "no"}
+    out = {"reference": str(row["reference"]), "robots": size,
+           "obstacles": "0" if k == 0 else "1-2" if k <= 2 else "3+",
+           "imperfect": "yes" if (row["delay_steps"] or row["drop_prob"] or row["noise"]
+                                  or row["integrator"] == "rk4") else "no"}
+    if row.get("layout"):                       # the clutter family: its features (wall, gate, pocket, field)
+        out["layout"] = str(row["layout"])
+    return out
 
 
 def _pct(xs: list[bool]) -> str:
@@ -100,7 +103,9 @@ def _markdown(family: str, seeds: Sequence[int], names: list[str], rows: list[di
               f"eps_p > {HALT_THRESHOLD_M:g} m with no collision. Longest stall: the longest time any robot stood "
               "(< 0.05 m/s) more than 0.5 m from its slot; robots left behind: robots ending more than 1 m from "
               "their slot, summed over runs.", ""]
-    for feat in ("reference", "robots", "obstacles", "imperfect"):
+    for feat in ("reference", "robots", "obstacles", "imperfect", "layout"):
+        if not all(feat in _bucket(r) for r in rows):
+            continue
         values = sorted({_bucket(r)[feat] for r in rows})
         lines += [f"## success by {feat}", "", f"| {feat} | " + " | ".join(names) + " |",
                   "|---|" + "---|" * len(names)]

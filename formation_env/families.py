@@ -17,24 +17,34 @@ on a robot's lane or between/outside lanes; v_ref the leader speed):
               probability 0-0.1, measurement noise, half with the RK4 plant
 ``mixed``     draws from all: M 2-16, K 1-4 (r 0.25-0.5 m, on and off the lanes), v_ref 0.5-1.5 m/s, any
               reference, imperfections in 30 % of draws
+``clutter``   cluttered sites (issue 26): M 2-32 (2 columns up to 12 robots, else 2-4), straight reference,
+              v_ref 0.5-1.0 m/s, one feature (two in 35 % of draws, 8-12 m apart) of the kinds of
+              :mod:`formation_env.clutter` — ``wall`` (impassable gaps, pass around its ends), ``gate``
+              (passable in single file only), ``pocket`` (a U open towards the team), ``field`` (dense discs);
+              every layout checked solvable (:func:`formation_env.clutter.solvable`, redrawn otherwise);
+              imperfections as ``imperfect`` draws them in 50 % of draws (half of those with the RK4 plant)
 ============  ========================================================================================
 
 Every episode runs the path (~30-40 m of arc length) plus ``SETTLE_S`` = 20 s; obstacles sit between 10 m of path and 6 m
-before its end, 5 m apart along the path, so a random start is never inside one and each one is met.
+before its end, 5 m apart along the path, so a random start is never inside one and each one is met. A ``clutter``
+path starts its first feature 10-14 m out and runs until the formation's last row is 6 m past the last obstacle,
+then ``SETTLE_S`` more.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from . import clutter
 from .scenario import Scenario, ScenarioError, make_scenario
 
 __all__ = ["FAMILIES", "FamilyDraw", "generate"]
 
-FAMILIES = ("line", "arc", "waypoints", "dense", "large", "imperfect", "mixed")
+FAMILIES = ("line", "arc", "waypoints", "dense", "large", "imperfect", "mixed", "clutter")
 SETTLE_S = 20.0
 """Seconds every episode runs beyond the path's end (time to settle into the slots after the last obstacle)."""
 
@@ -115,6 +125,8 @@ def generate(family: str, seed: int) -> FamilyDraw:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng([FAMILIES.index(family), int(seed)])
+    if family == "clutter":
+        return _clutter(rng, int(seed))
     fam = family
     if family == "mixed":
         fam = str(rng.choice(("line", "arc", "waypoints", "dense", "imperfect")))
@@ -165,5 +177,57 @@ def generate(family: str, seed: int) -> FamilyDraw:
         "drop_prob": round(imp["drop_prob"], 4) if imp else 0.0, "drop_burst": imp["drop_burst"] if imp else 1,
         "noise": bool(imp and any(imp["noise_std"])), "integrator": integrator,
         "formation_reference": scn.reference_mode, "duration_s": duration,
+    }
+    return FamilyDraw(scn, params)
+
+
+MAX_LAYOUT_DRAWS = 50
+"""Layouts drawn per clutter scenario before giving up (a generator bug: almost every draw is solvable)."""
+
+
+def _clutter(rng: np.random.Generator, seed: int) -> FamilyDraw:
+    """A ``clutter`` draw (see the module docstring and :mod:`formation_env.clutter`)."""
+    m = int(rng.integers(2, 33))
+    columns = 2 if m <= 12 else int(rng.integers(2, 5))
+    lateral, longitudinal = 2.0, 1.0
+    v = float(rng.uniform(0.5, 1.0))
+    lanes = _lanes(m, columns, lateral)
+    kinds = [str(rng.choice(clutter.KINDS))]
+    if rng.random() < 0.35:
+        kinds.append(str(rng.choice(clutter.KINDS)))
+    s0 = float(rng.uniform(10.0, 14.0))
+    for _ in range(MAX_LAYOUT_DRAWS):
+        layout = clutter.build(rng, kinds, s0, lanes)
+        if clutter.solvable(layout.obstacles, lanes):
+            break
+    else:
+        raise RuntimeError(f"family 'clutter' seed {seed}: no solvable {'+'.join(kinds)} layout in "
+                           f"{MAX_LAYOUT_DRAWS} draws")
+    imp, integrator = None, "euler"
+    if rng.random() < 0.5:
+        imp = _imperfections(rng)
+        integrator = "rk4" if rng.random() < 0.5 else "euler"
+    depth = longitudinal * ((m - 1) // columns)           # the last row's distance behind the leader [m]
+    length = layout.end + 6.0 + depth
+    duration = math.ceil((length / v + SETTLE_S) * 10.0) / 10.0        # never less than the path needs
+    extra: dict[str, Any] = {"imperfections": imp} if imp else {}
+    try:
+        scn = make_scenario(m, name=f"clutter_{seed}", columns=columns, lateral_spacing=lateral,
+                            longitudinal_spacing=longitudinal, obstacles=layout.obstacles,
+                            reference={"kind": "line", "start": (0.0, 0.0, 0.0), "speed": v}, duration=duration,
+                            integrator=integrator, **extra)
+    except ScenarioError as err:  # a generator bug, never a user's mistake: say which draw
+        raise RuntimeError(f"family 'clutter' seed {seed}: generated an invalid scenario: {err}") from err
+    obst = layout.obstacles
+    on = sum(1 for _, y, r in obst if np.min(np.abs(lanes - y)) < r + clutter.ONE_ROBOT_GAP_M / 2)
+    params = {
+        "family": "clutter", "seed": seed, "draw": "clutter", "robots": m, "columns": columns, "reference": "line",
+        "v_ref": round(v, 4), "yaw_rate": 0.0, "waypoints": 0, "obstacles": len(obst), "obstacles_on_lane": on,
+        "obstacle_radius_max": round(max(o[2] for o in obst), 4),
+        "delay_kind": imp["delay"]["kind"] if imp else "none", "delay_steps": imp["delay"]["steps"] if imp else 0,
+        "drop_prob": round(imp["drop_prob"], 4) if imp else 0.0, "drop_burst": imp["drop_burst"] if imp else 1,
+        "noise": bool(imp and any(imp["noise_std"])), "integrator": integrator,
+        "formation_reference": scn.reference_mode, "duration_s": duration,
+        "layout": "+".join(kinds), "gate_width_m": round(min((g[2] for g in layout.gates), default=0.0), 4),
     }
     return FamilyDraw(scn, params)
