@@ -37,15 +37,16 @@ def main() -> None:
     ap.add_argument("--controller", default="sldmpc")
     args = ap.parse_args()
     scn = wall6_scenario()
-    print(f"{'seed':>4} {'final_eps_p_m':>13} {'max_stall_s':>11} {'collisions':>10} {'far_at_end':>10} {'wall_s':>6}")
+    print(f"{'seed':>4} {'final_eps_p_m':>13} {'max_stall_s':>11} {'collisions':>10} {'violations':>10} "
+          f"{'far_at_end':>10} {'J_cl':>7} {'wall_s':>6}")
     worst = {"eps": 0.0, "stall": 0.0, "coll": 0}
     for seed in _seeds(args.seeds):
         t0 = time.perf_counter()
         m = run_episode(scn, args.controller, seed=seed).metrics
         eps, stall, coll = m["final_formation_error_m"], m["max_stall_s"], m["collisions"]
         worst = {"eps": max(worst["eps"], eps), "stall": max(worst["stall"], stall), "coll": worst["coll"] + coll}
-        print(f"{seed:>4} {eps:>13.3f} {stall:>11.1f} {coll:>10} {m['robots_far_at_end']:>10} "
-              f"{time.perf_counter() - t0:>6.1f}", flush=True)
+        print(f"{seed:>4} {eps:>13.4f} {stall:>11.1f} {coll:>10} {m['constraint_violations']:>10} "
+              f"{m['robots_far_at_end']:>10} {m['closed_loop_cost']:>7.1f} {time.perf_counter() - t0:>6.1f}", flush=True)
     print(f"worst: final eps_p {worst['eps']:.3f} m, longest stall {worst['stall']:.1f} s, "
           f"collisions {worst['coll']} (targets: <= 0.10 m, <= 3 s, 0)")
 

@@ -86,11 +86,14 @@ def sensed_clusters(pos: np.ndarray, oc: np.ndarray, r_c: np.ndarray, sense: flo
 
 @jit
 def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray, amax: np.ndarray, lmin: np.ndarray,
-               lmax: np.ndarray, size: np.ndarray, clearance: float, gap: float) -> float:
+               lmax: np.ndarray, size: np.ndarray, open_lo: np.ndarray, open_hi: np.ndarray, clearance: float,
+               gap: float) -> float:
     """The lateral offset nearest the hull edge ``edge`` on side ``sign`` (+1: towards +lateral) where a lane
     passes every cluster overlapping [a0, a1] along: ``clearance`` outside the hulls (``lmin``, ``lmax``: the
     constraint-circle hulls) where the free interval is wide enough, else the centre line of the first gap at
-    least ``gap`` wide (a gate passable in single file) if that lies within ``clearance`` of the lane (offset 0)."""
+    least ``gap`` wide (a gate passable in single file) if that lies within ``clearance`` of the lane (offset 0).
+    ±inf when the way on that side leads past a hull whose far side is open (``open_lo``, ``open_hi``: its end
+    may lie beyond what the robot senses)."""
     k = size.shape[0]
     y = edge
     for _ in range(2 * k + 2):
@@ -101,6 +104,8 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
                 continue
             lo, hi = (lmin[r], lmax[r]) if sign > 0 else (-lmax[r], -lmin[r])
             if lo < sign * y < hi:
+                if (open_hi[r] if sign > 0 else open_lo[r]):
+                    return sign * np.inf
                 y = sign * hi
                 moved = True
         if moved:
@@ -108,6 +113,7 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
         # free at y: how wide is the free interval beyond it
         nxt = np.inf
         far = 0.0
+        nr = -1
         for r in range(k):
             if size[r] == 0 or amax[r] < a0 or amin[r] > a1:
                 continue
@@ -115,6 +121,7 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
             if lo >= sign * y and lo < nxt:
                 nxt = lo
                 far = hi
+                nr = r
         width = nxt - sign * y
         if width >= 2.0 * clearance:
             return y + sign * clearance
@@ -122,6 +129,8 @@ def _free_lane(edge: float, sign: float, a0: float, a1: float, amin: np.ndarray,
         # that the lanes of several columns are not all drawn into one single-file gap at once
         if width >= gap and abs(y + sign * 0.5 * width) <= clearance:
             return y + sign * 0.5 * width
+        if (open_hi[nr] if sign > 0 else open_lo[nr]):
+            return sign * np.inf
         y = sign * far                      # too narrow: past the next hull
     return y + sign * clearance
 
@@ -254,8 +263,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             count[i] = 0
             stalls += 1
         a0, a1 = amin[best] - clearance, amax[best] + clearance
-        up = _free_lane(lmax[best], 1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
-        down = _free_lane(lmin[best], -1.0, a0, a1, amin, amax, lmin, lmax, size, clearance, gap)
+        up = _free_lane(lmax[best], 1.0, a0, a1, amin, amax, lmin, lmax, size, open_lo, open_hi, clearance, gap)
+        down = _free_lane(lmin[best], -1.0, a0, a1, amin, amax, lmin, lmax, size, open_lo, open_hi, clearance, gap)
         fit_up = abs(up) <= max_shift
         fit_down = abs(down) <= max_shift
         ok_up = fit_up and not open_hi[best]
