@@ -76,6 +76,7 @@ class RoutePlanner:
         self.commit = np.full(m, -1, dtype=np.int64)
         self.side = np.zeros(m)
         self.flipped = np.zeros(m, dtype=bool)
+        self.given_up = np.full(m, -1, dtype=np.int64)
         self.phase = np.zeros(m, dtype=np.int64)
         self.active = np.zeros(m, dtype=bool)
         self.stats = {"route_replans": 0, "routes": 0, "route_side_changes": 0, "route_stalls": 0}
@@ -107,7 +108,8 @@ class RoutePlanner:
             _c(pose), _c(slot), _c(ref_heading), self.label, self._oc, self._r_c, float(cfg.route_range),
             float(cfg.route_clearance),
             float(cfg.route_gap), float(cfg.preview_distance), float(cfg.preview_distance), float(cfg.route_max_shift), moved,
-            float(cfg.stall_speed), self._stall_steps, self.count, self.commit, self.side, self.flipped, self.phase, out,
+            float(cfg.stall_speed), self._stall_steps, self.count, self.commit, self.side, self.flipped, self.given_up,
+            self.phase, out,
             self.active)
         self.stats["routes"] += commits
         self.stats["route_side_changes"] += flips

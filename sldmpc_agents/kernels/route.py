@@ -153,8 +153,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
                  r_c: np.ndarray, sense: float, clearance: float, gap: float, span: float, ahead: float,
                  max_shift: float,
                  moved: np.ndarray, stall_speed: float, stall_steps: int, count: np.ndarray, commit: np.ndarray,
-                 side: np.ndarray, flipped: np.ndarray, phase: np.ndarray, out: np.ndarray, active: np.ndarray
-                 ) -> tuple[int, int, int]:
+                 side: np.ndarray, flipped: np.ndarray, given_up: np.ndarray, phase: np.ndarray, out: np.ndarray,
+                 active: np.ndarray) -> tuple[int, int, int]:
     """One step of every robot's route round the blocking clusters it senses.
 
     Args:
@@ -270,6 +270,12 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
         ok_up = fit_up and not open_hi[best]
         ok_down = fit_down and not open_lo[best]
         fresh = commit[i] < 0 or label[i, commit[i]] != best
+        if given_up[i] >= 0 and label[i, given_up[i]] < 0:
+            given_up[i] = -1            # out of sight: a cluster met later is a new one
+        if fresh and given_up[i] >= 0 and label[i, given_up[i]] == best:
+            commit[i] = -1
+            count[i] = 0
+            continue
         if fresh:
             # the shorter side; while its end lies beyond what the robot senses, no route yet (it sees more as it
             # comes closer; a wall it never sees the end of is left to the barrier, the guard and the stall detour)
@@ -286,8 +292,10 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             phase[i] = 2
             commits += 1
         elif (side[i] > 0 and not ok_up) or (side[i] < 0 and not ok_down):
-            if flipped[i]:              # both sides have closed: no route round this cluster (the guard holds)
+            if flipped[i]:              # both sides have closed: no route round this cluster again (the guard holds)
+                given_up[i] = commit[i]
                 commit[i] = -1
+                count[i] = 0
                 continue
             side[i] = -side[i]          # the committed side closed (the hull grew past max_shift): the other,
             flipped[i] = True           # once per commitment
