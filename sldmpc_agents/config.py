@@ -197,8 +197,11 @@ class SLDMPCConfig:
     robot's width plus both margins plus this) close the gap between them: one cluster."""
     route_clearance: float = 0.3
     """Route: the routed lane and the route's waypoints pass this far [m] outside the constraint circles."""
-    route_max_shift: float = 8.0
-    """Route: the largest lateral lane shift [m] a route may take; a side needing more is infeasible."""
+    route_max_shift: float = 4.0
+    """Route: the largest lateral lane shift [m] a route may take; a side needing more is infeasible. 4 m covers
+    the ends of walls and pockets across one or two lanes; round the far ends of a gate's wall (6-9 m beyond the
+    formation) with 8 m the whole team made for the same corner and two robots collided there
+    (``clutter`` seed 2)."""
     detour_timeout: float = 15.0
     """Detour: drop a shift after this long [s] even if the obstacle has not been passed."""
     neighbor_release: float | None = 1.0
