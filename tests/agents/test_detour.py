@@ -100,15 +100,17 @@ def test_detour_settings_are_checked(name, value):
         SLDMPCConfig(**{name: value})
 
 
-def test_detours_in_closed_loop_keep_every_constraint():
-    """A wall of three obstacles across both lanes of a 4-robot formation: robots stall behind it and shift their
-    slots (several detours, side flips); shifting a slot changes only the robot's own error, so the guard still
-    sees every constraint and nothing is hit or predicted to be violated."""
+@pytest.mark.parametrize("route", [False, True])
+def test_detours_in_closed_loop_keep_every_constraint(route):
+    """A wall of three obstacles across both lanes of a 4-robot formation: without routes robots stall behind it
+    and shift their slots (several detours, side flips); with them (the default) they are routed round the wall
+    (sldmpc_agents/route.py) and do not stall. Shifting a slot changes only the robot's own error, so the guard
+    still sees every constraint and nothing is hit or predicted to be violated."""
     scn = formation_env.make_scenario(num_robots=4, columns=2, duration=25.0,
                                       obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
-    ep = run_episode(scn, "sldmpc", {"seed": 0}, seed=0)
+    ep = run_episode(scn, "sldmpc", {"seed": 0, "config": {"route": route}}, seed=0)
     st = ep.metrics["controller_stats"]
-    assert st["detours"] >= 1
+    assert st["routes" if route else "detours"] >= 1
     assert ep.metrics["collisions"] == 0 and ep.metrics["constraint_violations"] == 0
     assert st["predicted_violations_accepted"] == 0
 
