@@ -292,7 +292,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             phase[i] = 2
             commits += 1
         elif (side[i] > 0 and not ok_up) or (side[i] < 0 and not ok_down):
-            if flipped[i]:              # both sides have closed: no route round this cluster again (the guard holds)
+            other_ok = ok_down if side[i] > 0 else ok_up
+            if flipped[i] or not other_ok:      # both sides closed: no route round this cluster again
                 given_up[i] = commit[i]
                 commit[i] = -1
                 count[i] = 0
