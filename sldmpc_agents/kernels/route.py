@@ -173,8 +173,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
 
     State (in place): count (M,) int64 consecutive slow steps on a route; commit (M,) int64 an obstacle of the
     cluster the robot is committed to pass (−1: none); side (M,) ±1 the committed side (+1: left of the reference heading); phase (M,) int64 the waypoint phase
-    (2: backing out of the hull, 1: to the hull's corner, 0: along the shifted lane), which never increases
-    while a commitment holds unless the robot stalls.
+    (2: backing out of the hull, 1: to the hull's corner, 0: along the shifted lane): 0 when the route starts,
+    derived from where the robot stands when it stalls on the route, never increasing otherwise.
 
     Output: out (N + 1, M, 2) world-frame slot shifts (zero where no route); active (M,) bool.
 
@@ -289,7 +289,7 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             side[i] = pick
             flipped[i] = False
             commit[i] = best
-            phase[i] = 2
+            phase[i] = 0
             commits += 1
         elif (side[i] > 0 and not ok_up) or (side[i] < 0 and not ok_down):
             other_ok = ok_down if side[i] > 0 else ok_up
@@ -306,7 +306,8 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
         tol = 0.5 * clearance
         shadow = ar <= a0 and ((side[i] > 0 and lr < y - tol) or (side[i] < 0 and lr > y + tol))
         want = 2 if inside else (1 if shadow else 0)
-        phase[i] = want if (fresh or stalled) else min(phase[i], want)
+        # the waypoints are the release of a robot that stalls on its route anyway (else it follows the lane)
+        phase[i] = want if stalled else min(phase[i], want)
         active[i] = True
         if phase[i] == 0:
             for l in range(stages):

@@ -69,19 +69,26 @@ def _inflated_gap(point, model, clearance):
 WALL = [(6.0, -1.0, 0.4), (6.0, 0.0, 0.4), (6.0, 1.0, 0.4)]
 
 
-def test_a_blocked_wall_is_routed_round_its_nearer_end_via_the_corner_in_front_of_it():
+def test_a_blocked_wall_is_routed_round_its_nearer_end_and_a_robot_stalled_there_is_sent_to_its_corner():
     rp, model = _planner(WALL)
     clr = rp.cfg.route_clearance
+    top = 1.0 + 0.4 + ROBOT + clr                         # the hull's top edge, inflated
     pose = np.array([[3.0, 0.3, 0.0, 0.7]])
-    slot = np.array([[8.0, 0.3]])                         # (a robot lagging its slot, which is past the wall)
+    slot = np.array([[4.0, 0.3]])
     out = rp.shifts(pose, slot, np.zeros(1), None)
     assert out is not None and rp.active[0] and rp.stats["routes"] == 1
     assert rp.side[0] == 1.0                              # the robot's lane is above the wall's middle
-    top = 1.0 + 0.4 + ROBOT + clr                         # the hull's top edge, inflated
+    # the lane is shifted towards the hull's top edge, ramped in before the wall (the lane preview's ramp)
+    assert rp.phase[0] == 0 and 0.0 < out[0, 0, 1] < top - 0.3
+    assert out[0, 0, 0] == 0.0
+    # a robot that stands on its route anyway (its slot past the wall, the policy held at the barrier) is sent
+    # to the hull's corner in front of the wall first: its slot is drawn back to that point
+    pose = np.array([[4.4, 0.3, 0.0, 0.0]])
+    slot = np.array([[8.0, 0.3]])
+    for _ in range(rp._stall_steps):
+        out = rp.shifts(pose, slot, np.zeros(1), None)
+    assert rp.stats["route_stalls"] == 1 and rp.phase[0] == 1 and rp.side[0] == 1.0
     target = slot[0] + out[0, 0]
-    # phase 1: the robot is in the wall's shadow, so its slot is drawn back to the hull's corner in front of the
-    # wall (a slot behind that corner is only moved sideways)
-    assert rp.phase[0] == 1
     assert target == pytest.approx([6.0 - (0.4 + ROBOT + clr) - clr, top])
     assert (_inflated_gap(target, model, 0.0) > 0).all()
     # beside the corner the robot follows the lane shifted to the hull's edge, held while beside the wall
@@ -103,7 +110,7 @@ def test_the_routed_lane_is_extended_past_a_cluster_beside_the_wall():
     # leaving no passable gap in the lateral hull): the lane goes above both, or below the wall if that is shorter
     rp, _ = _planner(WALL + [(7.3, 2.0, 0.3)])
     pose = np.array([[2.5, 0.3, 0.0, 0.7]])                          # (all four discs sensed)
-    out = rp.shifts(pose, np.array([[3.0, 0.3]]), np.zeros(1), None)
+    out = rp.shifts(pose, np.array([[6.0, 0.3]]), np.zeros(1), None)  # (its slot beside the wall: the full shift)
     assert out is not None
     target_y = 0.3 + out[0, 0, 1]
     below = -(1.0 + 0.4 + ROBOT + rp.cfg.route_clearance)
@@ -166,7 +173,10 @@ POCKET = [(6.0, -1.0, 0.35), (6.6, -1.0, 0.35), (7.2, -1.0, 0.35), (7.2, -0.3, 0
 
 def test_a_robot_in_a_pocket_backs_out_rounds_the_corner_and_never_changes_side():
     rp, model = _planner(POCKET)
-    pose = np.array([[6.3, 0.05, 0.0, 0.0]])                          # inside the pocket
+    pose = np.array([[6.3, 0.05, 0.0, 0.0]])                          # inside the pocket, standing
+    for _ in range(rp._stall_steps):                                  # it stalls there: the release starts
+        rp.shifts(pose, pose[:, :2] + np.array([[6.0, 0.0]]), np.zeros(1), None)
+    assert rp.stats["route_stalls"] == 1
     phases, sides = [], []
     for _ in range(400):
         slot = pose[:, :2] + np.array([[6.0, 0.0]])
