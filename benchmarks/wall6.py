@@ -46,7 +46,8 @@ def main() -> None:
         eps, stall, coll = m["final_formation_error_m"], m["max_stall_s"], m["collisions"]
         worst = {"eps": max(worst["eps"], eps), "stall": max(worst["stall"], stall), "coll": worst["coll"] + coll}
         print(f"{seed:>4} {eps:>13.4f} {stall:>11.1f} {coll:>10} {m['constraint_violations']:>10} "
-              f"{m['robots_far_at_end']:>10} {m['closed_loop_cost']:>7.1f} {time.perf_counter() - t0:>6.1f}", flush=True)
+              f"{m['robots_far_at_end']:>10} {m['closed_loop_cost']:>7.1f} {time.perf_counter() - t0:>6.1f}",
+              flush=True)
     print(f"worst: final eps_p {worst['eps']:.3f} m, longest stall {worst['stall']:.1f} s, "
           f"collisions {worst['coll']} (targets: <= 0.10 m, <= 3 s, 0)")
 

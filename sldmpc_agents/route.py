@@ -9,21 +9,24 @@ field of eq. (19) has an equilibrium in front of it (issue 26: a robot stands in
 chattering at ±3 rad/s while the formation drives on).
 
 So each robot, from the obstacles it senses, takes the lateral hull of every cluster of two or more discs in its
-lane frame (along and across its reference heading through its slot; each disc inflated by ``route_clearance``).
-A cluster ahead whose hull covers its lane or its own position blocks it; the robot's lane is shifted to the
-nearer free side of that hull — extended over every other cluster beside it, so the shifted lane never runs
-into the next one — the shortest lateral detour that the sensed clusters leave open (a side needing more than
+lane frame (along and across its reference heading through its slot; the extent of the discs' constraint
+circles). A cluster ahead whose hull, widened by ``route_clearance``, covers its lane or its own position blocks
+it; the robot's lane is shifted to the nearer free side of that hull — extended over every other cluster beside
+it, so the shifted lane never runs into the next one — the shortest lateral detour that the sensed clusters leave
+open (a side needing more than
 ``route_max_shift`` is infeasible). The side is committed until the cluster is behind the robot: it changes only
 if the committed side closes, never because the other became slightly shorter.
 
-A robot that is in the hull's shadow (in front of it, not yet beside the chosen lane) first goes to a waypoint at
-the hull's corner in front of the cluster; one inside the hull (in a pocket, or pushed against a wall) first
-backs out straight to the cluster's front. The phases (2 back out, 1 to the corner, 0 along the shifted lane)
-never increase while a commitment holds, each phase's target lies in free space by construction (outside every
-inflated disc of the cluster), and the side never flips: the robot's route is a fixed sequence of waypoints.
-Only a robot that stalls on its route (slower than ``stall_speed`` along its reference for ``stall_time``)
-derives its phase afresh from where it stands. This is the committed-side rule of the deadlock literature
-(docs/sldmpc.md, "Routes round clusters").
+The release of a robot that stalls on its route anyway (slower than ``stall_speed`` along its reference for
+``stall_time``): a fixed sequence of waypoints. One inside the hull (in a pocket, or pushed against a wall) first
+backs out straight to the cluster's front; one in the hull's shadow (in front of it, not yet beside the chosen
+lane) first goes to the hull's corner in front of the cluster; then it follows the shifted lane. The phases (2
+back out, 1 to the corner, 0 along the shifted lane) never increase until the robot stalls again, each phase's
+target lies in free space by construction (outside every inflated disc of the cluster), and the side does not
+flip: the committed-side rule of the deadlock literature (docs/sldmpc.md, "Routes round clusters"). A route
+itself starts on the shifted lane (phase 0). The side changes only if the committed side closes (a newly sensed
+disc) while the other is open, once; a cluster whose route was dropped is not routed round again while sensed,
+and no route is committed round a hull side whose end may lie beyond the sensing range.
 
 Clusters are recomputed only when a robot's sensed set changes (a per-robot signature of the set); the per-step
 work is one pass over the sensed discs. Each robot uses only its own pose and error and the published obstacles
@@ -106,10 +109,9 @@ class RoutePlanner:
         out = np.empty((len(moved), len(pose), 2))
         commits, flips, stalls = route_shifts(
             _c(pose), _c(slot), _c(ref_heading), self.label, self._oc, self._r_c, float(cfg.route_range),
-            float(cfg.route_clearance),
-            float(cfg.route_gap), float(cfg.preview_distance), float(cfg.preview_distance), float(cfg.route_max_shift), moved,
-            float(cfg.stall_speed), self._stall_steps, self.count, self.commit, self.side, self.flipped, self.given_up,
-            self.phase, out,
+            float(cfg.route_clearance), float(cfg.route_gap), float(cfg.preview_distance),
+            float(cfg.preview_distance), float(cfg.route_max_shift), moved, float(cfg.stall_speed),
+            self._stall_steps, self.count, self.commit, self.side, self.flipped, self.given_up, self.phase, out,
             self.active)
         self.stats["routes"] += commits
         self.stats["route_side_changes"] += flips

@@ -9,8 +9,9 @@ Two kernels, per robot:
   of the set is kept per robot).
 * :func:`route_shifts` — for a robot whose lane (through its slot along its reference heading) or whose own
   position lies in the lateral shadow of a cluster of two or more discs ahead, the lane shift that passes the
-  cluster's hull (extended over every cluster beside it), the side committed until the cluster is passed, and
-  the waypoint phases that take a robot in front of or inside the hull to the hull's corner first.
+  cluster's hull (extended over every cluster beside it, or through a gate the lane is already in), the side
+  committed until the cluster is passed, and — for a robot that stalls on its route — the waypoint phases that
+  take it out of the hull and to the hull's corner first.
 """
 
 from __future__ import annotations
@@ -172,9 +173,12 @@ def route_shifts(pose: np.ndarray, slot: np.ndarray, ref_heading: np.ndarray, la
             ``stall_speed`` for ``stall_steps`` steps has stalled: its waypoint phase is derived afresh.
 
     State (in place): count (M,) int64 consecutive slow steps on a route; commit (M,) int64 an obstacle of the
-    cluster the robot is committed to pass (−1: none); side (M,) ±1 the committed side (+1: left of the reference heading); phase (M,) int64 the waypoint phase
-    (2: backing out of the hull, 1: to the hull's corner, 0: along the shifted lane): 0 when the route starts,
-    derived from where the robot stands when it stalls on the route, never increasing otherwise.
+    cluster the robot is committed to pass (−1: none); side (M,) ±1 the committed side (+1: left of the reference
+    heading); flipped (M,) bool whether the side changed during this commitment (at most once); given_up (M,)
+    int64 an obstacle of a cluster whose route was dropped after both sides closed (no new route round it while it
+    is sensed; −1: none); phase (M,) int64 the waypoint phase (2: backing out of the hull, 1: to the hull's
+    corner, 0: along the shifted lane): 0 when the route starts, derived from where the robot stands when it
+    stalls on the route, never increasing otherwise.
 
     Output: out (N + 1, M, 2) world-frame slot shifts (zero where no route); active (M,) bool.
 
