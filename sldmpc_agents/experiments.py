@@ -8,7 +8,7 @@ deployment, and the ablations.
   L1-L4 (:func:`learning_targets`) and AC1-AC9 (:func:`acceptance_s1`);
 * offline on ``paper_sim`` and S2 on ``paper_real``: training on randomised starts and lane obstacles, then the
   frozen policy (no learning, no guard), the same behind its shield, and u⁰ frozen, on obstacle layouts training
-  never saw (``paper_real`` with delays, noise and the RK4 plant) -> D1-D3 (:func:`deployment_targets`), AC12;
+  never saw (``paper_real`` with delays, noise and the RK4 plant) -> D1-D5 (:func:`deployment_targets`), AC12 (:func:`acceptance_ac12`);
 * AC14: messages per agent per step and per predicted stage at M = 8, 32, 128;
 * ablations of the descent learner and the paper-literal learner on the fixed start plus ``--ablation-seeds``;
 * the learning-curve figure (:func:`plot_learning`),
