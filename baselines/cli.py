@@ -261,13 +261,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if Path(args.out).suffix != ".npz":
         raise UsageError(f"--out must name a .npz file, got {args.out!r}")
-    formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
+    if (args.scenario is None) == (args.family is None):
+        raise UsageError("give one of --scenario NAME and --family NAME")
+    if args.family is not None and args.method == "descent":
+        raise UsageError("--method descent trains on one scenario (--scenario), not on a family")
+    if args.scenario is not None:
+        formation_env.load_scenario(args.scenario)  # fail fast, before importing and building anything
     out = _out_file(args.out)
+    command = "sldmpc " + " ".join(getattr(args, "_argv", None) or [])
     written = _trainer("sldmpc")(args.scenario, out, episodes=args.episodes, seed=args.seed, force=args.force,
                                  validation_episodes=args.validation_episodes, gain_search=args.gain_search,
-                                 workers=args.workers)
-    print(f"trained SL-DMPC on {args.scenario} for {args.episodes} episodes (seed {args.seed}, "
-          f"{args.validation_episodes} validation episodes); wrote {written or out}")
+                                 workers=args.workers, method=args.method, family=args.family,
+                                 iterations=args.iterations, command=command.strip())
+    what = args.scenario if args.family is None else f"family {args.family}"
+    print(f"trained SL-DMPC ({args.method}) on {what} (seed {args.seed}, {args.validation_episodes} validation "
+          f"episodes); wrote {written or out}")
     return 0
 
 
@@ -561,9 +569,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train an offline SL-DMPC policy",
                            description="Train SL-DMPC offline (spec §4.9) and save the policy.")
-    train.add_argument("--scenario", required=True, help="built-in name or a .toml file")
-    train.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=20,
-                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 20)")
+    train.add_argument("--scenario", default=None, help="built-in name or a .toml file")
+    from formation_env.families import FAMILIES
+    train.add_argument("--family", default=None, choices=FAMILIES,
+                       help="with --method dagger: train on the family's draws 0-999 instead of one scenario")
+    train.add_argument("--method", choices=("dagger", "descent"), default="dagger",
+                       help="dagger (default): distil the online learner into the network policy; descent: the "
+                            "paper's linear policy by the per-step gradient")
+    train.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=None,
+                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 12 for dagger, 20 for "
+                            "descent)")
+    train.add_argument("--iterations", type=_count(1, 100), default=4,
+                       help="with --method dagger: DAgger iterations the episodes are split over (default 4)")
     train.add_argument("--seed", type=_seed, default=0, help=f"training seed, 0 to {limits.MAX_SEED} (default 0)")
     train.add_argument("--validation-episodes", type=_count(0, limits.MAX_VALIDATION_EPISODES), default=6,
                        metavar="N", help="an episode's weight change is kept only if the frozen policy does better "
@@ -678,7 +695,6 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
     _add_backend_options(cmp_)
 
-    from formation_env.families import FAMILIES
     swp = sub.add_parser("sweep", help="run controllers on the seeded scenarios of a scenario family",
                          description="Run controllers on the scenarios of a family (formation_env.families): "
                                      "results.csv, results.md (per controller and family feature), a plot.")
@@ -848,6 +864,7 @@ def _dispatch(argv: list[str]) -> int:
 
     try:
         args = build_parser().parse_args(argv)
+        args._argv = list(argv)
         return args.func(args)
     except KeyboardInterrupt:
         return _interrupted()

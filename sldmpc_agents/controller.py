@@ -28,7 +28,8 @@ from .detour import Detour
 from .learner import StepContext, Weights, shifted_error
 from .network import Network
 from .release import NeighborRelease
-from .policy_file import DENSE_META_MAX, POLICY_FORMAT, PolicyArchive, PolicyFileError, config_from_meta
+from .policy_file import (DENSE_META_MAX, DISTILLED_FORMAT, POLICY_FORMAT, PolicyArchive, PolicyFileError,
+                          config_from_meta)
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "VALIDATION_MARGIN", "random_lane_obstacles", "train_offline",
            "training_record"]
@@ -205,7 +206,11 @@ class SLDMPC:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path, extra: dict | None = None) -> Path:
-        """Write the weights (``.npz``) with a JSON header of the settings and the scenario family."""
+        """Write the weights (``.npz``) with a JSON header of the settings and the scenario family (a distilled
+        policy: :func:`sldmpc_agents.distill.save_distilled`, ``extra`` is ignored)."""
+        if self.learner.policy_net is not None:
+            from .distill import save_distilled
+            return save_distilled(self, path)
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
@@ -245,12 +250,33 @@ class SLDMPC:
         model = env.model
         try:
             with PolicyArchive(path) as archive:
+                if archive.raw_meta().get("format") == DISTILLED_FORMAT:
+                    return cls._load_distilled(archive, model, mode)
                 cfg = config_from_meta(archive.meta(model)["config"])
                 default = cls(model, cfg, mode)         # the weight shapes this env's controller has
                 weights = archive.weights(default.learner.w)
         except PolicyFileError as err:
             raise ValueError(f"cannot load SL-DMPC policy {str(path)!r}: {err}") from None
         return cls(model, cfg, mode, weights=weights)
+
+    @classmethod
+    def _load_distilled(cls, archive: PolicyArchive, model, mode: Mode) -> "SLDMPC":
+        """A distilled policy (:mod:`sldmpc_agents.distill`) on ``model``: u⁰ of ``model`` plus the network."""
+        from .distill import PolicyNet, check_applies, frozen_controller
+        if mode != "offline":
+            raise PolicyFileError(f"it is a distilled policy, deployed frozen (mode 'offline'), not {mode!r}: its "
+                                  "network is not part of the online learner's or the shield's prediction")
+        meta = archive.distilled_meta()
+        try:
+            check_applies(meta, model)
+        except ValueError as err:
+            raise PolicyFileError(str(err)) from None
+        cfg = config_from_meta(meta["config"])
+        net = PolicyNet(*archive.net_arrays(len(meta["inputs"]), meta["hidden"]))
+        ctrl = frozen_controller(model, cfg, float(meta["gain_scale"]), net)
+        ctrl.distilled.update(team_size=meta["team_size"], **({"training": meta["training"]}
+                                                               if "training" in meta else {}))
+        return ctrl
 
 
 # ---------------------------------------------------------------------- offline training

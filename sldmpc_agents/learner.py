@@ -26,6 +26,7 @@ from .kernels import barrier as kbar
 from .kernels import prediction as kpred
 from .kernels import rollout as kroll
 from .kernels.deploy import deploy_step
+from .kernels.policy_net import NUM_INPUTS
 from .kernels.sensing import near_obstacles
 from .network import Network
 
@@ -224,6 +225,14 @@ class TeamLearner:
         self._backup_action: tuple[np.ndarray, np.ndarray] | None = None
         self._step_weights: Weights | None = None      # weights for this step only (the deployment shield)
         self._plan_u: np.ndarray | None = None         # inputs of a conflict plan for this step only
+        self.policy_net = None
+        """The distilled policy's network (:class:`sldmpc_agents.distill.PolicyNet`) added to the frozen policy's
+        output by :meth:`act_deployed`, or None (the paper's explicit policy)."""
+        self.record_inputs = False
+        """Whether :meth:`act_deployed` keeps the network inputs and the policy's output without the network
+        (``last_inputs`` (M, D), ``last_base`` (M, 2): what distillation regresses on)."""
+        self.last_inputs = np.zeros((self.m, NUM_INPUTS))
+        self.last_base = np.zeros((self.m, 2))
         self.stats = {"sweeps": 0, "guard_rejections": 0, "guard_fallbacks": 0, "guard_unsafe": 0, "guard_backups": 0, "guard_brakes": 0,
                       "forward_rollouts": 0,
                       "predicted_violations_accepted": 0, "nonfinite_events": 0}
@@ -658,10 +667,13 @@ class TeamLearner:
         args = self._barrier_args()
         u = np.empty((m, 2))
         ff = _ff(ctx, 0)
+        pn = self.policy_net
+        net_args = (_NONE1, _NONE1, _NONE3[0], _NONE1, _NONE3[0], _NONE1) if pn is None else pn.arrays()
         links = deploy_step(_c(ctx.pose), _c(ctx.error), self._eta, self._nbr, fast, float(net._sensing_radius),
                             min(net.max_partners, m - 1), net.partner_index, *args, self.w.actor, self.w.gain,
                             self.w.obstacle, float(cfg.scale_x), _NONE3[0] if ff is None else _c(ff), ff is not None,
-                            self._umax, float(self.model.dt), u)
+                            self._umax, float(self.model.dt), self._pin, pn is not None, *net_args,
+                            self.record_inputs, self.last_inputs, self.last_base, u)
         if fast:
             net._partners_changed()
             net._count("collision_link", links, 2)

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 from formation_env.registry import ControllerError, ControllerSpec
 
-__all__ = ["SLDMPC_DEPLOYED", "SLDMPC_NEAR", "SLDMPC_PAPER", "SLDMPC_SHIELDED", "SLDMPC_SPEC", "SLDMPC_U0"]
+__all__ = ["PUBLISHED_DISTILLED", "SLDMPC_DEPLOYED", "SLDMPC_DISTILLED", "SLDMPC_NEAR", "SLDMPC_PAPER", "SLDMPC_SHIELDED", "SLDMPC_SPEC", "SLDMPC_U0"]
 
 
 def _controller_module():
@@ -46,6 +46,19 @@ def build_sldmpc(env, options: Mapping[str, Any]):
                                **seed)
 
 
+PUBLISHED_DISTILLED = Path(__file__).resolve().parents[1] / "policies" / "sldmpc_distilled_mixed.npz"
+"""The published distilled policy (trained on family ``mixed``; its training record beside it as ``.json``)."""
+
+
+def build_distilled(env, options: Mapping[str, Any]):
+    """The distilled policy, frozen: ``policy`` or the published one (:data:`PUBLISHED_DISTILLED`)."""
+    policy = options.get("policy") or PUBLISHED_DISTILLED
+    if not Path(policy).is_file():
+        raise ControllerError(f"controller 'sldmpc-distilled' needs a policy: {str(policy)!r} does not exist "
+                              "(train one with `sldmpc train --family mixed --out FILE` and pass --policy FILE)")
+    return build_sldmpc(env, {**options, "policy": str(policy), "mode": "offline"})
+
+
 def _own_header(policy: Path, header: Path) -> bool:
     """Whether ``header`` is the JSON header of the policy file ``policy`` (the same settings)."""
     import json
@@ -58,11 +71,16 @@ def _own_header(policy: Path, header: Path) -> bool:
         return False
 
 
-def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, force: bool = False,
+def train_sldmpc(scenario, out: Path, *, episodes: int | None = None, seed: int = 0, force: bool = False,
                  progress: bool = True, validation_episodes: int = 6, gain_search: int = 5,
-                 workers: int = 1) -> Path:
-    """``sldmpc train``: offline SL-DMPC training (spec §4.9), saved to ``out`` (.npz) and its ``.json`` header
-    (with the training and validation histories of :func:`sldmpc_agents.controller.train_offline`).
+                 workers: int = 1, method: str = "dagger", family: str | None = None, iterations: int = 4,
+                 command: str | None = None) -> Path:
+    """``sldmpc train``: offline SL-DMPC training, saved to ``out`` (.npz) and its ``.json`` header.
+
+    ``method="dagger"`` (default): the distilled policy (:func:`sldmpc_agents.distill.train_distilled`) on
+    ``scenario`` or ``family``, ``episodes`` labelled episodes (default 12) over ``iterations`` iterations;
+    ``"descent"``: the paper's linear policy by the per-step gradient (spec §4.9,
+    :func:`sldmpc_agents.controller.train_offline`, ``episodes`` default 20), on ``scenario`` only.
 
     Raises:
         ControllerError: ``out.json`` exists and is not the header of ``out`` (another file would be lost),
@@ -74,8 +92,20 @@ def train_sldmpc(scenario, out: Path, *, episodes: int = 20, seed: int = 0, forc
         raise ControllerError(f"{str(header)!r} exists and is not the header of {str(out)!r}; the policy's JSON "
                               "header would overwrite it (pass --force, or choose another --out)")
     mod = _controller_module()
-    ctrl = mod.train_offline(scenario, episodes=episodes, seed=seed, config=mod.SLDMPCConfig(), progress=progress,
-                             validation_episodes=validation_episodes, gain_search=gain_search, workers=workers)
+    if method == "dagger":
+        from .distill import save_distilled, train_distilled
+        n = 12 if episodes is None else episodes
+        ctrl = train_distilled(scenario, family=family, iterations=iterations, episodes=max(1, -(-n // iterations)),
+                               seed=seed, validation_episodes=validation_episodes, gain_search=gain_search,
+                               workers=workers, progress=progress)
+        return save_distilled(ctrl, out, command=command)
+    if method != "descent":
+        raise ControllerError(f"method must be 'dagger' or 'descent', got {method!r}")
+    if family is not None:
+        raise ControllerError("--method descent trains on one scenario (its graph), not on a family")
+    ctrl = mod.train_offline(scenario, episodes=20 if episodes is None else episodes, seed=seed,
+                             config=mod.SLDMPCConfig(), progress=progress, validation_episodes=validation_episodes,
+                             gain_search=gain_search, workers=workers)
     return ctrl.save(out, extra=mod.training_record(ctrl)) or out
 
 
@@ -125,6 +155,11 @@ SLDMPC_SHIELDED = ControllerSpec(
     "sldmpc-shielded", build_sldmpc, help="an offline-trained SL-DMPC policy, frozen, behind a one-rollout shield "
     "(falls back to u⁰, a conflict plan or a brake)", modes=("shielded",), policy="required",
     policy_hint="POLICY.npz from `sldmpc train`", learner=True)
+
+SLDMPC_DISTILLED = ControllerSpec(
+    "sldmpc-distilled", build_distilled, help="the distilled SL-DMPC policy (DAgger on the online learner), frozen; "
+    "default the published policies/sldmpc_distilled_mixed.npz (teams of 2-16 unicycles)", modes=("offline",),
+    policy="optional", policy_hint="POLICY.npz from `sldmpc train`", learner=True)
 
 SLDMPC_DEPLOYED = ControllerSpec(
     "sldmpc-deployed", build_sldmpc, help="an offline-trained SL-DMPC policy, frozen (= sldmpc --mode offline "

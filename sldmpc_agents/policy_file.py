@@ -28,7 +28,7 @@ import numpy as np
 from .config import SLDMPCConfig
 from .learner import Weights
 
-__all__ = ["MAX_META_BYTES", "MAX_POLICY_BYTES", "POLICY_FORMAT", "PolicyArchive", "PolicyFileError",
+__all__ = ["DISTILLED_FORMAT", "MAX_META_BYTES", "MAX_POLICY_BYTES", "POLICY_FORMAT", "PolicyArchive", "PolicyFileError",
            "config_from_meta"]
 
 POLICY_FORMAT = "sldmpc-policy-v1"
@@ -43,7 +43,14 @@ MAX_ENTRIES = 64
 
 WEIGHT_NAMES = ("actor", "gain", "omega0", "omega1", "barrier_weight", "obstacle")
 OPTIONAL_WEIGHTS = frozenset({"obstacle"})
-ENTRIES = frozenset(f"{name}.npy" for name in WEIGHT_NAMES + ("meta",))
+NET_ARRAYS = ("net_mean", "net_std", "net_w1", "net_b1", "net_w2", "net_b2")
+"""The arrays of a distilled policy file (:mod:`sldmpc_agents.distill`), besides ``meta``."""
+ENTRIES = frozenset(f"{name}.npy" for name in WEIGHT_NAMES + NET_ARRAYS + ("meta",))
+DISTILLED_FORMAT = "sldmpc-distilled-v1"
+DISTILLED_META = {"format": str, "config": dict, "robot_type": dict, "team_size": list, "inputs": list,
+                  "reference_modes": list, "gain_scale": float, "hidden": int}
+"""The keys of a distilled policy's ``meta`` and their JSON types."""
+MAX_HIDDEN = 4096
 META_TYPES = {"format": str, "config": dict, "scenario": str, "agents": list, "adjacency": list, "pinning": list}
 """The keys of ``meta``; a policy of more than :data:`DENSE_META_MAX` robots has ``edges`` (a list of ``[j, i]``
 pairs, as :attr:`formation_env.Graph.edges`) in place of the dense ``adjacency``."""
@@ -246,6 +253,48 @@ class PolicyArchive:
             raise PolicyFileError(f"it was trained for agents {short(meta['agents'])}, this scenario has "
                                   f"{short(list(model.agents))}")
         return meta
+
+    def distilled_meta(self) -> dict:
+        """The ``meta`` of a distilled policy file, checked: the keys of :data:`DISTILLED_META` with their JSON
+        types (whether the policy applies to a scenario is :func:`sldmpc_agents.distill.check_applies`)."""
+        meta = self.raw_meta()
+        for key, kind in DISTILLED_META.items():
+            if key not in meta:
+                raise PolicyFileError(f"its 'meta' has no {key!r}")
+            ok = isinstance(meta[key], (int, float)) and not isinstance(meta[key], bool) if kind is float else \
+                isinstance(meta[key], kind) and not (kind is int and isinstance(meta[key], bool))
+            if not ok:
+                raise PolicyFileError(f"its meta {key!r} must be {_JSON_NAMES[kind]}, got {json_type(meta[key])} "
+                                      f"{short(meta[key])}")
+        if not _int_lists(meta["team_size"], 1) or len(meta["team_size"]) != 2:
+            raise PolicyFileError(f"its meta 'team_size' must be [min, max], got {short(meta['team_size'])}")
+        if not 1 <= meta["hidden"] <= MAX_HIDDEN:
+            raise PolicyFileError(f"its meta 'hidden' must be 1 to {MAX_HIDDEN}, got {meta['hidden']}")
+        if not (np.isfinite(meta["gain_scale"]) and meta["gain_scale"] > 0):
+            raise PolicyFileError(f"its meta 'gain_scale' must be > 0, got {short(meta['gain_scale'])}")
+        return meta
+
+    def net_arrays(self, inputs: int, hidden: int) -> list[np.ndarray]:
+        """The network arrays of a distilled policy (:data:`NET_ARRAYS`), each float64, finite and of the shape
+        ``inputs`` and ``hidden`` give."""
+        shapes = {"net_mean": (inputs,), "net_std": (inputs,), "net_w1": (inputs, hidden), "net_b1": (hidden,),
+                  "net_w2": (hidden, 2), "net_b2": (2,)}
+        out = []
+        for name in NET_ARRAYS:
+            want = shapes[name]
+
+            def check(shape, dtype, name=name, want=want):
+                if dtype != np.float64 or shape != want:
+                    raise PolicyFileError(f"its {name!r} array is {dtype} with shape {shape}, expected float64 with "
+                                          f"shape {want}")
+
+            arr = self._read(name, check)
+            if not np.isfinite(arr).all():
+                raise PolicyFileError(f"its {name!r} array is not finite (NaN or inf)")
+            out.append(arr)
+        if not (out[1] > 0).all():
+            raise PolicyFileError("its 'net_std' array must be > 0")
+        return out
 
     def weights(self, expected: Weights) -> Weights:
         """The weights, each float64, finite and of the shape of the same array in ``expected`` (the default

@@ -2,7 +2,8 @@
 
 Frozen weights, no rollout, no guard: each robot links to the robots it senses (nearest first within the
 sensing radius), evaluates its barrier and relative features at its measured pose, and applies
-``u_i = sat(W_aᵀ σ_a(x_Ni, ρ = 1) + L̂ ∇B_i + W_oᵀ φ_i (+ u*_i))``.
+``u_i = sat(W_aᵀ σ_a(x_Ni, ρ = 1) + L̂ ∇B_i + W_oᵀ φ_i (+ u*_i) (+ π_θ(f_i)))``, π_θ the distilled policy's
+network (:mod:`sldmpc_agents.kernels.policy_net`).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import numpy as np
 
 from . import jit
 from .barrier import stage_barrier
+from .policy_net import NUM_INPUTS, net_forward, policy_inputs
 from .prediction import actor_stage
 from .sensing import nearest_partners
 
@@ -23,7 +25,10 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
                 oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, r_c: float, rho_c: float, lookahead: float,
                 delta: float, use_features: bool, f_obs: float, f_rob: float, robot_buffer: float, kb: float,
                 heading_pose: bool, actor: np.ndarray, gain: np.ndarray, obstacle: np.ndarray, scale_x: float,
-                ff: np.ndarray, use_ff: bool, umax: np.ndarray, dt: float, u: np.ndarray) -> int:
+                ff: np.ndarray, use_ff: bool, umax: np.ndarray, dt: float, pinning: np.ndarray, use_net: bool,
+                net_mean: np.ndarray, net_std: np.ndarray, net_w1: np.ndarray, net_b1: np.ndarray,
+                net_w2: np.ndarray, net_b2: np.ndarray, record: bool, inputs: np.ndarray, base: np.ndarray,
+                u: np.ndarray) -> int:
     """Every robot's deployed input ``u`` (M, 2), written in place.
 
     Args:
@@ -33,7 +38,10 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
             (else it holds the collision sets already, e.g. from a KD-tree for large teams).
         oc ... heading_pose: the barrier's data (:func:`sldmpc_agents.kernels.barrier.stage_barrier`).
         actor, gain, obstacle, scale_x: the frozen policy; ff (M, 2) the slot feedforward (``use_ff``).
-        umax: (2,) input limits; dt: Δt [s].
+        umax: (2,) input limits; dt: Δt [s]. pinning: (M,) s_i.
+        use_net, net_*: add the distilled network π_θ (:func:`sldmpc_agents.kernels.policy_net.net_forward`).
+        record: also write the network inputs into ``inputs`` (M, D) and the unsaturated policy without the
+            network into ``base`` (M, 2) (what distillation regresses on).
 
     Returns:
         The number of collision links (messages of the sensing step).
@@ -55,7 +63,7 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
     grad_theta = np.empty(m)
     grad_speed = np.empty(m)
     pair_grad = np.empty((m, npart, 4))
-    features = np.empty((m, obstacle.shape[1]))
+    features = np.zeros((m, obstacle.shape[1]))
     stage_barrier(pose, error, eta, partner_index, oc, r_o, rho_o, r_c, rho_c, lookahead, delta, use_features,
                   f_obs, f_rob, robot_buffer, kb, heading_pose, value, grad_x, min_s, grad_pos, grad_theta,
                   grad_speed, pair_grad, features)
@@ -64,4 +72,14 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
     none = np.zeros(1)
     actor_stage(error, neighbor_index, grad_x, features, use_features, 1.0, actor, gain, obstacle, scale_x, False,
                 none, np.zeros(1, dtype=np.bool_), none, ff, use_ff, umax, dt, pose, u, pre, sig)
+    if use_net or record:
+        f = inputs if record else np.empty((m, NUM_INPUTS))
+        policy_inputs(error, pose, neighbor_index, grad_x, features, pinning, eta, scale_x, f)
+        if record:
+            base[:, :] = pre
+        if use_net:
+            net_forward(f, net_mean, net_std, net_w1, net_b1, net_w2, net_b2, pre)
+            for i in range(m):
+                for a in range(2):
+                    u[i, a] = min(max(pre[i, a], -umax[a]), umax[a])
     return links

@@ -1,0 +1,114 @@
+"""The distilled policy's network, compiled: its inputs from what each robot observes, and its output.
+
+The distilled explicit policy (:mod:`sldmpc_agents.distill`) is ``u_i = sat(ũ⁰_i + π_θ(f_i))``, with ũ⁰_i the
+unsaturated initial policy (``W_aᵀ σ_a + L̂ ∇B_i``: the LQR term and the barrier term that keep the paper's
+safety structure) and π_θ one tanh hidden layer shared by every robot:
+
+    π_θ(f) = g(f) · ( W₂ᵀ tanh(W₁ᵀ (f − m) / s + b₁) + b₂ ),   g(f) = min(1, GATE_GAIN · (a_obs + a_rob))
+
+with the gate g on the activations a of the relative features: 0 when no obstacle or robot is within feature
+range (where the online learner runs u⁰ too, ``SLDMPCConfig.learn_near_constraints``), so the policy is u⁰
+exactly in cruise and a network error cannot drift the formation where nothing is to be avoided.
+
+The inputs f_i (:data:`NUM_INPUTS`) are body-frame quantities robot i has: its own squashed error
+tanh(x_i / s_x) (4), the mean of its in-neighbours' (4, zero without any: a size-free summary), the relative
+obstacle and robot features φ_i (10), the squashed barrier gradient tanh(∇_x B_i) (4), tanh of its own speed,
+its pinning s_i and η_i / (1 + η_i) (its place in the graph).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import jit
+
+__all__ = ["GATE_GAIN", "INPUT_NAMES", "NUM_INPUTS", "gate", "net_forward", "policy_inputs"]
+
+INPUT_NAMES = ("e_x", "e_y", "e_theta", "e_v", "nbr_e_x", "nbr_e_y", "nbr_e_theta", "nbr_e_v",
+               "obs_a", "obs_bx", "obs_by", "obs_bxby", "obs_bx2", "rob_a", "rob_bx", "rob_by", "rob_bxby", "rob_bx2",
+               "dB_x", "dB_y", "dB_theta", "dB_v", "speed", "pinned", "eta")
+"""The inputs f_i in order (recorded in a policy file: a policy refuses a scenario without one of them)."""
+NUM_INPUTS = len(INPUT_NAMES)
+GATE_GAIN = 10.0
+"""Slope of the gate g (module docstring): fully open from a summed feature activation of 0.1."""
+_GATE_A = (8, 13)    # the inputs a_obs and a_rob
+
+
+@jit
+def gate(inputs: np.ndarray, out: np.ndarray) -> None:
+    """The gate g (M,) of every robot's inputs (M, D) (module docstring), written into ``out``."""
+    for i in range(inputs.shape[0]):
+        out[i] = min(1.0, GATE_GAIN * (inputs[i, _GATE_A[0]] + inputs[i, _GATE_A[1]]))
+
+
+@jit
+def policy_inputs(error: np.ndarray, pose: np.ndarray, neighbor_index: np.ndarray, grad_x: np.ndarray,
+                  features: np.ndarray, pinning: np.ndarray, eta: np.ndarray, scale_x: float,
+                  out: np.ndarray) -> None:
+    """Every robot's network inputs f (M, :data:`NUM_INPUTS`), written into ``out``.
+
+    Args:
+        error: (M, 4) errors x_i. pose: (M, 4) measured poses (the speed is read). neighbor_index: (M, H)
+            in-neighbours (−1: padding). grad_x: (M, 4) ∇_x B_i. features: (M, 10) relative features φ_i.
+        pinning, eta: (M,) s_i and η_i. scale_x: s_x.
+    """
+    m = error.shape[0]
+    h = neighbor_index.shape[1]
+    z = np.empty((m, 4))
+    for j in range(m):
+        for a in range(4):
+            z[j, a] = math.tanh(error[j, a] / scale_x)
+    for i in range(m):
+        count = 0
+        for a in range(4):
+            out[i, a] = z[i, a]
+            out[i, 4 + a] = 0.0
+        for s in range(h):
+            j = neighbor_index[i, s]
+            if j >= 0:
+                count += 1
+                for a in range(4):
+                    out[i, 4 + a] += z[j, a]
+        if count > 0:
+            for a in range(4):
+                out[i, 4 + a] /= count
+        for f in range(10):
+            out[i, 8 + f] = features[i, f]
+        for a in range(4):
+            out[i, 18 + a] = math.tanh(grad_x[i, a])
+        out[i, 22] = math.tanh(pose[i, 3])
+        out[i, 23] = pinning[i]
+        out[i, 24] = eta[i] / (1.0 + eta[i])
+
+
+@jit
+def net_forward(inputs: np.ndarray, mean: np.ndarray, std: np.ndarray, w1: np.ndarray, b1: np.ndarray,
+                w2: np.ndarray, b2: np.ndarray, out: np.ndarray) -> None:
+    """π_θ of every robot, gated (see the module docstring), added into ``out`` (M, 2).
+
+    Args:
+        inputs: (M, D) f. mean, std: (D,) the input standardisation. w1: (D, H), b1: (H,), w2: (H, 2), b2: (2,).
+    """
+    m, d = inputs.shape
+    nh = w1.shape[1]
+    f = np.empty(d)
+    g = np.empty(m)
+    gate(inputs, g)
+    for i in range(m):
+        if g[i] <= 0.0:
+            continue
+        for k in range(d):
+            f[k] = (inputs[i, k] - mean[k]) / std[k]
+        o0 = b2[0]
+        o1 = b2[1]
+        for j in range(nh):
+            acc = b1[j]
+            for k in range(d):
+                acc += f[k] * w1[k, j]
+            t = math.tanh(acc)
+            o0 += t * w2[j, 0]
+            o1 += t * w2[j, 1]
+        out[i, 0] += g[i] * o0
+        out[i, 1] += g[i] * o1

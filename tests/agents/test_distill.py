@@ -1,0 +1,146 @@
+"""The distilled policy (sldmpc_agents.distill): its compiled network against a numpy reference, DAgger on a
+tiny budget, the validated acceptance, policy files (round trip on another team, one-line refusals)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env.evaluation import rollout
+from sldmpc_agents import distill
+from sldmpc_agents.controller import SLDMPC
+from sldmpc_agents.distill import PolicyNet, frozen_config, frozen_controller
+from sldmpc_agents.kernels.policy_net import GATE_GAIN, NUM_INPUTS, net_forward
+
+
+def _net(seed: int = 0, hidden: int = 6, scale: float = 0.3) -> PolicyNet:
+    rng = np.random.default_rng(seed)
+    return PolicyNet(rng.normal(0, 0.2, NUM_INPUTS), rng.uniform(0.5, 2.0, NUM_INPUTS),
+                     rng.normal(0, 1, (NUM_INPUTS, hidden)), rng.normal(0, 1, hidden),
+                     scale * rng.normal(0, 1, (hidden, 2)), scale * rng.normal(0, 1, 2))
+
+
+def test_network_kernel_equals_numpy_reference():
+    net = _net()
+    rng = np.random.default_rng(1)
+    x = rng.normal(0, 1, (7, NUM_INPUTS))
+    x[:, (8, 13)] = np.abs(x[:, (8, 13)]) * [[0.0], [0.01], [0.05], [0.2], [1.0], [0.0], [0.03]]
+    out = np.full((7, 2), 0.5)
+    net_forward(x, *net.arrays(), out)
+    g = np.minimum(1.0, GATE_GAIN * (x[:, 8] + x[:, 13]))
+    ref = 0.5 + g[:, None] * (np.tanh(((x - net.mean) / net.std) @ net.w1 + net.b1) @ net.w2 + net.b2)
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(out[[0, 5]], np.full((2, 2), 0.5))      # closed gate: exactly u⁰'s input
+
+
+def test_deployed_step_adds_the_gated_network_to_u0():
+    env = formation_env.parallel_env("paper_real", duration=2.0, obstacles=[(3.0, 0.0, 0.4)])
+    net = _net(scale=0.5)
+    base = frozen_controller(env.model, frozen_config(), 1.0, None)
+    with_net = frozen_controller(env.model, frozen_config(), 1.0, net)
+    base.learner.record_inputs = True
+    obs, _ = env.reset_arrays(seed=0)
+    for _ in range(5):
+        u0 = base.act_arrays(obs)
+        u = with_net.act_arrays(obs)
+        add = np.zeros((env.model.num_robots, 2))
+        net_forward(base.learner.last_inputs, *net.arrays(), add)
+        want = np.clip(base.learner.last_base + add, -env.model.u_max, env.model.u_max)
+        np.testing.assert_allclose(u, want, atol=1e-12)
+        np.testing.assert_allclose(u0, np.clip(base.learner.last_base, -env.model.u_max, env.model.u_max))
+        obs = env.step_arrays(u)[0]
+
+
+TINY = dict(iterations=2, episodes=1, validation_episodes=1, gain_search=0, hidden=8, epochs=40, progress=False)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A DAgger run on paper_real (2 robots) shortened to 8 s, and a labelled held-out episode."""
+    scn = formation_env.load_scenario("paper_real").replace(duration=8.0)
+    ctrl = distill.train_distilled(scn, seed=3, **TINY)
+    draw = distill.scenario_sampler(scn, None, (0.3, 0.5))
+    x, t, _ = distill._label_episode((draw(np.random.default_rng(99)), frozen_config(), 1.0, None, 1.0))
+    return scn, ctrl, x, t
+
+
+def test_dagger_tiny_budget_improves_imitation_and_is_deterministic(tiny):
+    scn, ctrl, x, t = tiny
+    rec = ctrl.distilled["training"]
+    assert rec["samples"] > 0 and len(rec["fits"]) == 2
+    fitted = [distill.fit_policy_net(x, t, hidden=8, epochs=40, seed=0)[0]]
+    # the fit of the held-out episode's own labels is closer to them than u⁰ is
+    assert distill.imitation_loss(fitted[0], x, t) < distill.imitation_loss(None, x, t)
+    again = distill.train_distilled(scn, seed=3, **TINY)
+    assert again.distilled["training"]["fits"] == rec["fits"]
+    assert again.validation_history == ctrl.validation_history
+    a, b = ctrl.learner.policy_net, again.learner.policy_net
+    assert (a is None) == (b is None)
+    if a is not None:
+        for u, v in zip(a.arrays(), b.arrays()):
+            assert np.array_equal(u, v)
+
+
+@pytest.mark.parametrize("better", [True, False])
+def test_validation_keeps_only_a_better_refit(monkeypatch, better):
+    scn = formation_env.load_scenario("paper_real").replace(duration=3.0)
+
+    def score(job):
+        net = job[3]
+        return (90.0 if better else 110.0) if net is not None else 100.0, 0, 0
+
+    monkeypatch.setattr(distill, "_validate_one", score)
+    ctrl = distill.train_distilled(scn, seed=0, **{**TINY, "iterations": 1})
+    last = ctrl.validation_history[-1]
+    assert last["accepted"] is better
+    assert (ctrl.learner.policy_net is not None) is better
+    assert last["cost"] == (90.0 if better else 100.0)
+
+
+def test_policy_file_round_trip_on_another_team_and_refusals(tmp_path):
+    env = formation_env.parallel_env(formation_env.make_scenario(3, duration=2.0))
+    ctrl = frozen_controller(env.model, frozen_config(), 0.5, _net())
+    ctrl.distilled["team_size"] = [2, 16]
+    path = ctrl.save(tmp_path / "d.npz")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["format"] == "sldmpc-distilled-v1" and meta["gain_scale"] == 0.5
+    loaded = SLDMPC.load(path, env)
+    obs, _ = env.reset_arrays(seed=1)
+    np.testing.assert_array_equal(loaded.act_arrays(obs), ctrl.act_arrays(obs))
+    # another team of the same robots: 6 robots on a line
+    other = formation_env.parallel_env(formation_env.make_scenario(6, duration=2.0))
+    other_ctrl = SLDMPC.load(path, other)
+    assert other_ctrl.learner.policy_net is not None
+    rollout(other, other_ctrl, seed=0)
+    with pytest.raises(ValueError, match=r"trained on teams of 2-16 robots, this scenario has 20") as err:
+        SLDMPC.load(path, formation_env.parallel_env(formation_env.make_scenario(20, duration=2.0)))
+    assert "\n" not in str(err.value) and "d.npz" in str(err.value)
+    with pytest.raises(ValueError, match="deployed frozen"):
+        SLDMPC.load(path, env, mode="shielded")
+    meta["robot_type"]["u_max"] = [9.0, 9.0]
+    bad = tmp_path / "bad.npz"
+    with np.load(path) as z:
+        np.savez(bad, **{k: z[k] for k in z.files if k != "meta"}, meta=np.array(json.dumps(meta)))
+    with pytest.raises(ValueError, match=r"trained for robots with u_max \[9.0, 9.0\].*another robot type"):
+        SLDMPC.load(bad, env)
+    meta["robot_type"] = json.loads(path.with_suffix(".json").read_text())["robot_type"]
+    meta["inputs"] = meta["inputs"][:-1]
+    with np.load(path) as z:
+        np.savez(bad, **{k: z[k] for k in z.files if k != "meta"}, meta=np.array(json.dumps(meta)))
+    with pytest.raises(ValueError, match=r"network inputs \['eta'\] are not this version's"):
+        SLDMPC.load(bad, env)
+    with pytest.raises(ValueError, match="dt 0.05, this scenario's have 0.1"):
+        SLDMPC.load(path, formation_env.parallel_env("paper_real", duration=1.0))
+
+
+def test_old_linear_policy_files_still_load(tmp_path):
+    env = formation_env.parallel_env("paper_real", duration=1.0)
+    old = SLDMPC.from_env(env, mode="offline")
+    path = old.save(tmp_path / "linear.npz")
+    loaded = SLDMPC.load(path, env)
+    assert loaded.learner.policy_net is None
+    obs, _ = env.reset_arrays(seed=0)
+    np.testing.assert_array_equal(loaded.act_arrays(obs), old.act_arrays(obs))
