@@ -4,10 +4,11 @@ The frozen policy the paper deploys is linear in fixed features, and the per-ste
 (:func:`sldmpc_agents.controller.train_offline`) is that of a 1 s horizon: it barely improves on u⁰. The
 online descent learner, in contrast, matches DMPC. This module distils the second into the first's form:
 
-    u_i = sat( ũ⁰_i + g(f_i) π_θ(f_i) ),    ũ⁰_i = W⁰_aᵀ σ_a + L̂ ∇B_i
+    u_i = sat( u⁰_i + g(f_i) π_θ(f_i) ),    u⁰_i = sat( W⁰_aᵀ σ_a + L̂ ∇B_i )
 
-ũ⁰ the unsaturated initial policy of the scenario the policy runs on (its LQR term and the barrier term of
-eq. 19, with the validated L̂ scale), π_θ one tanh layer shared by all robots of a type, on the body-frame
+u⁰ the initial policy of the scenario the policy runs on (its LQR term and the barrier term of eq. 19, with
+the validated L̂ scale; correcting its saturated input keeps every regression target within twice the input
+limits), π_θ one tanh layer shared by all robots of a type, on the body-frame
 inputs f_i of :mod:`sldmpc_agents.kernels.policy_net` (own and neighbour errors, relative obstacle and
 robot features, barrier gradient), g the gate that closes where no obstacle or robot is in feature range. Nothing in θ depends on the team, so a policy trained on a family deploys
 on any scenario of the same robot type and team-size range (:func:`check_applies`).
@@ -78,14 +79,9 @@ class PolicyNet:
 
 
 def residual_targets(base: np.ndarray, applied: np.ndarray, umax: np.ndarray) -> np.ndarray:
-    """What π_θ should add to the unsaturated ũ⁰ ``base`` (N, 2) so that the saturated input is ``applied``
-    (N, 2): the difference, except where ``applied`` is at a limit that ``base`` already reaches (then 0:
-    any larger value saturates the same)."""
-    t = applied - base
-    at_hi = (applied >= umax - 1e-9) & (base >= umax)
-    at_lo = (applied <= -umax + 1e-9) & (base <= -umax)
-    t[at_hi | at_lo] = 0.0
-    return t
+    """What π_θ should add to u⁰'s input ``base`` (N, 2) so that the saturated input is ``applied`` (N, 2): the
+    difference (in [−2 u_max, 2 u_max])."""
+    return applied - base
 
 
 def imitation_loss(net: PolicyNet | None, inputs: np.ndarray, targets: np.ndarray) -> float:
@@ -98,11 +94,13 @@ def imitation_loss(net: PolicyNet | None, inputs: np.ndarray, targets: np.ndarra
 
 
 def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEFAULT_HIDDEN, seed: int = 0,
-                   ridge: float = 1e-2, epochs: int = 300, lr: float = 3e-3, weight_decay: float = 1e-4
-                   ) -> tuple[PolicyNet, dict]:
+                   ridge: float = 1e-2, epochs: int = 300, lr: float = 3e-3, weight_decay: float = 1e-4,
+                   scale: np.ndarray | None = None) -> tuple[PolicyNet, dict]:
     """Fit the gated π_θ (g π_θ ≈ ``targets`` (N, 2) at ``inputs`` (N, D), g the kernel's gate): random tanh
     features with the output layer in closed form (ridge ``ridge``), then ``epochs`` full-batch Adam steps on
     both layers (torch, seeded; 0: none). Samples with a closed gate carry no information and are left out.
+    ``scale`` (2,): the targets' units (the input limits: acceleration and yaw rate weigh alike); the
+    recorded ``mse`` is in these units.
 
     Returns:
         The network and its fit record (``mse`` of the ridge start and of the result, ``samples``).
@@ -114,7 +112,8 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
     g = np.empty(len(inputs))
     gate(np.ascontiguousarray(inputs, dtype=float), g)
     open_ = g > 0
-    inputs, targets, g = inputs[open_], targets[open_], g[open_, None]
+    unit = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
+    inputs, targets, g = inputs[open_], targets[open_] / unit, g[open_, None]
     if len(inputs) == 0:
         return PolicyNet.zero(hidden), {"samples": 0, "mse_ridge": 0.0, "mse": 0.0}
     mean = inputs.mean(axis=0)
@@ -149,7 +148,7 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
                 out = gt * (torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3])
                 mse = float(((out - y) ** 2).mean())
             w1, b1, w2, b2 = (p.detach().numpy().copy() for p in params)
-    net = PolicyNet(mean, std, w1, b1, w2, b2)
+    net = PolicyNet(mean, std, w1, b1, w2 * unit, b2 * unit)
     return net, {"samples": int(len(inputs)), "mse_ridge": mse0, "mse": mse}
 
 
@@ -247,8 +246,8 @@ class _Labeller:
 
     name = "dagger"
 
-    def __init__(self, frozen, expert, beta: float, rng: np.random.Generator) -> None:
-        self.frozen, self.expert, self.beta, self.rng = frozen, expert, beta, rng
+    def __init__(self, frozen, expert, beta: float, rng: np.random.Generator, fresh: bool = False) -> None:
+        self.frozen, self.expert, self.beta, self.rng, self.fresh = frozen, expert, beta, rng, fresh
         frozen.learner.record_inputs = True
         self.inputs, self.base, self.labels = [], [], []
 
@@ -259,6 +258,11 @@ class _Labeller:
     def act_arrays(self, obs: np.ndarray) -> np.ndarray:
         obs = observation_array(obs, self.frozen.model)
         uf = self.frozen.act_arrays(obs)
+        if self.fresh:      # the label a function of the state alone: every step's learning starts from u⁰
+            ln = self.expert.learner
+            ln.w = ln.initial.copy()
+            ln.trust[:] = ln.cfg.trust_radius
+            ln._converged, ln._quiet, ln._last_total = False, 0, np.inf
         ue = self.expert.act_arrays(obs)
         self.inputs.append(self.frozen.learner.last_inputs.copy())
         self.base.append(self.frozen.learner.last_base.copy())
@@ -271,12 +275,12 @@ class _Labeller:
 
 def _label_episode(job) -> tuple[np.ndarray, np.ndarray, float]:
     """One DAgger episode: (inputs (K·M, D), residual targets (K·M, 2), J_cl of the driven episode)."""
-    ep, config, gain_scale, net, beta = job
+    ep, config, gain_scale, net, beta, fresh = job
     from .controller import SLDMPC
     env = formation_env.parallel_env(ep.scenario)
     frozen = frozen_controller(env.model, config, gain_scale, net)
     expert = SLDMPC(env.model, SLDMPCConfig(), "online", seed=ep.seed)
-    lab = _Labeller(frozen, expert, beta, np.random.default_rng([ep.seed, 7]))
+    lab = _Labeller(frozen, expert, beta, np.random.default_rng([ep.seed, 7]), fresh)
     traj = rollout(env, lab, seed=ep.seed)
     x = np.concatenate(lab.inputs)
     t = residual_targets(np.concatenate(lab.base), np.concatenate(lab.labels), np.asarray(env.model.u_max, float))
@@ -295,7 +299,8 @@ def _validate_one(job) -> tuple[float, int, int]:
 def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = None, iterations: int = 4,
                     episodes: int = 3, seed: int = 0, validation_episodes: int = 6, gain_search: int = 5,
                     hidden: int = DEFAULT_HIDDEN, epochs: int = 300, radius: tuple[float, float] = (0.1, 0.6),
-                    validation_margin: float | None = None, workers: int = 1, progress: bool = True):
+                    validation_margin: float | None = None, workers: int = 1, progress: bool = True,
+                    labels: str = "online"):
     """Distil the online learner into a frozen policy by DAgger (see the module docstring).
 
     Args:
@@ -309,12 +314,16 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         hidden, epochs: the network's hidden units and the Adam epochs of each refit.
         radius: [m] obstacle radii of the scenario's episodes.
         workers: processes for the episodes of an iteration and the validation episodes.
+        labels: ``"online"``: the online learner's input as it runs (its weights carry over from step to step);
+            ``"fresh"``: its input when every step's learning starts from u⁰ (a function of the state alone).
 
     Returns:
         The trained controller (offline mode) on the scenario (on family draw 0 for a family), with
         ``training_record`` (command-independent record: data size, validation history, timings).
     """
     from .controller import VALIDATION_MARGIN
+    if labels not in ("online", "fresh"):
+        raise ValueError(f"labels must be 'online' or 'fresh', got {labels!r}")
     if iterations < 1 or episodes < 1:
         raise ValueError(f"iterations and episodes must be >= 1, got {iterations} and {episodes}")
     margin = VALIDATION_MARGIN if validation_margin is None else validation_margin
@@ -338,6 +347,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
     def key(score):
         return score["violations"], score["misses"], score["cost"]
 
+    # the robots' input limits (one robot type in every draw): the units of the regression
+    umax = np.asarray(formation_env.parallel_env(draw(np.random.default_rng(0)).scenario).model.u_max, dtype=float)
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -361,13 +372,13 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
     latest = None          # DAgger rolls out the latest fit (the kept one is what validation accepted)
     for it in range(iterations):
         eps = [draw(rng) for _ in range(episodes)]
-        jobs = [(e, config, gain_scale, latest, 0.5 ** it) for e in eps]
+        jobs = [(e, config, gain_scale, latest, 0.5 ** it, labels == "fresh") for e in eps]
         for x, t, cost in pmap(_label_episode, jobs):
             data_x.append(x)
             data_t.append(t)
             train_cost.append(cost)
         cand, fit = fit_policy_net(np.concatenate(data_x), np.concatenate(data_t), hidden=hidden,
-                                   seed=int(rng.integers(2**31)), epochs=epochs)
+                                   seed=int(rng.integers(2**31)), epochs=epochs, scale=umax)
         fits.append(fit)
         latest = cand
         record = {"iteration": it + 1, "accepted": False, "alpha": None, "gain_scale": gain_scale,

@@ -345,7 +345,8 @@ def plot_learning(results: dict, path: Path) -> Path:
             ax[0].plot(np.arange(1, len(h) + 1), h, "o-", color=f"C{i}", label=label)
         v = results.get(f"{key}_validation_history")
         if v:
-            ep = np.array([r["episode"] for r in v])
+            # the linear policy's records count episodes, the distilled policy's DAgger iterations
+            ep = np.array([r["episode"] if "episode" in r else r["iteration"] for r in v])
             cost = np.array([r["cost"] for r in v])
             acc = np.array([bool(r["accepted"]) for r in v])
             val.step(ep, cost / cost[0], where="post", color=f"C{i}", label=label)
@@ -353,7 +354,7 @@ def plot_learning(results: dict, path: Path) -> Path:
     ax[0].set(xlabel="training episode (random start and obstacles)", ylabel="J_cl of the episode", yscale="log",
               title="offline training")
     ax[0].legend(fontsize=8)
-    val.set(xlabel="training episode (0: u⁰, then its L̂ scale search)", ylabel="mean validation J_cl / u⁰'s",
+    val.set(xlabel="training episode or DAgger iteration (0: u⁰, then its L̂ scale search)", ylabel="mean validation J_cl / u⁰'s",
             title="offline: the kept (frozen) policy on the validation set")
     if val.lines:
         val.legend(fontsize=8, title="dots: episodes whose change was kept", title_fontsize=7)

@@ -2,8 +2,8 @@
 
 Frozen weights, no rollout, no guard: each robot links to the robots it senses (nearest first within the
 sensing radius), evaluates its barrier and relative features at its measured pose, and applies
-``u_i = sat(W_aᵀ σ_a(x_Ni, ρ = 1) + L̂ ∇B_i + W_oᵀ φ_i (+ u*_i) (+ π_θ(f_i)))``, π_θ the distilled policy's
-network (:mod:`sldmpc_agents.kernels.policy_net`).
+``u_i = sat(W_aᵀ σ_a(x_Ni, ρ = 1) + L̂ ∇B_i + W_oᵀ φ_i (+ u*_i))``; the distilled policy adds its gated network to
+that input and saturates again, ``sat(u_i + g π_θ(f_i))`` (:mod:`sldmpc_agents.kernels.policy_net`).
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
         actor, gain, obstacle, scale_x: the frozen policy; ff (M, 2) the slot feedforward (``use_ff``).
         umax: (2,) input limits; dt: Δt [s]. pinning: (M,) s_i.
         use_net, net_*: add the distilled network π_θ (:func:`sldmpc_agents.kernels.policy_net.net_forward`).
-        record: also write the network inputs into ``inputs`` (M, D) and the unsaturated policy without the
-            network into ``base`` (M, 2) (what distillation regresses on).
+        record: also write the network inputs into ``inputs`` (M, D) and the input without the network into
+            ``base`` (M, 2) (what distillation regresses on).
 
     Returns:
         The number of collision links (messages of the sensing step).
@@ -75,6 +75,9 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
     if use_net or record:
         f = inputs if record else np.empty((m, NUM_INPUTS))
         policy_inputs(error, pose, neighbor_index, grad_x, features, pinning, eta, scale_x, f)
+        for i in range(m):           # the network corrects the input u⁰ applies (bounded: well-posed targets)
+            for a in range(2):
+                pre[i, a] = u[i, a]
         if record:
             base[:, :] = pre
         if use_net:

@@ -1,8 +1,8 @@
 """The distilled policy's network, compiled: its inputs from what each robot observes, and its output.
 
-The distilled explicit policy (:mod:`sldmpc_agents.distill`) is ``u_i = sat(ũ⁰_i + π_θ(f_i))``, with ũ⁰_i the
-unsaturated initial policy (``W_aᵀ σ_a + L̂ ∇B_i``: the LQR term and the barrier term that keep the paper's
-safety structure) and π_θ one tanh hidden layer shared by every robot:
+The distilled explicit policy (:mod:`sldmpc_agents.distill`) is ``u_i = sat(u⁰_i + π_θ(f_i))``, with
+u⁰_i = sat(W_aᵀ σ_a + L̂ ∇B_i) the initial policy's input (the LQR term and the barrier term that keep the
+paper's safety structure) and π_θ one tanh hidden layer shared by every robot:
 
     π_θ(f) = g(f) · ( W₂ᵀ tanh(W₁ᵀ (f − m) / s + b₁) + b₂ ),   g(f) = min(1, GATE_GAIN · (a_obs + a_rob))
 

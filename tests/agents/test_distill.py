@@ -63,7 +63,7 @@ def tiny():
     scn = formation_env.load_scenario("paper_real").replace(duration=8.0)
     ctrl = distill.train_distilled(scn, seed=3, **TINY)
     draw = distill.scenario_sampler(scn, None, (0.3, 0.5))
-    x, t, _ = distill._label_episode((draw(np.random.default_rng(99)), frozen_config(), 1.0, None, 1.0))
+    x, t, _ = distill._label_episode((draw(np.random.default_rng(99)), frozen_config(), 1.0, None, 1.0, False))
     return scn, ctrl, x, t
 
 
