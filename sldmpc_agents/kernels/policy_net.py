@@ -4,11 +4,14 @@ The distilled explicit policy (:mod:`sldmpc_agents.distill`) is ``u_i = sat(u⁰
 u⁰_i = sat(W_aᵀ σ_a + L̂ ∇B_i) the initial policy's input (the LQR term and the barrier term that keep the
 paper's safety structure) and π_θ one tanh hidden layer shared by every robot:
 
-    π_θ(f) = g(f) · ( W₂ᵀ tanh(W₁ᵀ (f − m) / s + b₁) + b₂ ),   g(f) = min(1, GATE_GAIN · (a_obs + a_rob))
+    π_θ(f) = g(f) · ( W₂ᵀ tanh(W₁ᵀ (f − m) / s + b₁) + b₂ ),
+    g(f) = min(1, GATE_GAIN · (a_obs + a_rob)) · (1 − max_a |tanh(∇B_i)_a|)
 
-with the gate g on the activations a of the relative features: 0 when no obstacle or robot is within feature
-range (where the online learner runs u⁰ too, ``SLDMPCConfig.learn_near_constraints``), so the policy is u⁰
-exactly in cruise and a network error cannot drift the formation where nothing is to be avoided.
+The gate g closes (i) where no obstacle or robot is within feature range, via the activations a of the relative
+features (where the online learner runs u⁰ too, ``SLDMPCConfig.learn_near_constraints``), so the policy is u⁰
+exactly in cruise and a network error cannot drift the formation where nothing is to be avoided; and (ii) as the
+barrier gradient grows, so that close to a constraint the barrier term of u⁰ acts alone, as in the frozen u⁰
+that never collides: the network shapes the approach, the barrier keeps the robot out.
 
 The inputs f_i (:data:`NUM_INPUTS`) are body-frame quantities robot i has: its own squashed error
 tanh(x_i / s_x) (4), the mean of its in-neighbours' (4, zero without any: a size-free summary), the relative
@@ -34,13 +37,18 @@ NUM_INPUTS = len(INPUT_NAMES)
 GATE_GAIN = 10.0
 """Slope of the gate g (module docstring): fully open from a summed feature activation of 0.1."""
 _GATE_A = (8, 13)    # the inputs a_obs and a_rob
+_GATE_DB = 18        # the first of the inputs tanh(∇B)
 
 
 @jit
 def gate(inputs: np.ndarray, out: np.ndarray) -> None:
     """The gate g (M,) of every robot's inputs (M, D) (module docstring), written into ``out``."""
     for i in range(inputs.shape[0]):
-        out[i] = min(1.0, GATE_GAIN * (inputs[i, _GATE_A[0]] + inputs[i, _GATE_A[1]]))
+        near = min(1.0, GATE_GAIN * (inputs[i, _GATE_A[0]] + inputs[i, _GATE_A[1]]))
+        push = 0.0
+        for a in range(_GATE_DB, _GATE_DB + 4):
+            push = max(push, abs(inputs[i, a]))
+        out[i] = near * (1.0 - push)
 
 
 @jit

@@ -28,9 +28,10 @@ def test_network_kernel_equals_numpy_reference():
     rng = np.random.default_rng(1)
     x = rng.normal(0, 1, (7, NUM_INPUTS))
     x[:, (8, 13)] = np.abs(x[:, (8, 13)]) * [[0.0], [0.01], [0.05], [0.2], [1.0], [0.0], [0.03]]
+    x[:, 18:22] = np.tanh(x[:, 18:22]) * (np.arange(7) % 2)[:, None]     # some robots with ∇B = 0
     out = np.full((7, 2), 0.5)
     net_forward(x, *net.arrays(), out)
-    g = np.minimum(1.0, GATE_GAIN * (x[:, 8] + x[:, 13]))
+    g = np.minimum(1.0, GATE_GAIN * (x[:, 8] + x[:, 13])) * (1.0 - np.abs(x[:, 18:22]).max(axis=1))
     ref = 0.5 + g[:, None] * (np.tanh(((x - net.mean) / net.std) @ net.w1 + net.b1) @ net.w2 + net.b2)
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
     assert np.array_equal(out[[0, 5]], np.full((2, 2), 0.5))      # closed gate: exactly u⁰'s input
