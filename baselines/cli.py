@@ -577,10 +577,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="dagger (default): distil the online learner into the network policy; descent: the "
                             "paper's linear policy by the per-step gradient")
     train.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=None,
-                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 12 for dagger, 20 for "
+                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 24 for dagger, 20 for "
                             "descent)")
-    train.add_argument("--iterations", type=_count(1, 100), default=4,
-                       help="with --method dagger: DAgger iterations the episodes are split over (default 4)")
+    train.add_argument("--iterations", type=_count(1, 100), default=8,
+                       help="with --method dagger: DAgger iterations the episodes are split over (default 8)")
     train.add_argument("--seed", type=_seed, default=0, help=f"training seed, 0 to {limits.MAX_SEED} (default 0)")
     train.add_argument("--validation-episodes", type=_count(0, limits.MAX_VALIDATION_EPISODES), default=6,
                        metavar="N", help="an episode's weight change is kept only if the frozen policy does better "

@@ -47,7 +47,7 @@ __all__ = ["DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "
 STD_FLOOR = 0.25
 """Smallest input scale of the standardisation: an input constant in training (a pinning flag on one team)
 must not be magnified where it varies."""
-DEFAULT_HIDDEN = 48
+DEFAULT_HIDDEN = 64
 
 
 @dataclass
@@ -298,7 +298,7 @@ def _validate_one(job) -> tuple[float, int, int]:
 
 def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = None, iterations: int = 4,
                     episodes: int = 3, seed: int = 0, validation_episodes: int = 6, gain_search: int = 5,
-                    hidden: int = DEFAULT_HIDDEN, epochs: int = 300, radius: tuple[float, float] = (0.1, 0.6),
+                    hidden: int = DEFAULT_HIDDEN, epochs: int = 500, radius: tuple[float, float] = (0.1, 0.6),
                     validation_margin: float | None = None, workers: int = 1, progress: bool = True,
                     labels: str = "online"):
     """Distil the online learner into a frozen policy by DAgger (see the module docstring).

@@ -222,11 +222,12 @@ def test_run_sldmpc_modes_and_policy(tmp_path, capsys, fake_sldmpc):
 
 def test_train_calls_train_offline_and_saves(tmp_path, capsys, fake_sldmpc):
     out = tmp_path / "pol" / "s2.npz"
-    assert cli.main(["train", "--scenario", "paper_real", "--episodes", "3", "--seed", "4", "--out", str(out)]) == 0
+    assert cli.main(["train", "--method", "descent", "--scenario", "paper_real", "--episodes", "3", "--seed", "4",
+                     "--out", str(out)]) == 0
     assert fake_sldmpc == [("train_offline", "paper_real", 3, 4, "FakeConfig", True, 6, 5), ("save", str(out))]
     assert str(out) in capsys.readouterr().out
     fake_sldmpc.clear()
-    assert cli.main(["train", "--scenario", "paper_real", "--episodes", "2", "--validation-episodes", "0",
+    assert cli.main(["train", "--method", "descent", "--scenario", "paper_real", "--episodes", "2", "--validation-episodes", "0",
                      "--gain-search", "0", "--out", str(out)]) == 0
     assert fake_sldmpc[0] == ("train_offline", "paper_real", 2, 0, "FakeConfig", True, 0, 0)
     assert cli.main(["train", "--scenario", "paper_real", "--gain-search", "-2", "--out", str(out)]) == 2
@@ -277,7 +278,8 @@ def test_train_refuses_to_overwrite_a_foreign_json(tmp_path, capsys, fake_sldmpc
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "p.json" in err[0] and "--force" in err[0]
     assert fake_sldmpc == [] and foreign.read_text() == '{"somebody": "else"}'
-    assert cli.main(["train", "--scenario", "paper_sim", "--episodes", "1", "--force", "--out", str(out)]) == 0
+    assert cli.main(["train", "--method", "descent", "--scenario", "paper_sim", "--episodes", "1", "--force",
+                     "--out", str(out)]) == 0
     assert [c[0] for c in fake_sldmpc] == ["train_offline", "save"]
 
 

@@ -127,7 +127,7 @@ def test_policy_header_beside_train_out(raw):
     err = io.StringIO()
     with no_training(), contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         try:
-            code = cli.main(["train", "--scenario", "paper_real", "--out", str(POLICY)])
+            code = cli.main(["train", "--method", "descent", "--scenario", "paper_real", "--out", str(POLICY)])
         except Trained:
             event("own header: training may replace it")
             assert json.loads(raw) == json.loads(OWN)
