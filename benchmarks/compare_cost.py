@@ -2,7 +2,8 @@
 
 Controllers: SL-DMPC online (the default descent learner: prediction, adjoint gradient, line search and guard,
 then deploy), SL-DMPC deployed (``mode="offline"`` on the initial weights: the same computation as a trained
-policy), SL-DMPC u⁰ behind its guard (one prediction per step, no learning), DMPC (p_max = 1, CasADi SQP), the CBF-QP filter, PPO
+policy), SL-DMPC distilled (the published ``policies/sldmpc_distilled_mixed.npz`` network on u⁰, frozen),
+SL-DMPC u⁰ behind its guard (one prediction per step, no learning), DMPC (p_max = 1, CasADi SQP), the CBF-QP filter, PPO
 (an untrained network from ``baselines.ppo.build_ppo``: only its forward pass is timed), the shaped-cost
 actor-critic and the local LQR. Each is timed on the same short episode of ``make_scenario(M)`` with two
 obstacles on the front robots' lanes (reached within the episode, so barriers, CBF rows and NLP
@@ -51,6 +52,16 @@ def scenario(m: int, steps: int):
                                        duration=steps * DT, dt=DT)
 
 
+def _distilled(env, scn):
+    # the published distilled policy's network on u⁰ of this team (at every M: the timing, not where it applies)
+    from sldmpc_agents.distill import PolicyNet, frozen_config, frozen_controller
+    from sldmpc_agents.plugin import PUBLISHED_DISTILLED
+    from sldmpc_agents.policy_file import NET_ARRAYS
+    with np.load(PUBLISHED_DISTILLED) as z:
+        net = PolicyNet(*(z[k] for k in NET_ARRAYS))
+    return frozen_controller(env.model, frozen_config(), 1.0, net)
+
+
 def _ppo(env, scn):
     return PPOController(build_ppo(scn, seed=0, n_copies=1, torch_threads=1), env)
 
@@ -58,6 +69,7 @@ def _ppo(env, scn):
 MAKERS = {
     "sldmpc online": lambda env, scn: SLDMPC.from_env(env, mode="online"),
     "sldmpc deployed": lambda env, scn: SLDMPC.from_env(env, mode="offline"),
+    "sldmpc distilled (deployed)": _distilled,
     "sldmpc-u0 (guard only)": lambda env, scn: SLDMPC.from_env(env, SLDMPCConfig(learner="none")),
     "dmpc (sqp, p_max=1)": lambda env, scn: DMPCController.from_env(env, DMPCConfig(solver="sqp", max_iterations=1)),
     "cbf": lambda env, scn: CBFController.from_env(env),
@@ -139,7 +151,7 @@ def main() -> None:
         print(f"| {name} | " + " | ".join(cells) + f" | {last['median'] / sizes[-1]:.4f} |")
     dmpc = {r["M"]: r["median"] for r in rows if r["controller"].startswith("dmpc")}
     print()
-    for name in ("sldmpc online", "sldmpc deployed", "sldmpc-u0 (guard only)"):
+    for name in ("sldmpc online", "sldmpc deployed", "sldmpc distilled (deployed)", "sldmpc-u0 (guard only)"):
         ratios = ", ".join(f"M={r['M']}: {r['median'] / dmpc[r['M']]:.3f}" for r in rows
                            if r["controller"] == name and r["M"] in dmpc)
         print(f"{name} / dmpc median ratio: {ratios}")

@@ -274,8 +274,8 @@ class SLDMPC:
         cfg = config_from_meta(meta["config"])
         net = PolicyNet(*archive.net_arrays(len(meta["inputs"]), meta["hidden"]))
         ctrl = frozen_controller(model, cfg, float(meta["gain_scale"]), net)
-        ctrl.distilled.update(team_size=meta["team_size"], **({"training": meta["training"]}
-                                                               if "training" in meta else {}))
+        ctrl.distilled.update(team_size=meta["team_size"], reference_modes=meta["reference_modes"],
+                              **({"training": meta["training"]} if "training" in meta else {}))
         return ctrl
 
 

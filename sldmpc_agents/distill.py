@@ -370,8 +370,10 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         gain_scale, best = gain_scale / 2, score
     data_x, data_t, fits, train_cost = [], [], [], []
     latest = None          # DAgger rolls out the latest fit (the kept one is what validation accepted)
+    seen = []
     for it in range(iterations):
         eps = [draw(rng) for _ in range(episodes)]
+        seen += eps
         jobs = [(e, config, gain_scale, latest, 0.5 ** it, labels == "fresh") for e in eps]
         for x, t, cost in pmap(_label_episode, jobs):
             data_x.append(x)
@@ -406,10 +408,11 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
     else:
         home = formation_env.load_scenario(scenario)
     ctrl = frozen_controller(formation_env.parallel_env(home).model, config, gain_scale, net)
-    sizes = [c.scenario.num_robots for c in cases] + [e.scenario.num_robots for e in eps]
+    sizes = [c.scenario.num_robots for c in cases + seen]
     team = (2, 16) if family == "mixed" else (min(sizes), max(sizes))
+    modes = sorted({formation_env.parallel_env(e.scenario).model.reference_mode for e in cases + seen})
     ctrl.distilled = {
-        "gain_scale": float(gain_scale), "team_size": list(team), "training": {
+        "gain_scale": float(gain_scale), "team_size": list(team), "reference_modes": modes, "training": {
             "scenario": None if family else str(getattr(scenario, "name", scenario)), "family": family, "seed": int(seed),
             "iterations": iterations, "episodes_per_iteration": episodes, "hidden": hidden, "epochs": epochs,
             "validation_episodes": validation_episodes, "samples": int(sum(len(x) for x in data_x)),
@@ -432,7 +435,8 @@ def save_distilled(ctrl, path: str | Path, command: str | None = None) -> Path:
     d = ctrl.distilled
     meta = {"format": DISTILLED_FORMAT, "config": ctrl.config.to_dict(), "robot_type": robot_type(ctrl.model),
             "team_size": d.get("team_size", [ctrl.model.num_robots] * 2), "inputs": list(INPUT_NAMES),
-            "reference_modes": ["leader"], "gain_scale": d["gain_scale"], "hidden": int(net.w1.shape[1]),
+            "reference_modes": d.get("reference_modes", [ctrl.model.reference_mode]), "gain_scale": d["gain_scale"],
+            "hidden": int(net.w1.shape[1]),
             "command": command, **({"training": d["training"]} if "training" in d else {})}
     arrays = dict(zip(NET_ARRAYS, net.arrays()))
     with atomic_paths(path, path.with_suffix(".json")) as (tmp, tmp_json):

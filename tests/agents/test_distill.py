@@ -145,3 +145,28 @@ def test_old_linear_policy_files_still_load(tmp_path):
     assert loaded.learner.policy_net is None
     obs, _ = env.reset_arrays(seed=0)
     np.testing.assert_array_equal(loaded.act_arrays(obs), old.act_arrays(obs))
+
+
+def test_cli_train_dagger_on_a_family_writes_a_distilled_policy(tmp_path, monkeypatch, capsys):
+    from baselines import cli
+    calls = []
+
+    def fake(scenario, **kw):
+        calls.append((scenario, kw["family"], kw["iterations"], kw["episodes"], kw["seed"]))
+        env = formation_env.parallel_env(formation_env.make_scenario(2, duration=1.0))
+        ctrl = frozen_controller(env.model, frozen_config(), 1.0, _net())
+        ctrl.distilled["team_size"] = [2, 16]
+        return ctrl
+
+    monkeypatch.setattr(distill, "train_distilled", fake)
+    out = tmp_path / "d.npz"
+    assert cli.main(["train", "--family", "mixed", "--episodes", "6", "--iterations", "3", "--seed", "2",
+                     "--out", str(out)]) == 0
+    assert calls == [(None, "mixed", 3, 2, 2)]
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["format"] == "sldmpc-distilled-v1" and meta["command"].startswith("sldmpc train --family mixed")
+    for argv, needle in ((["train", "--out", str(out)], "one of --scenario"),
+                         (["train", "--family", "mixed", "--method", "descent", "--out", str(out)], "not on a family")):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0]
