@@ -21,6 +21,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Sequence
 
+from formation_env import report
+
 __all__ = ["BACKENDS", "LocalBackend", "RayBackend", "make_backend"]
 
 BACKENDS = ("local", "ray")
@@ -57,6 +59,7 @@ class LocalBackend:
     def map(self, fn: Callable[[Any], Any], tasks: Sequence[Any]) -> Iterator[tuple[int, Any]]:
         if self.workers == 1:
             for i, t in enumerate(tasks):
+                report.check_interrupt()
                 yield i, fn(t)
             return
         todo = list(range(len(tasks)))
@@ -70,6 +73,7 @@ class LocalBackend:
                 try:
                     futures = {pool.submit(fn, tasks[i]): i for i in todo}
                     for fut in as_completed(futures):
+                        report.check_interrupt()
                         i = futures[fut]
                         res = fut.result()
                         done.add(i)
@@ -138,6 +142,7 @@ class RayBackend:
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
+            report.check_interrupt()
             for r in ready:
                 yield refs[r], ray.get(r)
 

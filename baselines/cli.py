@@ -857,6 +857,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
+        report.note_interrupt(False)     # an in-process caller (a test, a notebook) goes on without the record
 
 
 def _dispatch(argv: list[str]) -> int:

@@ -16,6 +16,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from .report import check_interrupt
+
 __all__ = ["Controller", "Trajectory", "observation_array", "rollout"]
 
 
@@ -159,6 +161,7 @@ def rollout(env, controller: Controller, seed: int | None = None, *, max_steps: 
         bar = tqdm(total=n_total, desc=progress if isinstance(progress, str) else controller.name,
                    unit="step", leave=False)
     for k in range(n_total):
+        check_interrupt()
         t0 = time.perf_counter()
         actions = controller.act_arrays(obs) if batched else controller.act(obs)
         comp.append(time.perf_counter() - t0)

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 __all__ = ["GIF_SPEEDUP", "HEARTBEAT_S", "MAX_GIF_FRAMES", "OutputError", "RunStatus", "STALE_AFTER_S",
-           "atomic_paths", "atomic_write", "clean_message", "gif_every", "interrupt_requested", "note_interrupt",
+           "atomic_paths", "atomic_write", "check_interrupt", "clean_message", "gif_every", "interrupt_requested", "note_interrupt",
            "prepare_out_dir", "read_status", "remove_temporaries", "summary", "write_episode_files", "write_json",
            "write_text"]
 
@@ -59,6 +59,14 @@ def note_interrupt(seen: bool = True) -> None:
 def interrupt_requested() -> bool:
     """Whether :func:`note_interrupt` was called (and not cleared) in this process."""
     return _INTERRUPTED.is_set()
+
+
+def check_interrupt() -> None:
+    """Raise KeyboardInterrupt if a Ctrl-C was recorded: long loops call it at safe points, because Python drops
+    a KeyboardInterrupt raised inside a weakref callback or ``__del__`` ("Exception ignored in ...", seen with a
+    sweep that then ran on), and only the record survives."""
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt
 
 
 # ------------------------------------------------------------------------------------------ atomic writes

@@ -188,3 +188,49 @@ def test_ctrl_c_that_a_library_turns_into_another_error_is_still_an_interrupt(tm
     parser.set_defaults(func=failing)
     with pytest.raises(TypeError, match="a real bug"):
         cli.main(["anything"])
+
+
+def test_a_ctrl_c_that_python_drops_still_stops_the_run(monkeypatch, capsys):
+    """A KeyboardInterrupt raised inside a weakref callback or ``__del__`` is dropped by Python ("Exception ignored
+    in ..."; a sweep ran on after one, in this suite). The episode loop and the backends check the record of the
+    Ctrl-C at every step and run, so the command still stops and reports it."""
+    import argparse
+
+    from baselines.backends import LocalBackend
+    from formation_env import make_scenario, parallel_env
+    from formation_env.evaluation import rollout
+    from baselines.nominal import LQRController
+
+    steps = []
+
+    def task(i):
+        if i == 1:
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except KeyboardInterrupt:
+                pass                                   # what Python does with it inside a weakref callback
+        steps.append(i)
+        return i
+
+    def command(_args):
+        list(LocalBackend(workers=1).map(task, list(range(100))))
+        return 0
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("name")
+    parser.set_defaults(func=command)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main(["anything"]) == 130
+    assert steps == [0, 1]                               # stopped at the next task
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "sldmpc: interrupted"
+    assert not report.interrupt_requested()              # the record ends with the command
+
+    # the episode loop checks it too
+    env = parallel_env(make_scenario(2, duration=1.0))
+    report.note_interrupt()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            rollout(env, LQRController.from_env(env), seed=0)
+    finally:
+        report.note_interrupt(False)
+    assert rollout(env, LQRController.from_env(env), seed=0).num_steps == 20
