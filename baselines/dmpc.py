@@ -468,9 +468,10 @@ class DMPCController:
         uff = (model.target_inputs_window(self._k, n) if model.reference_mode == "slot"
                else np.zeros((n, m, 2)))
         c, s = np.cos(th_r), np.sin(th_r)
-        d = model.offsets
-        rd = np.stack((c[:, None] * d[None, :, 0] - s[:, None] * d[None, :, 1],
-                       s[:, None] * d[None, :, 0] + c[:, None] * d[None, :, 1]), -1)   # (N+1, M, 2) R_r d_i
+        # the slots in force over the horizon (formation.transform; the fixed offsets otherwise)
+        d = model.offsets_window(self._k, n) if model.shape_changes else model.offsets[None]
+        rd = np.stack((c[:, None] * d[..., 0] - s[:, None] * d[..., 1],
+                       s[:, None] * d[..., 0] + c[:, None] * d[..., 1]), -1)   # (N+1, M, 2) R_r d_i
         # Own measured poses, heading moved within pi of the own target so the NLP's unwrapped error is right.
         q0 = obs.pose.copy()
         q0[:, 2] = tgt[0, :, 0] - wrap_angle(tgt[0, :, 0] - q0[:, 2])

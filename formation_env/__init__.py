@@ -36,14 +36,14 @@ from .kinematics import integrate, wrap_angle
 from .model import FormationModel, ObservationBatch, ObservationLayout
 from .rl import RLConfig, RLParallelEnv, feature_scales, rl_feature_size, rl_features
 from .scenario import (Cost, Delay, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
-                       Scenario, ScenarioError, builtin_scenarios, load_scenario, make_scenario)
+                       Scenario, ScenarioError, ShapeChange, builtin_scenarios, load_scenario, make_scenario)
 from .vector_env import FormationVectorEnv
 from .video import save_video
 
 __all__ = [
     "ENV_ID", "ConstraintSet", "Cost", "Delay", "Formation", "FormationEnv", "FormationModel", "FormationVectorEnv",
     "Graph", "Imperfections", "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle",
-    "RLConfig", "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "WorldState", "apf_penalty",
+    "RLConfig", "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "ShapeChange", "WorldState", "apf_penalty",
     "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario", "make_scenario",
     "parallel_env", "rl_feature_size", "rl_features", "save_video", "wrap_angle",
 ]

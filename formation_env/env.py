@@ -156,7 +156,19 @@ class FormationEnv(ParallelEnv):
     ``collision`` (physical contact with an obstacle or robot), ``obstacle_clearance`` (gap between the robot's
     disc and the nearest obstacle's disc, m; inf without obstacles), ``robot_distance`` (centre distance to the
     nearest robot, m; inf when alone), ``formation_error`` (||δ_i||, world-frame slot error, m), ``error``
-    (true e_i), ``step`` (k, also after reset).
+    (true e_i), ``slot_offset`` ((2,) the slot d_i(k) in force, leader frame, m), ``step`` (k, also after reset).
+
+    ## Changes of shape
+
+    ``formation.transform`` (:class:`~formation_env.scenario.ShapeChange`) changes the formation's shape along
+    the reference and restores it after (e.g. two columns to single file through a gate), blended smoothly over
+    arc length. Observation errors, rewards, costs, ``formation_error`` and the metrics are all measured
+    against the slots in force d_i(k), which the env publishes each step in ``infos[agent]["slot_offset"]``
+    and, for every step of the plan, as ``env.model.offsets_at(k)`` / ``env.model.offsets_window(k, n)`` (part
+    of the mission plan, like the reference: a robot knows its own and its in-neighbours' slots without a
+    message). The heading and speed targets stay those of ``formation.reference``: under ``"leader"`` a robot
+    that holds its moving slot during a blend sees e_v of the slot's own drift (at most 1.5 v_r |d' - d| /
+    blend). Without ``transform`` nothing changes (``slot_offset`` is ``model.offsets``).
 
     ## Starting State
 
@@ -197,7 +209,8 @@ class FormationEnv(ParallelEnv):
 
     ## Version History
 
-    * v0: initial release.
+    * v0: initial release. Later in v0 (nothing changes for an existing scenario): ``infos[agent]["slot_offset"]``
+      and the opt-in ``formation.transform`` (errors, rewards and costs against the shape in force).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20, "name": "formation_v0",
@@ -521,7 +534,7 @@ class FormationEnv(ParallelEnv):
         q, qr = self._q, self._q_r
         k_ref = min(self._k, len(self._ref_cos) - 1)       # the step model.reference(k) clamps to
         # R(theta_r) d_i, bitwise as formation._rotate: (c d0 + s (-d1), c d1 + s d0)
-        dr = _kf.rotate_offsets(self._offsets, self._ref_cos[k_ref], self._ref_sin[k_ref])
+        dr = _kf.rotate_offsets(self._slots_in_force(), self._ref_cos[k_ref], self._ref_sin[k_ref])
         if m.reference_mode == "slot":
             tg = m.targets(self._k)
             plan = np.stack((tg.heading, tg.speed, tg.yaw_rate, tg.accel), -1)
@@ -537,20 +550,28 @@ class FormationEnv(ParallelEnv):
             *self._radius_args, self._centers, self._radii, self._constraint_radii, self._obstacle_sensing)
         return obs, e_true, (clear, d_rob, cost, collision, slot)
 
+    def _slots_in_force(self) -> np.ndarray:
+        """d_i(k) (M, 2): the formation's offsets, or those of a change of shape under way (contiguous)."""
+        if not self.model.shape_changes:
+            return self._offsets
+        return np.ascontiguousarray(self.model.offsets_at(self._k), np.float64)
+
     def _info_arrays(self, e, clear, d_rob, cost, collision, slot) -> dict[str, Any]:
         return {"step": self._k, "cost": cost, "collision": collision, "obstacle_clearance": clear,
-                "robot_distance": d_rob, "formation_error": slot, "error": e.copy()}   # (e is env state)
+                "robot_distance": d_rob, "formation_error": slot, "error": e.copy(),   # (e is env state)
+                "slot_offset": self.model.offsets_at(self._k).copy()}    # (fresh: callers keep their infos)
 
     def _infos(self, arrays: dict[str, Any]) -> dict[str, dict]:
         """Per-agent info dicts from :meth:`_info_arrays` (the PettingZoo form)."""
         k = arrays["step"]
         return {a: {"step": k, "cost": co, "collision": col, "obstacle_clearance": cl, "robot_distance": dr,
-                    "formation_error": sl, "error": ei}
-                for a, co, col, cl, dr, sl, ei in zip(self.possible_agents, arrays["cost"].tolist(),
-                                                      arrays["collision"].tolist(),
-                                                      arrays["obstacle_clearance"].tolist(),
-                                                      arrays["robot_distance"].tolist(),
-                                                      arrays["formation_error"].tolist(), arrays["error"])}
+                    "formation_error": sl, "error": ei, "slot_offset": so}
+                for a, co, col, cl, dr, sl, ei, so in zip(self.possible_agents, arrays["cost"].tolist(),
+                                                          arrays["collision"].tolist(),
+                                                          arrays["obstacle_clearance"].tolist(),
+                                                          arrays["robot_distance"].tolist(),
+                                                          arrays["formation_error"].tolist(), arrays["error"],
+                                                          arrays["slot_offset"])}
 
     # ------------------------------------------------------------------ observers
     @property

@@ -27,8 +27,9 @@ on a robot's lane or between/outside lanes; v_ref the leader speed):
 
 Every episode runs the path (~30-40 m of arc length) plus ``SETTLE_S`` = 20 s; obstacles sit between 10 m of path and 6 m
 before its end, 5 m apart along the path, so a random start is never inside one and each one is met. A ``clutter``
-path starts its first feature 10-14 m out and runs until the formation's last row is 6 m past the last obstacle,
-then ``SETTLE_S`` more.
+path starts its first feature 10-14 m out and runs until the formation's last row is 6 m past the last obstacle and
+its shape is restored after the last gate, then ``SETTLE_S`` more. At each gate the formation changes to single file
+by default (:func:`gate_transforms`, ``formation.transform``; ``generate(..., transform=False)`` leaves it out).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from . import clutter
-from .scenario import Scenario, ScenarioError, make_scenario
+from .scenario import Scenario, ScenarioError, ShapeChange, column_offsets, make_scenario
 
 __all__ = ["FAMILIES", "FamilyDraw", "generate"]
 
@@ -114,8 +115,11 @@ def _imperfections(rng) -> dict:
             "noise_std": [float(rng.uniform(0, 0.02)), float(rng.uniform(0, 0.01)), float(rng.uniform(0, 0.02))]}
 
 
-def generate(family: str, seed: int) -> FamilyDraw:
+def generate(family: str, seed: int, *, transform: bool = True) -> FamilyDraw:
     """The scenario of ``family`` number ``seed`` (see the module docstring).
+
+    ``transform``: ``clutter`` only: False leaves out the default change to single file at gates (the same
+    layouts; the family as it was before formation transformation).
 
     Raises:
         ValueError: unknown family or a negative / non-integer seed.
@@ -126,7 +130,7 @@ def generate(family: str, seed: int) -> FamilyDraw:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng([FAMILIES.index(family), int(seed)])
     if family == "clutter":
-        return _clutter(rng, int(seed))
+        return _clutter(rng, int(seed), transform)
     fam = family
     if family == "mixed":
         fam = str(rng.choice(("line", "arc", "waypoints", "dense", "imperfect")))
@@ -185,7 +189,7 @@ MAX_LAYOUT_DRAWS = 50
 """Layouts drawn per clutter scenario before giving up (a generator bug: almost every draw is solvable)."""
 
 
-def _clutter(rng: np.random.Generator, seed: int) -> FamilyDraw:
+def _clutter(rng: np.random.Generator, seed: int, transform: bool) -> FamilyDraw:
     """A ``clutter`` draw (see the module docstring and :mod:`formation_env.clutter`)."""
     m = int(rng.integers(2, 33))
     columns = 2 if m <= 12 else int(rng.integers(2, 5))
@@ -208,12 +212,15 @@ def _clutter(rng: np.random.Generator, seed: int) -> FamilyDraw:
         imp = _imperfections(rng)
         integrator = "rk4" if rng.random() < 0.5 else "euler"
     depth = longitudinal * ((m - 1) // columns)           # the last row's distance behind the leader [m]
-    length = layout.end + 6.0 + depth
+    offsets = np.array(column_offsets(m, lateral, longitudinal, columns))
+    changes = gate_transforms(layout.gates, offsets) if transform else []
+    # the last row 6 m past the last obstacle, and the formation's shape back (its blend out over)
+    length = max([layout.end + 6.0 + depth] + [ch["to_s"] + ch["blend"] for ch in changes])
     duration = math.ceil((length / v + SETTLE_S) * 10.0) / 10.0        # never less than the path needs
     extra: dict[str, Any] = {"imperfections": imp} if imp else {}
     try:
         scn = make_scenario(m, name=f"clutter_{seed}", columns=columns, lateral_spacing=lateral,
-                            longitudinal_spacing=longitudinal, obstacles=layout.obstacles,
+                            longitudinal_spacing=longitudinal, obstacles=layout.obstacles, transform=changes,
                             reference={"kind": "line", "start": (0.0, 0.0, 0.0), "speed": v}, duration=duration,
                             integrator=integrator, **extra)
     except ScenarioError as err:  # a generator bug, never a user's mistake: say which draw
@@ -229,5 +236,40 @@ def _clutter(rng: np.random.Generator, seed: int) -> FamilyDraw:
         "noise": bool(imp and any(imp["noise_std"])), "integrator": integrator,
         "formation_reference": scn.reference_mode, "duration_s": duration,
         "layout": "+".join(kinds), "gate_width_m": round(min((g[2] for g in layout.gates), default=0.0), 4),
+        "shape_changes": len(changes),
     }
     return FamilyDraw(scn, params)
+
+
+GATE_LEAD_M = 2.5
+"""The single file is fully formed when its front robot is this far before a gate's line [m]."""
+GATE_CLEAR_M = 2.0
+"""... and the formation's shape comes back once its last robot is this far past it [m]."""
+
+
+def gate_transforms(gates: list[tuple[float, float, float]], offsets: np.ndarray) -> list[dict]:
+    """The default changes of shape of a clutter draw: single file through each gate, restored after.
+
+    Args:
+        gates: (x, y, width) of each gate in the path frame of a straight reference from (0, 0) heading +x [m].
+        offsets: (M, 2) the formation's slots [m].
+
+    Returns:
+        ``formation.transform`` entries: the file at the gate's lateral position, 1 m spacing, in force from
+        when its (or the formation's) front robot is ``GATE_LEAD_M`` before the gate until the rear one is
+        ``GATE_CLEAR_M`` past it, blended over max(3, 1.5 max |d' - d|) m (slots then move at most v_r relative
+        to the leader). A gate met while the file of the previous one is still passing gets no change of its own.
+    """
+    out: list[dict] = []
+    for x, y, _ in gates:
+        ch = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=y)
+        file = ch.target_offsets(offsets)
+        fwd = np.concatenate((offsets[:, 0], file[:, 0]))
+        blend = max(3.0, 1.5 * float(np.max(np.hypot(*(file - offsets).T))))
+        from_s = max(x - float(fwd.max()) - GATE_LEAD_M, 0.0)
+        to_s = x - float(fwd.min()) + GATE_CLEAR_M
+        if out and (from_s - blend < out[-1]["to_s"] or from_s < out[-1]["to_s"] + out[-1]["blend"]):
+            continue
+        out.append({"shape": "single_file", "lateral": round(y, 6), "from_s": round(from_s, 6),
+                    "to_s": round(to_s, 6), "blend": round(blend, 6)})
+    return out

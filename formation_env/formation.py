@@ -94,7 +94,7 @@ def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarr
 
     Args:
         q_r: (..., 4) leader states (px, py, theta_r, v_r). omega_r: (...) leader yaw rates [rad/s].
-        offsets: (M, 2) slots d_i.
+        offsets: (M, 2) slots d_i, or (..., M, 2) the slots in force at each leader state.
 
     Returns:
         (..., M, 2) = (theta*_i wrapped to [-pi, pi), v*_i).
@@ -102,8 +102,8 @@ def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarr
     q_r = np.asarray(q_r, float)
     om = np.asarray(omega_r, float)[..., None]
     v = q_r[..., 3, None]
-    fwd = v - om * offsets[:, 1]
-    side = om * offsets[:, 0]
+    fwd = v - om * offsets[..., 1]            # (offsets may carry the leading axes: a shape per step)
+    side = om * offsets[..., 0]
     out = np.empty(np.broadcast_shapes(fwd.shape, side.shape) + (2,))
     out[..., 0] = wrap_angle(q_r[..., 2, None] + np.arctan2(side, fwd))
     out[..., 1] = np.hypot(fwd, side)

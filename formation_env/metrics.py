@@ -73,13 +73,16 @@ def divergence(stats: dict) -> dict:
 
 # ------------------------------------------------------------------------------------------ series
 def slot_error_vectors(traj, model) -> np.ndarray:
-    """World-frame slot errors ``delta_i(t) = p_i(t) - (p_r(t) + R(theta_r(t)) d_i)`` (spec §6).
+    """World-frame slot errors ``delta_i(t) = p_i(t) - (p_r(t) + R(theta_r(t)) d_i(t))`` (spec §6), d_i(t) the
+    slot in force (``model.offsets_at``: the formation's own unless ``formation.transform`` changes it).
 
     Returns:
         (K + 1, M, 2) [m] (:func:`formation_env.formation.slot_errors` over time).
     """
-    return slot_errors(np.asarray(traj.poses, float), np.asarray(traj.reference, float),
-                       np.asarray(model.offsets, float))
+    ref = np.asarray(traj.reference, float)
+    # against the slots in force at each step (formation.transform); row k of a trajectory is step k
+    slots = model.offsets_table(np.arange(len(ref))) if model.shape_changes else np.asarray(model.offsets, float)
+    return slot_errors(np.asarray(traj.poses, float), ref, slots)
 
 
 STALL_SPEED = 0.05

@@ -161,6 +161,15 @@ class FormationModel:
         reference_mode: ``"leader"`` (eq. 23: every robot tracks theta_r, v_r) or ``"slot"`` (robot i tracks
             the heading and speed of its own slot path; :meth:`targets`). Every error, error-model, Jacobian
             and inverse-map method below follows it, so a controller that uses them gets it for free.
+        arc_length: (num_steps + horizon + 1,) the leader's arc length s along its plan at each step [m].
+        shape_weights: (T, num_steps + horizon + 1) blend w_t(k) in [0, 1] of each change of shape of
+            ``formation.transform`` (T = 0 without one).
+        shape_deltas: (T, M, 2) d'_i - d_i of each change of shape [m].
+
+    The shape in force: ``offsets_at(k) = offsets + sum_t w_t(k) shape_deltas[t]`` (:meth:`offsets_at`,
+    :meth:`offsets_window`). It is part of the mission plan, like the reference: every robot knows its own slot
+    and its in-neighbours' slots at every step without a message. The error, error-model and inverse-map
+    methods that take a step ``k`` (or targets of a step) use it; ``offsets`` stays the formation's own shape.
     """
 
     scenario_name: str
@@ -181,6 +190,9 @@ class FormationModel:
     reference_inputs: np.ndarray
     observation: ObservationLayout
     reference_mode: str = "leader"
+    arc_length: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    shape_weights: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    shape_deltas: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     _lqr_cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -199,7 +211,11 @@ class FormationModel:
             robot_constraint_radius=sf.robot_constraint_radius,
             robot_activation_radius=sf.robot_activation_radius, sensing_radius=sf.sensing_radius)
         q_ref, u_ref = scn.reference.plan(scn.dt, scn.num_steps + scn.horizon)
-        for a in (offsets, q_ref, u_ref):
+        arc = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(q_ref[:, :2], axis=0).T))))
+        changes = scn.formation.transform
+        weights = np.array([ch.weight(arc) for ch in changes]).reshape(len(changes), len(arc))
+        deltas = np.array([ch.target_offsets(offsets) - offsets for ch in changes]).reshape(len(changes), m, 2)
+        for a in (offsets, q_ref, u_ref, arc, weights, deltas):
             a.setflags(write=False)
         layout = ObservationLayout(graph.max_in_degree, scn.max_observed_robots, scn.max_observed_obstacles)
         sigma = np.where(offsets[:, 1] < 0, -1.0, 1.0)
@@ -211,7 +227,7 @@ class FormationModel:
             speed_limits=(scn.limits.speed_min, scn.limits.speed_max),
             prediction_integrator="semi_implicit" if scn.integrator == "semi_implicit" else "euler",
             constraints=cons, reference_states=q_ref, reference_inputs=u_ref, observation=layout,
-            reference_mode=scn.reference_mode)
+            reference_mode=scn.reference_mode, arc_length=arc, shape_weights=weights, shape_deltas=deltas)
 
     # ------------------------------------------------------------------ sizes, weights
     @property
@@ -244,6 +260,36 @@ class FormationModel:
         """Clip inputs to [-u_max, u_max]."""
         return np.minimum(np.maximum(u, -self.u_max), self.u_max)     # np.clip, without its call overhead
 
+    # ------------------------------------------------------------------ shape in force
+    @property
+    def shape_changes(self) -> bool:
+        """Whether the scenario changes the formation's shape along the reference (``formation.transform``)."""
+        return len(self.shape_weights) > 0
+
+    def offsets_at(self, k: int) -> np.ndarray:
+        """The slots in force d_i(k) (M, 2) at step k [m] (held beyond the plan); ``offsets`` itself when no
+        change of shape is under way."""
+        if not self.shape_changes:
+            return self.offsets
+        w = self.shape_weights[:, min(max(k, 0), self.shape_weights.shape[1] - 1)]
+        if not w.any():
+            return self.offsets
+        return self.offsets + np.tensordot(w, self.shape_deltas, 1)
+
+    def offsets_table(self, steps: np.ndarray) -> np.ndarray:
+        """The slots in force at each of ``steps`` (n,): (n, M, 2) [m] (steps clamped to the plan)."""
+        steps = np.asarray(steps, dtype=np.int64)
+        out = np.broadcast_to(self.offsets, (len(steps),) + self.offsets.shape).copy()
+        if self.shape_changes:
+            w = self.shape_weights[:, np.clip(steps, 0, self.shape_weights.shape[1] - 1)]      # (T, n)
+            out += np.einsum("tn,tmc->nmc", w, self.shape_deltas)
+        return out
+
+    def offsets_window(self, k: int, n: int | None = None) -> np.ndarray:
+        """The slots in force from step k to k + n (n defaults to the horizon): (n + 1, M, 2) [m]."""
+        n = self.horizon if n is None else n
+        return self.offsets_table(np.arange(k, k + n + 1))
+
     # ------------------------------------------------------------------ reference
     def reference(self, k: int) -> np.ndarray:
         """Leader state (px, py, theta, v) at step k (held at the last planned step beyond the plan)."""
@@ -263,7 +309,7 @@ class FormationModel:
         if self.reference_mode != "slot":
             return np.repeat(q_r[:, None, 2:4], self.num_robots, axis=1)
         om = self.reference_inputs[np.minimum(ks, len(self.reference_inputs) - 1), 1]
-        return _fm.slot_targets(q_r, om, self.offsets)
+        return _fm.slot_targets(q_r, om, self.offsets_table(ks) if self.shape_changes else self.offsets)
 
     def targets(self, k: int) -> _fm.SlotTargets:
         """Per-robot heading/speed targets and their rates at step k (:class:`formation.SlotTargets`, each (M,)).
@@ -310,18 +356,23 @@ class FormationModel:
         return targets
 
     def formation_error(self, q: np.ndarray, q_r: np.ndarray, neighbor_q: np.ndarray | None = None,
-                        p_r: np.ndarray | None = None, targets=None) -> np.ndarray:
+                        p_r: np.ndarray | None = None, targets=None, k: int | None = None) -> np.ndarray:
         """e_i (corrected eq. 23) for poses q (M, 4) and leader state q_r (4,); see
         :func:`formation_env.formation.formation_error` for ``neighbor_q`` (per-edge received poses),
         ``p_r`` (per-robot received leader positions, (M, 2)) and ``targets`` (the per-robot (theta*, v*) of
-        the same step, required under ``reference_mode == "slot"``)."""
+        the same step, required under ``reference_mode == "slot"``). ``k``: the step of q_r, for the slots in
+        force (:meth:`offsets_at`; None: the formation's own ``offsets``)."""
         targets = self._check_targets(targets, "formation_error")
-        return _fm.formation_error(q, q_r[:2] if p_r is None else p_r, q_r[2], q_r[3], self.offsets,
+        return _fm.formation_error(q, q_r[:2] if p_r is None else p_r, q_r[2], q_r[3], self._slots(k),
                                    self.graph, neighbor_q, targets)
 
-    def slot_errors(self, q: np.ndarray, q_r: np.ndarray) -> np.ndarray:
-        """World-frame slot errors delta_i (M, 2) (spec §6)."""
-        return _fm.slot_errors(q, q_r, self.offsets)
+    def _slots(self, k: int | None) -> np.ndarray:
+        return self.offsets if k is None else self.offsets_at(k)
+
+    def slot_errors(self, q: np.ndarray, q_r: np.ndarray, k: int | None = None) -> np.ndarray:
+        """World-frame slot errors delta_i (M, 2) (spec §6), against the slots in force at step ``k`` (None: the
+        formation's own ``offsets``)."""
+        return _fm.slot_errors(q, q_r, self._slots(k))
 
     @property
     def frame_offsets(self) -> np.ndarray:
@@ -344,11 +395,12 @@ class FormationModel:
         return _fm.error_jacobians(e, u, self.graph, self.dt, self.reference(k)[3])
 
     def pose_from_error(self, e: np.ndarray, neighbor_positions: np.ndarray, q_r: np.ndarray,
-                        targets=None) -> np.ndarray:
+                        targets=None, k: int | None = None) -> np.ndarray:
         """Inverse map (spec §3.3): poses (M, 4) whose error is e, given the positions (M, 2) used for
-        the in-neighbour terms, the leader state q_r (4,) and (``"slot"``) the targets of the same step."""
+        the in-neighbour terms, the leader state q_r (4,), (``"slot"``) the targets of the same step and
+        ``k`` its step for the slots in force (None: the formation's own ``offsets``)."""
         targets = self._check_targets(targets, "pose_from_error")
-        return _fm.pose_from_error(e, neighbor_positions, q_r[:2], q_r[2], q_r[3], self.offsets, self.graph,
+        return _fm.pose_from_error(e, neighbor_positions, q_r[:2], q_r[2], q_r[3], self._slots(k), self.graph,
                                    targets)
 
     def pose_jacobian(self, e: np.ndarray, q_r: np.ndarray, targets=None) -> np.ndarray:

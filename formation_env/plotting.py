@@ -6,6 +6,9 @@
 * :func:`plot_errors`: the formation errors e_x, e_y, e_theta, e_v of every robot over time (Fig. 4).
 * :func:`plot_compare_trajectories`: the paths of several controllers on the same scenario, one panel each.
 
+Under ``formation.transform`` every snapshot also shows the slots in force (hollow squares joined in rank order),
+the snapshots include the moment each change of shape is fully in force, and the error plot shades the changes.
+
 Figures are built on :class:`matplotlib.figure.Figure` with the Agg canvas, never through ``pyplot``, so
 plotting works headless, touches no global backend state and leaks no open figures. matplotlib is
 imported only when a plot is made.
@@ -17,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .formation import slot_positions
 from .metrics import obstacle_distance_series, obstacle_timing, stall_series
 
 __all__ = ["default_snapshot_times", "plot_compare_trajectories", "plot_errors", "plot_trajectories"]
@@ -77,12 +81,16 @@ def _extent(trajs, model, pad: float = 1.0) -> tuple[float, float, float, float]
 
 
 def default_snapshot_times(traj, model, min_gap: float = 3.0) -> list[float]:
-    """t = 0, the moment of closest approach to each obstacle, and the final time (merged if < min_gap apart)."""
+    """t = 0, the moment of closest approach to each obstacle, the moment each change of shape is fully in force,
+    and the final time (merged if < min_gap apart)."""
     times = traj.times
     cand = [0.0]
     if model.constraints.num_obstacles:
         d = obstacle_distance_series(traj, model).min(axis=1)          # (T, K_obs)
         cand += [float(times[k]) for k in np.argmin(d, axis=0)]
+    for w in model.shape_weights[:, :len(times)]:
+        if (w >= 1.0).any():
+            cand.append(float(times[int(np.argmax(w >= 1.0))]))
     cand.append(float(times[-1]))
     out: list[float] = []
     for t in sorted(cand):
@@ -158,6 +166,8 @@ def _draw_paths(ax, traj, model, snapshot_times, legend: bool = True) -> None:
         ax.add_collection(LineCollection(segs, colors="0.25", linewidths=0.6, zorder=3,
                                          label="graph edges (snapshot)" if (legend and n == 0) else None))
         ax.scatter(p[:, 0], p[:, 1], s=14, c=colors, edgecolors="black", linewidths=0.4, zorder=6)
+        if model.shape_changes:
+            _draw_slots_in_force(ax, model, ref[k], k, legend and n == 0)
         ax.scatter(ref[k, 0], ref[k, 1], s=30, marker="*", color="black", zorder=6,
                    label="leader (snapshot)" if (legend and n == 0) else None)
         ax.annotate(f"t = {times[k]:.1f} s", (p[:, 0].mean(), p[:, 1].max()), xytext=(0, 6),
@@ -166,6 +176,16 @@ def _draw_paths(ax, traj, model, snapshot_times, legend: bool = True) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, lw=0.3, alpha=0.5)
+
+
+def _draw_slots_in_force(ax, model, q_r: np.ndarray, k: int, label: bool) -> None:
+    """The slots in force at step k (hollow squares), joined in rank order (forward, then left first)."""
+    d = model.offsets_at(k)
+    slots = slot_positions(q_r[:2], q_r[2], d)
+    order = np.lexsort((np.arange(len(d)), -d[:, 1], -d[:, 0]))
+    ax.plot(slots[order, 0], slots[order, 1], color="0.35", lw=0.5, ls=":", zorder=5)
+    ax.scatter(slots[:, 0], slots[:, 1], s=22, marker="s", facecolors="none", edgecolors="0.2", linewidths=0.6,
+               zorder=5, label="slots in force (snapshot)" if label else None)
 
 
 def plot_trajectories(traj, model, path, title: str | None = None,
@@ -221,10 +241,15 @@ def plot_errors(traj, model, path, title: str | None = None) -> Path:
     labels = (r"$e_x$ [m]", r"$e_y$ [m]", r"$e_\theta$ [rad]", r"$e_v$ [m/s]")
     spans = [(w["t_enter_s"], w["t_clear_s"] if w["t_clear_s"] is not None else float(t[-1]))
              for w in obstacle_timing(traj, model) if w["t_enter_s"] is not None]
+    changing = model.shape_weights[:, :len(t)].max(axis=0) > 0 if model.shape_changes else np.zeros(len(t), bool)
     for c, ax in enumerate(axes):
         for n, (a, b) in enumerate(spans):
             ax.axvspan(a, b, color="0.88", zorder=0, lw=0,
                        label="obstacle avoidance" if (c == 0 and n == 0) else None)
+        if changing.any():
+            ax.fill_between(t[:len(changing)], 0, 1, where=changing, transform=ax.get_xaxis_transform(),
+                            color="#fdd9a0", alpha=0.5, zorder=0, lw=0,
+                            label="change of shape (formation.transform)" if c == 0 else None)
         for i in range(m):
             ax.plot(t, e[:, i, c], color=colors[i], lw=1.0, label=f"robot {i + 1}" if c == 0 else None)
         ax.axhline(0.0, color="black", lw=0.5)

@@ -160,7 +160,8 @@ class FormationRenderer:
         self._labels = [] if self.crowd else [
             self._font_small.render(str(i + 1), True, tuple(int(c) for c in self._dark[i]))
             for i in range(model.num_robots)]
-        self._panel = pg.Surface((286, 100), pg.SRCALPHA)
+        # one more row for the change of shape in force (formation.transform)
+        self._panel = pg.Surface((286, 123 if model.shape_changes else 100), pg.SRCALPHA)
         self._legend = self._make_legend() if legend else None
         self._last_time: float | None = None
         q_r = model.reference(0)
@@ -237,7 +238,7 @@ class FormationRenderer:
                 trail = None
             elif trail.ndim != 3 or trail.shape[1:] != (m, 2):
                 raise ValueError(f"trail must have shape (T, {m}, 2), got {trail.shape}")
-        slots = slot_positions(q_r[:2], q_r[2], model.offsets)
+        slots = slot_positions(q_r[:2], q_r[2], model.offsets_at(world.step))     # the slots in force
         robots_leader = np.vstack([q[:, :2], q_r[None, :2]])
         self._update_camera(robots_leader.mean(axis=0), np.vstack([robots_leader, slots]), float(world.time))
 
@@ -468,7 +469,7 @@ class FormationRenderer:
         """
         q = np.asarray(world.poses, dtype=float)
         cons = self.model.constraints
-        delta = self.model.slot_errors(q, np.asarray(world.reference, dtype=float))
+        delta = self.model.slot_errors(q, np.asarray(world.reference, dtype=float), k=world.step)
         rms = float(np.sqrt(np.mean(np.sum(delta * delta, axis=1))))
         d_rob = self._min_robot_distance(q)
         if cons.num_obstacles:
@@ -491,6 +492,9 @@ class FormationRenderer:
             ("min obstacle clearance", "-" if math.isinf(clear) else f"{clear:.3f} m",
              _WARN if clear < self.scenario.safety.obstacle_margin else _TEXT),
         ]
+        if self.model.shape_changes:
+            w = self.model.shape_weights[:, min(world.step, self.model.shape_weights.shape[1] - 1)]
+            rows.append(("change of shape", f"{100 * float(w.max()):.0f} %" if w.any() else "-", _TEXT))
         panel = self._panel
         panel.fill((255, 255, 255, 215))
         pg.draw.rect(panel, (190, 190, 190, 255), panel.get_rect(), 1)

@@ -40,6 +40,7 @@ __all__ = [
     "Reference",
     "Safety",
     "Scenario",
+    "ShapeChange",
     "ScenarioError",
     "builtin_scenarios",
     "load_scenario",
@@ -335,6 +336,93 @@ class EdgeList(tuple):
         return out
 
 
+SHAPES = ("single_file",)
+"""Named shapes of :class:`ShapeChange` (besides explicit ``offsets``)."""
+MAX_SHAPE_CHANGES = 100
+"""Entries of ``formation.transform``."""
+
+
+@dataclass(frozen=True)
+class ShapeChange:
+    """A change of the formation's shape along the reference, restored after (``formation.transform``).
+
+    The shape is given by name (``shape = "single_file"``) or as explicit ``offsets``; it is fully in force
+    while the leader's arc length s (metres travelled along its planned path from its start) is in
+    [``from_s``, ``to_s``] and blends smoothly from and back to the formation's own offsets over ``blend`` metres
+    of arc length before ``from_s`` and after ``to_s``: d_i(s) = d_i + w(s) (d'_i - d_i) with w the cubic
+    smoothstep 3x^2 - 2x^3 (w and its slope continuous, so the error has no step). Arc length rather than time,
+    so a change is tied to where the obstacle is, whatever the reference speed. A blend may begin before the
+    leader's start (from_s < blend): the episode then starts with the change partly in force.
+
+    ``single_file``: every robot on one file at ``lateral`` (leader frame, left positive), ``spacing`` apart, in
+    the order of the formation's ranks (forward offset descending, then lateral descending, then index), the
+    file centred on the formation's mean forward offset (so no robot moves much more than half the file's
+    length).
+    """
+
+    from_s: float
+    """Arc length of the leader where the shape is fully in force [m], in [0, 1e6]."""
+    to_s: float
+    """Arc length of the leader after which the formation's own shape is restored [m], >= from_s."""
+    shape: str | None = None
+    """A named shape: ``"single_file"``. Exactly one of ``shape`` and ``offsets``."""
+    offsets: tuple[tuple[float, float], ...] | None = None
+    """Explicit slots d'_i (forward, left) [m], one per robot, no two alike. Exactly one of ``shape`` and
+    ``offsets``."""
+    blend: float = 5.0
+    """Arc length over which the shape blends in before ``from_s`` and out after ``to_s`` [m], in (0, 1e6]."""
+    lateral: float = 0.0
+    """``single_file``: the file's lateral offset in the leader frame [m]."""
+    spacing: float = 1.0
+    """``single_file``: distance between consecutive robots of the file [m], at least the scenario's
+    ``safety.robot_constraint_radius``."""
+
+    def __post_init__(self) -> None:
+        _nonneg("from_s", self.from_s)
+        _nonneg("to_s", self.to_s)
+        if self.to_s < self.from_s:
+            _fail("to_s", f"must be >= from_s = {self.from_s:g}, got {self.to_s:g}")
+        _positive("blend", self.blend)
+        _finite("lateral", self.lateral)
+        _positive("spacing", self.spacing)
+        if (self.shape is None) == (self.offsets is None):
+            _fail("shape", "give exactly one of 'shape' (" + ", ".join(map(repr, SHAPES)) + ") and 'offsets'")
+        if self.shape is not None and (not isinstance(self.shape, str) or self.shape not in SHAPES):
+            _fail("shape", f"must be one of {', '.join(map(repr, SHAPES))}, got {_show(self.shape)}")
+        if self.offsets is not None:
+            _items("offsets", self.offsets, MAX_ROBOTS)
+            for i, d in enumerate(self.offsets):
+                _point(f"offsets[{i}]", d, "(forward, left)", _XY)
+
+    @property
+    def start_s(self) -> float:
+        """Arc length where the blend in begins [m]."""
+        return self.from_s - self.blend
+
+    @property
+    def end_s(self) -> float:
+        """Arc length where the blend out ends [m]."""
+        return self.to_s + self.blend
+
+    def target_offsets(self, base: np.ndarray) -> np.ndarray:
+        """The slots d'_i (M, 2) of this shape for a formation whose own slots are ``base`` (M, 2) [m]."""
+        if self.offsets is not None:
+            return np.asarray(self.offsets, dtype=float)
+        m = len(base)
+        rank = np.empty(m, dtype=np.int64)
+        rank[np.lexsort((np.arange(m), -base[:, 1], -base[:, 0]))] = np.arange(m)
+        out = np.empty((m, 2))
+        out[:, 0] = float(np.mean(base[:, 0])) + self.spacing * ((m - 1) / 2 - rank)
+        out[:, 1] = self.lateral
+        return out + 0.0
+
+    def weight(self, s: np.ndarray) -> np.ndarray:
+        """w(s) in [0, 1] of the blend at arc lengths ``s`` (any shape)."""
+        s = np.asarray(s, dtype=float)
+        x = np.clip(np.minimum((s - self.start_s) / self.blend, (self.end_s - s) / self.blend), 0.0, 1.0)
+        return x * x * (3.0 - 2.0 * x)
+
+
 @dataclass(frozen=True)
 class Formation:
     """Formation shape and the directed communication graph.
@@ -362,6 +450,12 @@ class Formation:
     which on a curve differ from the leader's: a rigid formation can only turn with slot targets). None (the
     default) resolves to ``"slot"`` on curved references (``arc`` with yaw_rate != 0, ``waypoints``) and to
     ``"leader"`` on straight ones; see :attr:`Scenario.reference_mode`."""
+    transform: tuple[ShapeChange, ...] = ()
+    """Changes of shape along the reference (:class:`ShapeChange`), at most 100, in arc-length order: each
+    blends in no earlier than the previous one's ``to_s`` and is in force no earlier than the previous one's
+    blend out ends (blends may overlap: over the same interval, with the same ``blend``, the weights sum to 1,
+    a direct change from one shape to the next). Errors, rewards, costs and metrics are measured against the
+    shape in force (``env.model.offsets_at(k)``)."""
 
     def __post_init__(self) -> None:
         if self.reference is not None and (not isinstance(self.reference, str)
@@ -406,6 +500,28 @@ class Formation:
             slot = ds[first[np.argmax(counts > 1)]]
             dup = np.flatnonzero(np.all(ds == slot, axis=1))
             _fail("offsets", f"robot_{dup[0] + 1} and robot_{dup[1] + 1} have the same slot {tuple(slot.tolist())}")
+        self._check_transform(m)
+
+    def _check_transform(self, m: int) -> None:
+        _items("transform", self.transform, MAX_SHAPE_CHANGES)
+        if isinstance(self.transform, list):
+            object.__setattr__(self, "transform", tuple(self.transform))
+        for n, ch in enumerate(self.transform):
+            if not isinstance(ch, ShapeChange):
+                _fail(f"transform[{n}]", f"must be a table {{shape or offsets, from_s, to_s, ...}}, got "
+                                         f"{type(ch).__name__} {_show(ch)}")
+            if ch.offsets is not None:
+                if len(ch.offsets) != m:
+                    _fail(f"transform[{n}].offsets", f"must have {m} entries (one per robot), got {len(ch.offsets)}")
+                d = np.round(np.asarray(ch.offsets, dtype=float), 9)
+                if len(np.unique(d, axis=0)) < m:
+                    _fail(f"transform[{n}].offsets", "two robots have the same slot")
+            prev = self.transform[n - 1] if n else None
+            if prev is not None and (ch.start_s < prev.to_s or ch.from_s < prev.end_s):
+                _fail(f"transform[{n}].from_s", f"{ch.from_s:g} m with blend {ch.blend:g} m overlaps transform[{n - 1}] "
+                                                f"(to_s {prev.to_s:g} m, blend {prev.blend:g} m): a change may blend in "
+                                                "only after the previous one's to_s and be in force only after its "
+                                                "blend out")
 
     def _check_adjacency(self, m: int) -> tuple[np.ndarray, np.ndarray]:
         _items("adjacency", self.adjacency, MAX_DENSE_ROBOTS)
@@ -741,6 +857,11 @@ class Scenario:
         _integer("max_observed_obstacles", self.max_observed_obstacles, 0, MAX_OBSERVED)
         _integer("max_observed_robots", self.max_observed_robots, 0, MAX_OBSERVED)
         m = self.formation.num_robots
+        for n, ch in enumerate(self.formation.transform):
+            if ch.shape == "single_file" and ch.spacing < self.safety.robot_constraint_radius:
+                _fail(f"formation.transform[{n}].spacing", f"must be >= safety.robot_constraint_radius = "
+                      f"{self.safety.robot_constraint_radius:g} m (robots of the file would violate it), "
+                      f"got {ch.spacing:g}")
         if self.initial.kind == "fixed":
             if len(self.initial.poses) != m:
                 _fail("initial.poses", f"must have one pose per robot ({m}), got {len(self.initial.poses)}")
@@ -1205,6 +1326,7 @@ def make_scenario(
     reference: Reference | dict | None = None,
     initial: InitialCondition | dict | None = None,
     formation_reference: str | None = None,
+    transform: Sequence[ShapeChange | dict] = (),
     **overrides: Any,
 ) -> Scenario:
     """A formation of any size: ``columns`` files x ceil(M / columns) rows (spec §2.3).
@@ -1219,6 +1341,8 @@ def make_scenario(
         path_obstacles: (along, lateral, radius) triples [m], placed relative to the reference path: ``along``
             its arc length from the leader's start, ``lateral`` to the left of it (any reference kind).
         formation_reference: ``formation.reference`` (``"slot"``, ``"leader"``; None: by curvature).
+        transform: ``formation.transform``: changes of shape along the reference (:class:`ShapeChange` or dicts
+            of its fields).
         reference: a :class:`Reference` or a dict of its fields (default: straight line from (-8, 1)).
         initial: an :class:`InitialCondition` or dict (default: seeded random start).
         **overrides: any other :class:`Scenario` field (``dt``, ``duration``, ``imperfections``...).
@@ -1251,6 +1375,9 @@ def make_scenario(
     }
     if formation_reference is not None:
         data["formation"]["reference"] = formation_reference
+    if transform:
+        _items("transform", transform, MAX_SHAPE_CHANGES)
+        data["formation"]["transform"] = [_part(f"transform[{n}]", ch, ShapeChange) for n, ch in enumerate(transform)]
     if reference is not None:
         data["reference"] = _part("reference", reference, Reference)
     if initial is not None:

@@ -113,6 +113,9 @@ class FormationVectorEnv(VectorEnv):
             raise ScenarioError("scenario field 'formation.reference': FormationVectorEnv implements the "
                                 f"'leader' reference only, this scenario resolves to {self.model.reference_mode!r}; "
                                 "set formation.reference = 'leader' or use FormationEnv")
+        if self.model.shape_changes:
+            raise ScenarioError("scenario field 'formation.transform': FormationVectorEnv batches a fixed shape "
+                                "only; remove the changes of shape or use FormationEnv")
         if m > _DENSE_MAX:
             raise ScenarioError(f"scenario field 'formation.offsets': FormationVectorEnv handles at most "
                                 f"{_DENSE_MAX} robots, got {m}; use FormationEnv")

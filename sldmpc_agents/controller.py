@@ -107,6 +107,8 @@ class SLDMPC:
         """(M, D) observations (row i: agent ``robot_{i+1}``) -> (M, 2) inputs; the batched form of :meth:`act`,
         the same numbers."""
         obs = observation_array(observations, self.model)
+        if self.model.shape_changes:   # formation.transform: the slots in force this step, from the published plan
+            self.learner._offsets = np.ascontiguousarray(self.model.offsets_at(self._k), dtype=float)
         if self.frozen_fast_path and self.mode == "offline" and self.model.reference_mode != "slot":
             ages = obs[:, self._ages]
             if not (self.config.delay_compensation and ages.any()):
@@ -183,7 +185,7 @@ class SLDMPC:
         nbc[..., 1] += ahead * np.sin(nb[..., 2])
         g = m.graph
         error = m.formation_error(ob.pose, m.reference(k), neighbor_q=nbc[g.edge_dst, self.network.edge_slot],
-                                  p_r=leader, targets=m.targets(k) if m.reference_mode == "slot" else None)
+                                  p_r=leader, targets=m.targets(k) if m.reference_mode == "slot" else None, k=k)
         return error, leader
 
     def stats(self) -> dict:

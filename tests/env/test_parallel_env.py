@@ -17,7 +17,8 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, ren
 import formation_env
 from formation_env import FormationEnv, load_scenario, make_scenario
 
-INFO_KEYS = {"step", "cost", "collision", "obstacle_clearance", "robot_distance", "formation_error", "error"}
+INFO_KEYS = {"step", "cost", "collision", "obstacle_clearance", "robot_distance", "formation_error", "error",
+             "slot_offset"}
 
 SCENARIOS = {
     "paper_sim": lambda: load_scenario("paper_sim"),
@@ -287,6 +288,7 @@ def _check_infos(env, infos):
         assert info["obstacle_clearance"] == pytest.approx(clear[i], abs=1e-12)
         assert info["robot_distance"] == pytest.approx(near[i], abs=1e-12)
         assert info["formation_error"] == pytest.approx(slot[i], abs=1e-12)
+        assert np.array_equal(info["slot_offset"], env.model.offsets_at(env.world.step)[i])
 
 
 def _two_robots_head_on(**kw):
