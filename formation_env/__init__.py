@@ -43,9 +43,9 @@ from .video import save_video
 __all__ = [
     "ENV_ID", "ConstraintSet", "Cost", "Delay", "Formation", "FormationEnv", "FormationModel", "FormationVectorEnv",
     "Graph", "Imperfections", "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle",
-    "RLConfig", "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "ShapeChange", "WorldState", "apf_penalty",
-    "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario", "make_scenario",
-    "parallel_env", "rl_feature_size", "rl_features", "save_video", "wrap_angle",
+    "RLConfig", "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "ShapeChange", "WorldState",
+    "apf_penalty", "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario",
+    "make_scenario", "parallel_env", "rl_feature_size", "rl_features", "save_video", "wrap_angle",
 ]
 
 ENV_ID = "formation_env/Formation-v0"

@@ -518,10 +518,10 @@ class Formation:
                     _fail(f"transform[{n}].offsets", "two robots have the same slot")
             prev = self.transform[n - 1] if n else None
             if prev is not None and (ch.start_s < prev.to_s or ch.from_s < prev.end_s):
-                _fail(f"transform[{n}].from_s", f"{ch.from_s:g} m with blend {ch.blend:g} m overlaps transform[{n - 1}] "
-                                                f"(to_s {prev.to_s:g} m, blend {prev.blend:g} m): a change may blend in "
-                                                "only after the previous one's to_s and be in force only after its "
-                                                "blend out")
+                _fail(f"transform[{n}].from_s",
+                      f"{ch.from_s:g} m with blend {ch.blend:g} m overlaps transform[{n - 1}] (to_s {prev.to_s:g} m, "
+                      f"blend {prev.blend:g} m): a change may blend in only after the previous one's to_s and be in "
+                      "force only after its blend out")
 
     def _check_adjacency(self, m: int) -> tuple[np.ndarray, np.ndarray]:
         _items("adjacency", self.adjacency, MAX_DENSE_ROBOTS)
