@@ -167,3 +167,16 @@ def test_a_tracking_controller_follows_the_single_file_through_a_gate():
         assert k > 0 and abs(py[k, i] - g) < (width - clutter.ONE_ROBOT_GAP_M) / 2
     rigid = run_episode(_gate_scenario(False)[0], "lqr", seed=0, random_start=True)
     assert rigid.metrics["collisions"] > 0
+
+
+def test_a_scenario_file_takes_changes_of_shape(tmp_path):
+    text = (formation_env.scenario.SCENARIO_DIR / "paper_real.toml").read_text()
+    text = text.replace("[reference]", "[[formation.transform]]\nshape = \"single_file\"\nfrom_s = 3.0\nto_s = 4.0\n"
+                                       "blend = 1.5\n\n[reference]")
+    path = tmp_path / "file.toml"
+    path.write_text(text)
+    scn = formation_env.load_scenario(path)
+    assert scn.formation.transform == (ShapeChange(from_s=3.0, to_s=4.0, shape="single_file", blend=1.5),)
+    path.write_text(text.replace("to_s = 4.0", "to_s = 1.0"))
+    with pytest.raises(ScenarioError, match=re.escape("'formation.transform[0].to_s': must be >= from_s = 3")):
+        formation_env.load_scenario(path)
