@@ -172,7 +172,8 @@ class FormationEnv(ParallelEnv):
 
     ## Starting State
 
-    The scenario's ``initial``: fixed poses, or a seeded random draw around the slots with rejection of
+    The scenario's ``initial``: fixed poses, or a seeded random draw around the slots in force at the start
+    (``model.offsets_at(0)``: the formation's own unless a change of shape has begun) with rejection of
     starts closer than ``min_robot_distance`` to another robot or ``min_obstacle_distance`` to an obstacle.
     The leader starts at ``reference.start`` with speed ``reference.speed``.
 
@@ -348,6 +349,7 @@ class FormationEnv(ParallelEnv):
         qr = self._q_r
         c, s = np.cos(qr[2]), np.sin(qr[2])
         obst = self.model.constraints.obstacle_centers
+        start_slots = self.model.offsets_at(0)         # the slots in force at the start (formation.transform)
         out = np.zeros((m, 4))
         # Robots already placed, hashed into square cells at least min_robot_distance wide: a robot closer
         # than that to p lies in p's cell or one of its 8 neighbours, so each check is O(1) instead of O(i)
@@ -360,7 +362,7 @@ class FormationEnv(ParallelEnv):
             for _ in range(ic.max_tries):
                 dx = ic.lag + self._rng.uniform(-ic.lag_spread, ic.lag_spread)
                 dy = self._rng.uniform(-ic.lateral_spread, ic.lateral_spread)
-                d = self.model.offsets[i] + (dx, dy)
+                d = start_slots[i] + (dx, dy)
                 p = qr[:2] + (c * d[0] - s * d[1], s * d[0] + c * d[1])
                 gx, gy = math.floor(p[0] / cell), math.floor(p[1] / cell)
                 if i and d_min > 0:

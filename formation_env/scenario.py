@@ -523,6 +523,17 @@ class Formation:
                       f"blend {prev.blend:g} m): a change may blend in only after the previous one's to_s and be in "
                       "force only after its blend out")
 
+    def start_offsets(self) -> np.ndarray:
+        """The slots in force at the leader's start (arc length 0), (M, 2) [m]: ``offsets`` unless a change of
+        shape of ``transform`` has begun before it (the random start is drawn around these)."""
+        base = np.asarray(self.offsets, dtype=float)
+        out = base.copy()
+        for ch in self.transform:
+            w = float(ch.weight(0.0))
+            if w > 0:
+                out += w * (ch.target_offsets(base) - base)
+        return out
+
     def _check_adjacency(self, m: int) -> tuple[np.ndarray, np.ndarray]:
         _items("adjacency", self.adjacency, MAX_DENSE_ROBOTS)
         for i, row in enumerate(self.adjacency):
@@ -589,7 +600,8 @@ class InitialCondition:
     """Starting state of the followers.
 
     ``kind = "fixed"`` uses ``poses``. ``kind = "random"`` draws, from the reset seed,
-    ``p_i = p_r + R_r (d_i + (lag + U(-lag_spread, lag_spread), U(-lateral_spread, lateral_spread)))``,
+    ``p_i = p_r + R_r (d_i + (lag + U(-lag_spread, lag_spread), U(-lateral_spread, lateral_spread)))`` (d_i the
+    slot in force at the start: :meth:`Formation.start_offsets`),
     ``theta_i = theta_r + U(-heading_spread, heading_spread)``, ``v_i = U(speed_range)``; a robot is redrawn
     while it is closer than ``min_robot_distance`` to one already placed or closer than
     ``min_obstacle_distance`` to an obstacle centre (spec §2.1).
@@ -910,7 +922,7 @@ class Scenario:
         centers = np.array([o.center for o in self.obstacles], dtype=float)
         c, s = math.cos(ref.start[2]), math.sin(ref.start[2])
         rot = np.array([[c, -s], [s, c]])
-        slots = np.asarray(self.formation.offsets, dtype=float) + (ic.lag, 0.0)      # rectangle centres, leader frame
+        slots = self.formation.start_offsets() + (ic.lag, 0.0)      # rectangle centres, leader frame
         mid = np.asarray(ref.start[:2]) + slots @ rot.T
         half = math.hypot(ic.lag_spread, ic.lateral_spread)
         tree = cKDTree(centers)

@@ -180,3 +180,18 @@ def test_a_scenario_file_takes_changes_of_shape(tmp_path):
     path.write_text(text.replace("to_s = 4.0", "to_s = 1.0"))
     with pytest.raises(ScenarioError, match=re.escape("'formation.transform[0].to_s': must be >= from_s = 3")):
         formation_env.load_scenario(path)
+
+
+def test_a_random_start_is_drawn_around_the_slots_in_force():
+    scn = _scn([{**FILE, "from_s": 2.0, "to_s": 15.0, "blend": 4.0}])      # half blended at the start
+    env = formation_env.FormationEnv(scn)
+    start = scn.formation.start_offsets()
+    assert np.allclose(start, env.model.offsets_at(0))
+    assert 0.0 < env.model.shape_weights[0, 0] < 1.0
+    q_r = env.model.reference(0)
+    ic = scn.initial
+    for seed in range(5):
+        env.reset_arrays(seed=seed)
+        rel = env.world.poses[:, :2] - q_r[:2] - start            # heading 0: leader frame = world frame
+        assert (np.abs(rel[:, 0] - ic.lag) <= ic.lag_spread + 1e-12).all()
+        assert (np.abs(rel[:, 1]) <= ic.lateral_spread + 1e-12).all()
