@@ -245,6 +245,8 @@ GATE_LEAD_M = 2.5
 """The single file is fully formed when its front robot is this far before a gate's line [m]."""
 GATE_CLEAR_M = 2.0
 """... and the formation's shape comes back once its last robot is this far past it [m]."""
+GATE_SPACING_M = 1.0
+"""Distance between consecutive robots of the single file [m]."""
 
 
 def gate_transforms(gates: list[tuple[float, float, float]], offsets: np.ndarray) -> list[dict]:
@@ -262,7 +264,7 @@ def gate_transforms(gates: list[tuple[float, float, float]], offsets: np.ndarray
     """
     out: list[dict] = []
     for x, y, _ in gates:
-        ch = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=y)
+        ch = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=y, spacing=GATE_SPACING_M)
         file = ch.target_offsets(offsets)
         fwd = np.concatenate((offsets[:, 0], file[:, 0]))
         blend = max(3.0, 1.5 * float(np.max(np.hypot(*(file - offsets).T))))
@@ -270,6 +272,6 @@ def gate_transforms(gates: list[tuple[float, float, float]], offsets: np.ndarray
         to_s = x - float(fwd.min()) + GATE_CLEAR_M
         if out and (from_s - blend < out[-1]["to_s"] or from_s < out[-1]["to_s"] + out[-1]["blend"]):
             continue
-        out.append({"shape": "single_file", "lateral": round(y, 6), "from_s": round(from_s, 6),
-                    "to_s": round(to_s, 6), "blend": round(blend, 6)})
+        out.append({"shape": "single_file", "lateral": round(y, 6), "spacing": GATE_SPACING_M,
+                    "from_s": round(from_s, 6), "to_s": round(to_s, 6), "blend": round(blend, 6)})
     return out
