@@ -91,7 +91,7 @@ def test_the_wall6_reproducer_is_a_wall_of_the_family():
 
 
 def test_starts_are_clear_and_episodes_long_enough(draws):
-    for d in draws[:40]:
+    for d in draws:
         scn, p = d.scenario, d.params
         env = formation_env.FormationEnv(scn)
         env.reset_arrays(seed=d.params["seed"])
