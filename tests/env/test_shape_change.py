@@ -195,3 +195,31 @@ def test_a_random_start_is_drawn_around_the_slots_in_force():
         rel = env.world.poses[:, :2] - q_r[:2] - start            # heading 0: leader frame = world frame
         assert (np.abs(rel[:, 0] - ic.lag) <= ic.lag_spread + 1e-12).all()
         assert (np.abs(rel[:, 1]) <= ic.lateral_spread + 1e-12).all()
+
+
+def test_the_renderer_draws_and_measures_the_slots_in_force():
+    from formation_env.render import FormationRenderer
+    scn = _at_slots(_scn([{**FILE, "from_s": 0.0, "to_s": 15.0}]))
+    env = formation_env.FormationEnv(scn, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.dtype == np.uint8
+    renderer = FormationRenderer(scn, env.model)
+    assert renderer.stats(env.world)["rms_slot_error"] == pytest.approx(0.0, abs=1e-12)
+    rigid = FormationRenderer(scn.replace(formation={"transform": []}),
+                              formation_env.FormationEnv(scn.replace(formation={"transform": []})).model)
+    assert rigid.stats(env.world)["rms_slot_error"] > 1.0
+    env.close()
+    renderer.close()
+    rigid.close()
+
+
+def test_the_plots_show_the_slots_in_force(tmp_path):
+    from formation_env.plotting import default_snapshot_times, plot_errors, plot_trajectories
+    scn, _ = _gate_scenario(True)
+    ep = run_episode(scn, "lqr", seed=0, random_start=True, steps=300)
+    mdl = formation_env.FormationEnv(scn).model
+    k_full = int(np.argmax(mdl.shape_weights[0] >= 1.0))
+    assert any(abs(t - k_full * scn.dt) < 1e-9 for t in default_snapshot_times(ep.trajectory, mdl))
+    assert plot_trajectories(ep.trajectory, mdl, tmp_path / "t.png").stat().st_size > 0
+    assert plot_errors(ep.trajectory, mdl, tmp_path / "e.png").stat().st_size > 0
