@@ -36,6 +36,7 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
+from .distill import train_distilled
 from .controller import SLDMPC, TRAINING_RADII, VALIDATION_MARGIN, train_offline, training_record
 
 __all__ = ["acceptance_ac12", "acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
@@ -272,10 +273,17 @@ def _reproduce(out: Path, args) -> dict:
             ctrl.save(policy, extra=training_record(ctrl))
             results[f"{key}_training_history"] = ctrl.training_history
             results[f"{key}_validation_history"] = ctrl.validation_history
+            # the distilled policy (issue 25): DAgger on the online learner, about the same number of episodes
+            distilled = out / f"{scn}_distilled.npz"
+            dctrl = train_distilled(scn, iterations=max(1, args.episodes // DISTILL_EPISODES),
+                                    episodes=DISTILL_EPISODES, seed=train_seed, progress=True)
+            dctrl.save(distilled)
+            results[f"{key}_distilled_validation_history"] = dctrl.validation_history
             layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),
                                         args.deploy_seeds)
             groups = [(name, [(scn, s, {}, mode, pol, {"obstacles": obst}, ctl) for s, obst in enumerate(layouts)])
                       for name, mode, pol, ctl in (("trained, frozen", "offline", str(policy), "sldmpc"),
+                                                   (DISTILLED, "offline", str(distilled), "sldmpc"),
                                                    ("trained, shielded", "shielded", str(policy), "sldmpc"),
                                                    ("u0, frozen", "offline", None, "sldmpc"),
                                                    # the numerical optimum's formation error on the same layouts
@@ -347,7 +355,9 @@ def plot_learning(results: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, 4, figsize=(20, 3.8))
     val, ax = axes[1], axes[[0, 2, 3]]
     for i, (key, label) in enumerate((("offline_sim", "paper_sim (8 robots, 60 s)"),
-                                      ("S2", "paper_real (2 robots, 20 s)"))):
+                                      ("S2", "paper_real (2 robots, 20 s)"),
+                                      ("offline_sim_distilled", "paper_sim, distilled (per DAgger iteration)"),
+                                      ("S2_distilled", "paper_real, distilled (per DAgger iteration)"))):
         h = results.get(f"{key}_training_history")
         if h:
             ax[0].plot(np.arange(1, len(h) + 1), h, "o-", color=f"C{i}", label=label)
@@ -382,6 +392,11 @@ def plot_learning(results: dict, path: Path) -> Path:
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path
+
+
+DISTILLED = "distilled, frozen"
+DISTILL_EPISODES = 3
+"""Labelled episodes per DAgger iteration in ``reproduce`` (iterations: ``--episodes`` // 3)."""
 
 
 def _mean(rs: list[dict], key: str = "closed_loop_cost") -> float:
@@ -485,6 +500,28 @@ def _validation_lines(history: list[dict] | None) -> list[str]:
              f"formation misses {first['misses']} -> {last['misses']}."]
 
 
+def _distilled_lines(dep: dict, history: list[dict] | None, args, dmpc_ratio: float = 1.15,
+                     ac12: bool = False) -> list[str]:
+    """The distilled policy's targets on the same layouts (its rows are in the summary table above)."""
+    if DISTILLED not in dep:
+        return []
+    same = {"trained, frozen": dep[DISTILLED], "u0, frozen": dep["u0, frozen"]}
+    if dep.get(DMPC_REFERENCE):
+        same[DMPC_REFERENCE] = dep[DMPC_REFERENCE]
+    rows = deployment_targets(same, dmpc_ratio=dmpc_ratio)
+    if ac12:
+        rows.append(acceptance_ac12(dep[DISTILLED], dep.get(DMPC_REFERENCE)))
+    lines = ["", f"The distilled policy (DAgger on the online learner, {max(1, args.episodes // DISTILL_EPISODES)} "
+             f"iterations of {DISTILL_EPISODES} episodes; [SL-DMPC, the distilled policy](sldmpc.md#the-distilled-policy)) "
+             "on the same layouts:", ""] + _table(rows)
+    if history:
+        first, last = history[0], history[-1]
+        kept = sum(1 for r in history if r.get("iteration", 0) > 0 and r.get("accepted"))
+        lines += ["", f"Its validation: mean validation J_cl {first['cost']:.1f} (u⁰) -> {last['cost']:.1f} "
+                      f"({last['cost'] / first['cost']:.3f}), L̂ scale ×{last.get('gain_scale', 1):g}; {kept} refits kept."]
+    return lines
+
+
 def _write_markdown(path: Path, results: dict, args) -> None:
     lines = ["# SL-DMPC reproduction (spec §7 and the learning targets)", "",
              f"Command: `sldmpc reproduce --out {args.out} --seeds {args.seeds} --ablation-seeds "
@@ -501,12 +538,14 @@ def _write_markdown(path: Path, results: dict, args) -> None:
               "starts with obstacle layouts training never saw", ""]
     lines += _table(deployment_targets(dep)) + [""] + _summary_rows(dep)
     lines += _validation_lines(results.get("offline_sim_validation_history"))
+    lines += _distilled_lines(dep, results.get("offline_sim_distilled_validation_history"), args)
     s2 = results["S2"]
     lines += ["", "## S2 `paper_real`, offline-learned (%d episodes), deployed frozen with delay 0-2 steps, noise, RK4 "
               "plant, %d seeds, unseen obstacle positions" % (args.episodes, args.deploy_seeds), ""]
     lines += _table(deployment_targets(s2, dmpc_ratio=1.3) + [acceptance_ac12(s2["trained, frozen"], s2.get(DMPC_REFERENCE))])
     lines += [""] + _summary_rows(s2)
     lines += _validation_lines(results.get("S2_validation_history"))
+    lines += _distilled_lines(s2, results.get("S2_distilled_validation_history"), args, dmpc_ratio=1.3, ac12=True)
     msgs = results["AC14_messages_per_agent"]
     rel = abs(msgs[128][1] - msgs[32][1]) / msgs[32][1]
     lines += ["", "## AC14: messages", "",
