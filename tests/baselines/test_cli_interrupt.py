@@ -155,11 +155,21 @@ def test_ctrl_c_inside_a_casadi_solve_is_an_interrupt(tmp_path, capsys):
     assert report.read_status(out)["status"] == "interrupted"
 
 
+def _cli_running(command, monkeypatch):
+    """``sldmpc anything`` runs ``command(args)``: the CLI's own error and interrupt handling around a test's code."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("name")
+    parser.set_defaults(func=command)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    return parser
+
+
 def test_ctrl_c_that_a_library_turns_into_another_error_is_still_an_interrupt(tmp_path, capsys, monkeypatch):
     """numpy's structured-array comparison catches a Ctrl-C mid-call and raises "TypeError: Cannot compare
     structured arrays" instead (seen once in CI, inside ``np.unique(axis=0)`` of ``model.lqr``): once SIGINT has
     fired, whatever the command raises is reported as the interruption, and status.json says so."""
-    import argparse
 
     out = tmp_path / "run"
     out.mkdir()
@@ -172,10 +182,7 @@ def test_ctrl_c_that_a_library_turns_into_another_error_is_still_an_interrupt(tm
                 raise TypeError("Cannot compare structured arrays unless they have a common dtype.") from None
         return 0
 
-    parser = argparse.ArgumentParser()
-    parser.add_argument("name")
-    parser.set_defaults(func=command)
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser = _cli_running(command, monkeypatch)
     assert cli.main(["anything"]) == 130
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1] == "sldmpc: interrupted" and "Traceback" not in err
@@ -194,7 +201,6 @@ def test_a_ctrl_c_that_python_drops_still_stops_the_run(monkeypatch, capsys):
     """A KeyboardInterrupt raised inside a weakref callback or ``__del__`` is dropped by Python ("Exception ignored
     in ..."; a sweep ran on after one, in this suite). The episode loop and the backends check the record of the
     Ctrl-C at every step and run, so the command still stops and reports it."""
-    import argparse
 
     from baselines.backends import LocalBackend
     from formation_env import make_scenario, parallel_env
@@ -216,10 +222,7 @@ def test_a_ctrl_c_that_python_drops_still_stops_the_run(monkeypatch, capsys):
         list(LocalBackend(workers=1).map(task, list(range(100))))
         return 0
 
-    parser = argparse.ArgumentParser()
-    parser.add_argument("name")
-    parser.set_defaults(func=command)
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser = _cli_running(command, monkeypatch)
     assert cli.main(["anything"]) == 130
     assert steps == [0, 1]                               # stopped at the next task
     assert capsys.readouterr().err.strip().splitlines()[-1] == "sldmpc: interrupted"
