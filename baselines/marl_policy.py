@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from formation_env.rl import RLConfig, feature_scales, rl_feature_size, rl_features
+from formation_env.rl import RLConfig, agent_features, feature_scales, rl_feature_size
 
 __all__ = ["FEATURES_VERSION", "MARLPolicyController", "load_policy", "save_policy"]
 
@@ -88,9 +88,8 @@ class MARLPolicyController:
         pass
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        agents = [a for a in self.agents if a in observations]
-        feats = rl_features(self.model.observation, np.stack([observations[a] for a in agents]), self.scales,
-                            self.config.obs_clip)
+        agents, feats = agent_features(self.model.observation, observations, self.agents, self.scales,
+                                       self.config.obs_clip)
         x = np.clip((feats - self.mean) / np.sqrt(self.var + 1e-8), -10.0, 10.0)
         with torch.no_grad():
             a = self.actor.mean(torch.as_tensor(x, dtype=torch.float32)).numpy()

@@ -31,7 +31,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from formation_env.rl import RLConfig, feature_scales, rl_features
+from formation_env.rl import RLConfig, agent_features, feature_scales
 
 from .sb3_vec_env import NativeVecEnv
 
@@ -189,9 +189,8 @@ class RLPolicyController:
         pass
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        agents = [a for a in self.agents if a in observations]
-        feats = rl_features(self.model.observation, np.stack([observations[a] for a in agents]), self.scales,
-                            self.config.obs_clip)
+        agents, feats = agent_features(self.model.observation, observations, self.agents, self.scales,
+                                       self.config.obs_clip)
         a, _ = self.policy.predict(feats, deterministic=True)
         u = self.model.saturate(np.clip(np.asarray(a, dtype=float), -1.0, 1.0) * self.model.u_max)
         return dict(zip(agents, u))

@@ -33,7 +33,7 @@ from .env import FormationEnv, real_array
 from .kinematics import wrap_angle
 from .scenario import Scenario
 
-__all__ = ["RLConfig", "RLParallelEnv", "feature_scales", "rl_feature_size", "rl_features"]
+__all__ = ["RLConfig", "RLParallelEnv", "agent_features", "feature_scales", "rl_feature_size", "rl_features"]
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,14 @@ class RLConfig:
 def rl_feature_size(layout) -> int:
     """F, the length of one robot's :func:`rl_features` for an observation layout."""
     return 9 + 5 * layout.max_neighbors + 3 * layout.max_robots + 4 * layout.max_obstacles
+
+
+def agent_features(layout, observations: dict[str, np.ndarray], agents, scales: np.ndarray,
+                   clip: float) -> tuple[list[str], np.ndarray]:
+    """:func:`rl_features` of a PettingZoo observation dict: the agents of ``agents`` that have an observation (in
+    that order) and their (n, F) features — what a policy controller's ``act`` starts from."""
+    present = [a for a in agents if a in observations]
+    return present, rl_features(layout, np.stack([observations[a] for a in present]), scales, clip)
 
 
 def rl_features(layout, obs: np.ndarray, scales: np.ndarray, clip: float) -> np.ndarray:
