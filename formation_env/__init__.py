@@ -12,7 +12,7 @@ Public API (controllers may use these names and nothing else of this package):
   :mod:`formation_env.plotting`, :func:`save_video`, :mod:`formation_env.randomization`,
   :mod:`formation_env.families` (seeded scenario families for sweeps)
 * the RL view and the native vector env: :class:`RLConfig`, :class:`RLParallelEnv`, :func:`rl_features`,
-  :func:`rl_feature_size`, :func:`feature_scales` (:mod:`formation_env.rl`), :class:`FormationVectorEnv`
+  :func:`agent_features`, :func:`rl_feature_size`, :func:`feature_scales` (:mod:`formation_env.rl`), :class:`FormationVectorEnv`
 * the application layer every controller package may use: :mod:`formation_env.registry` (controllers by
   name, entry points), :mod:`formation_env.runner` (one episode), :mod:`formation_env.report` (its files)
 
@@ -34,7 +34,7 @@ from .env import FormationEnv, WorldState
 from .graph import Graph
 from .kinematics import integrate, wrap_angle
 from .model import FormationModel, ObservationBatch, ObservationLayout
-from .rl import RLConfig, RLParallelEnv, feature_scales, rl_feature_size, rl_features
+from .rl import RLConfig, RLParallelEnv, agent_features, feature_scales, rl_feature_size, rl_features
 from .scenario import (Cost, Delay, Formation, Imperfections, InitialCondition, Limits, Obstacle, Reference, Safety,
                        Scenario, ScenarioError, ShapeChange, builtin_scenarios, load_scenario, make_scenario)
 from .vector_env import FormationVectorEnv
@@ -44,7 +44,7 @@ __all__ = [
     "ENV_ID", "ConstraintSet", "Cost", "Delay", "Formation", "FormationEnv", "FormationModel", "FormationVectorEnv",
     "Graph", "Imperfections", "InitialCondition", "Limits", "ObservationBatch", "ObservationLayout", "Obstacle",
     "RLConfig", "RLParallelEnv", "Reference", "Safety", "Scenario", "ScenarioError", "ShapeChange", "WorldState",
-    "apf_penalty", "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario",
+    "agent_features", "apf_penalty", "builtin_scenarios", "env", "feature_scales", "integrate", "ipf_penalty", "load_scenario",
     "make_scenario", "parallel_env", "rl_feature_size", "rl_features", "save_video", "wrap_angle",
 ]
 
