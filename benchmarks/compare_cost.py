@@ -25,6 +25,7 @@ for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ[_v] = "1"
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -54,11 +55,11 @@ def scenario(m: int, steps: int):
 
 def _distilled(env, scn):
     # the published distilled policy's network on u⁰ of this team (at every M: the timing, not where it applies)
-    from sldmpc_agents.distill import PolicyNet, frozen_config, frozen_controller
+    from sldmpc_agents.distill import PolicyNet, frozen_config, frozen_controller, gate_of
     from sldmpc_agents.plugin import PUBLISHED_DISTILLED
     from sldmpc_agents.policy_file import NET_ARRAYS
     with np.load(PUBLISHED_DISTILLED) as z:
-        net = PolicyNet(*(z[k] for k in NET_ARRAYS))
+        net = PolicyNet(*(z[k] for k in NET_ARRAYS), **gate_of(json.loads(str(z["meta"]))))
     return frozen_controller(env.model, frozen_config(), 1.0, net)
 
 

@@ -28,7 +28,7 @@ from .detour import Detour
 from .learner import StepContext, Weights, shifted_error
 from .network import Network
 from .release import NeighborRelease
-from .policy_file import (DENSE_META_MAX, DISTILLED_FORMAT, POLICY_FORMAT, PolicyArchive, PolicyFileError,
+from .policy_file import (DENSE_META_MAX, DISTILLED_FORMATS, POLICY_FORMAT, PolicyArchive, PolicyFileError,
                           config_from_meta)
 
 __all__ = ["SLDMPC", "SLDMPCConfig", "VALIDATION_MARGIN", "random_lane_obstacles", "train_offline",
@@ -253,7 +253,7 @@ class SLDMPC:
         model = env.model
         try:
             with PolicyArchive(path) as archive:
-                if archive.raw_meta().get("format") == DISTILLED_FORMAT:
+                if archive.raw_meta().get("format") in DISTILLED_FORMATS:
                     return cls._load_distilled(archive, model, mode)
                 cfg = config_from_meta(archive.meta(model)["config"])
                 default = cls(model, cfg, mode)         # the weight shapes this env's controller has
@@ -265,7 +265,7 @@ class SLDMPC:
     @classmethod
     def _load_distilled(cls, archive: PolicyArchive, model, mode: Mode) -> "SLDMPC":
         """A distilled policy (:mod:`sldmpc_agents.distill`) on ``model``: u⁰ of ``model`` plus the network."""
-        from .distill import PolicyNet, check_applies, frozen_controller
+        from .distill import PolicyNet, check_applies, frozen_controller, gate_of
         if mode != "offline":
             raise PolicyFileError(f"it is a distilled policy, deployed frozen (mode 'offline'), not {mode!r}: its "
                                   "network is not part of the online learner's or the shield's prediction")
@@ -275,7 +275,7 @@ class SLDMPC:
         except ValueError as err:
             raise PolicyFileError(str(err)) from None
         cfg = config_from_meta(meta["config"])
-        net = PolicyNet(*archive.net_arrays(len(meta["inputs"]), meta["hidden"]))
+        net = PolicyNet(*archive.net_arrays(len(meta["inputs"]), meta["hidden"]), **gate_of(meta))
         ctrl = frozen_controller(model, cfg, float(meta["gain_scale"]), net)
         ctrl.distilled.update(team_size=meta["team_size"], reference_modes=meta["reference_modes"],
                               **({"training": meta["training"]} if "training" in meta else {}))

@@ -38,10 +38,11 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import atomic_paths
 
 from .config import SLDMPCConfig
-from .kernels.policy_net import INPUT_NAMES, NUM_INPUTS, gate, net_forward
+from .kernels.policy_net import GATE_GRADIENT, GATE_MARGIN, INPUT_NAMES, MARGIN_GATE, NUM_INPUTS, V1_INPUTS, gate, \
+    net_forward
 from .policy_file import DISTILLED_FORMAT, NET_ARRAYS
 
-__all__ = ["DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "imitation_loss", "robot_type",
+__all__ = ["DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "gate_of", "imitation_loss", "robot_type",
            "save_distilled", "train_distilled"]
 
 STD_FLOOR = 0.25
@@ -53,7 +54,9 @@ DEFAULT_HIDDEN = 64
 @dataclass
 class PolicyNet:
     """π_θ (see the module docstring): input standardisation ``mean``, ``std`` (D,), hidden layer ``w1`` (D, H),
-    ``b1`` (H,), output layer ``w2`` (H, 2), ``b2`` (2,)."""
+    ``b1`` (H,), output layer ``w2`` (H, 2), ``b2`` (2,); the network reads the first D inputs. ``gate_mode`` and
+    ``gate_bounds`` (s_lo, s_hi): how its gate fades near constraints (:func:`sldmpc_agents.kernels.policy_net.gate`;
+    :data:`GATE_GRADIENT` for a policy of format v1)."""
 
     mean: np.ndarray
     std: np.ndarray
@@ -61,11 +64,24 @@ class PolicyNet:
     b1: np.ndarray
     w2: np.ndarray
     b2: np.ndarray
+    gate_mode: int = GATE_MARGIN
+    gate_bounds: tuple[float, float] = MARGIN_GATE
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The parameters as the deploy kernel takes them (float64, contiguous)."""
         return tuple(np.ascontiguousarray(a, dtype=float) for a in (self.mean, self.std, self.w1, self.b1,
                                                                    self.w2, self.b2))
+
+    def kernel_args(self) -> tuple:
+        """The arguments of :func:`sldmpc_agents.kernels.policy_net.net_forward` after the inputs."""
+        return self.arrays() + (int(self.gate_mode), float(self.gate_bounds[0]), float(self.gate_bounds[1]))
+
+    def gate_values(self, inputs: np.ndarray) -> np.ndarray:
+        """The gate g (N,) at ``inputs`` (N, :data:`NUM_INPUTS`)."""
+        g = np.empty(len(inputs))
+        gate(np.ascontiguousarray(inputs, dtype=float), int(self.gate_mode), float(self.gate_bounds[0]),
+             float(self.gate_bounds[1]), g)
+        return g
 
     def scaled(self, alpha: float) -> "PolicyNet":
         """The same network with its output scaled by ``alpha`` (a partial step toward a refit)."""
@@ -89,18 +105,19 @@ def imitation_loss(net: PolicyNet | None, inputs: np.ndarray, targets: np.ndarra
     (N, D) and the residual ``targets`` (N, 2)."""
     out = np.zeros((len(inputs), 2))
     if net is not None:
-        net_forward(np.ascontiguousarray(inputs, dtype=float), *net.arrays(), out)
+        net_forward(np.ascontiguousarray(inputs, dtype=float), *net.kernel_args(), out)
     return float(np.mean((out - targets) ** 2))
 
 
 def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEFAULT_HIDDEN, seed: int = 0,
                    ridge: float = 1e-2, epochs: int = 300, lr: float = 3e-3, weight_decay: float = 1e-4,
-                   scale: np.ndarray | None = None) -> tuple[PolicyNet, dict]:
+                   scale: np.ndarray | None = None,
+                   gate_bounds: tuple[float, float] = MARGIN_GATE) -> tuple[PolicyNet, dict]:
     """Fit the gated π_θ (g π_θ ≈ ``targets`` (N, 2) at ``inputs`` (N, D), g the kernel's gate): random tanh
     features with the output layer in closed form (ridge ``ridge``), then ``epochs`` full-batch Adam steps on
     both layers (torch, seeded; 0: none). Samples with a closed gate carry no information and are left out.
     ``scale`` (2,): the targets' units (the input limits: acceleration and yaw rate weigh alike); the
-    recorded ``mse`` is in these units.
+    recorded ``mse`` is in these units. ``gate_bounds``: (s_lo, s_hi) of the network's margin gate.
 
     Returns:
         The network and its fit record (``mse`` of the ridge start and of the result, ``samples``).
@@ -109,13 +126,13 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
         raise ValueError(f"inputs must be (N, {NUM_INPUTS}) and targets (N, 2), got {inputs.shape} and "
                          f"{targets.shape}")
     rng = np.random.default_rng(seed)
-    g = np.empty(len(inputs))
-    gate(np.ascontiguousarray(inputs, dtype=float), g)
+    g = replace(PolicyNet.zero(hidden), gate_bounds=tuple(gate_bounds)).gate_values(inputs)
     open_ = g > 0
     unit = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
     inputs, targets, g = inputs[open_], targets[open_] / unit, g[open_, None]
     if len(inputs) == 0:
-        return PolicyNet.zero(hidden), {"samples": 0, "mse_ridge": 0.0, "mse": 0.0}
+        return replace(PolicyNet.zero(hidden), gate_bounds=tuple(gate_bounds)), {"samples": 0, "mse_ridge": 0.0,
+                                                                                   "mse": 0.0}
     mean = inputs.mean(axis=0)
     std = np.maximum(inputs.std(axis=0), STD_FLOOR)
     f = (inputs - mean) / std
@@ -148,8 +165,16 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
                 out = gt * (torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3])
                 mse = float(((out - y) ** 2).mean())
             w1, b1, w2, b2 = (p.detach().numpy().copy() for p in params)
-    net = PolicyNet(mean, std, w1, b1, w2 * unit, b2 * unit)
+    net = PolicyNet(mean, std, w1, b1, w2 * unit, b2 * unit, gate_bounds=tuple(gate_bounds))
     return net, {"samples": int(len(inputs)), "mse_ridge": mse0, "mse": mse}
+
+
+def gate_of(meta: dict) -> dict:
+    """The ``gate_mode`` and ``gate_bounds`` of :class:`PolicyNet` that a distilled policy's ``meta`` records
+    (format v1 has no ``gate``: the gradient gate)."""
+    gate_meta = meta.get("gate") or {"kind": "gradient", "bounds": [0.0, 1.0]}
+    return {"gate_mode": GATE_MARGIN if gate_meta["kind"] == "margin" else GATE_GRADIENT,
+            "gate_bounds": (float(gate_meta["bounds"][0]), float(gate_meta["bounds"][1]))}
 
 
 # ---------------------------------------------------------------------- where a policy applies
@@ -176,9 +201,10 @@ def check_applies(meta: dict, model) -> None:
     if not lo <= model.num_robots <= hi:
         raise ValueError(f"it was trained on teams of {lo}-{hi} robots, this scenario has {model.num_robots} (train on "
                          "a family that covers it, e.g. `sldmpc train --family mixed`)")
-    if list(meta["inputs"]) != list(INPUT_NAMES):
-        missing = [n for n in INPUT_NAMES if n not in meta["inputs"]] or \
-            [n for n in meta["inputs"] if n not in INPUT_NAMES]
+    # a network of format v1, or one re-saved from it, reads the first V1_INPUTS inputs
+    names = INPUT_NAMES[:V1_INPUTS] if len(meta["inputs"]) == V1_INPUTS else INPUT_NAMES
+    if list(meta["inputs"]) != list(names):
+        missing = [n for n in names if n not in meta["inputs"]] or [n for n in meta["inputs"] if n not in names]
         raise ValueError(f"its network inputs {missing} are not this version's (retrain with `sldmpc train`)")
     if model.reference_mode not in meta["reference_modes"]:
         raise ValueError(f"it was trained with reference mode {meta['reference_modes']}, this scenario uses "
@@ -300,7 +326,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
                     episodes: int = 3, seed: int = 0, validation_episodes: int = 6, gain_search: int = 5,
                     hidden: int = DEFAULT_HIDDEN, epochs: int = 500, radius: tuple[float, float] = (0.1, 0.6),
                     validation_margin: float | None = None, workers: int = 1, progress: bool = True,
-                    labels: str = "online"):
+                    labels: str = "online", gate_bounds: tuple[float, float] = MARGIN_GATE,
+                    alphas: tuple[float, ...] = (1.0, 0.5)):
     """Distil the online learner into a frozen policy by DAgger (see the module docstring).
 
     Args:
@@ -316,6 +343,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         workers: processes for the episodes of an iteration and the validation episodes.
         labels: ``"online"``: the online learner's input as it runs (its weights carry over from step to step);
             ``"fresh"``: its input when every step's learning starts from u⁰ (a function of the state alone).
+        gate_bounds: (s_lo, s_hi) of the network's margin gate (:data:`MARGIN_GATE`).
+        alphas: the fractions of a refit tried on validation, in order (the first that does better is kept).
 
     Returns:
         The trained controller (offline mode) on the scenario (on family draw 0 for a family), with
@@ -380,12 +409,12 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
             data_t.append(t)
             train_cost.append(cost)
         cand, fit = fit_policy_net(np.concatenate(data_x), np.concatenate(data_t), hidden=hidden,
-                                   seed=int(rng.integers(2**31)), epochs=epochs, scale=umax)
+                                   seed=int(rng.integers(2**31)), epochs=epochs, scale=umax, gate_bounds=gate_bounds)
         fits.append(fit)
         latest = cand
         record = {"iteration": it + 1, "accepted": False, "alpha": None, "gain_scale": gain_scale,
                   "samples": fit["samples"], "mse": fit["mse"]}
-        for alpha in ((1.0, 0.5) if cases else (1.0,)):
+        for alpha in (alphas if cases else (1.0,)):
             trial = cand if alpha == 1.0 else cand.scaled(alpha)
             score = validate(gain_scale, trial) if cases else best
             record.setdefault("tried", []).append({"alpha": alpha, **score})
@@ -434,9 +463,11 @@ def save_distilled(ctrl, path: str | Path, command: str | None = None) -> Path:
     net = ctrl.learner.policy_net or PolicyNet.zero()
     d = ctrl.distilled
     meta = {"format": DISTILLED_FORMAT, "config": ctrl.config.to_dict(), "robot_type": robot_type(ctrl.model),
-            "team_size": d.get("team_size", [ctrl.model.num_robots] * 2), "inputs": list(INPUT_NAMES),
+            "team_size": d.get("team_size", [ctrl.model.num_robots] * 2), "inputs": list(INPUT_NAMES[:len(net.mean)]),
             "reference_modes": d.get("reference_modes", [ctrl.model.reference_mode]), "gain_scale": d["gain_scale"],
             "hidden": int(net.w1.shape[1]),
+            "gate": {"kind": "margin" if net.gate_mode == GATE_MARGIN else "gradient",
+                     "bounds": [float(b) for b in net.gate_bounds]},
             "command": command, **({"training": d["training"]} if "training" in d else {})}
     arrays = dict(zip(NET_ARRAYS, net.arrays()))
     with atomic_paths(path, path.with_suffix(".json")) as (tmp, tmp_json):

@@ -668,7 +668,8 @@ class TeamLearner:
         u = np.empty((m, 2))
         ff = _ff(ctx, 0)
         pn = self.policy_net
-        net_args = (_NONE1, _NONE1, _NONE3[0], _NONE1, _NONE3[0], _NONE1) if pn is None else pn.arrays()
+        net_args = (_NONE1, _NONE1, _NONE3[0], _NONE1, _NONE3[0], _NONE1, 0, 0.0, 1.0) if pn is None else \
+            pn.kernel_args()
         links = deploy_step(_c(ctx.pose), _c(ctx.error), self._eta, self._nbr, fast, float(net._sensing_radius),
                             min(net.max_partners, m - 1), net.partner_index, *args, self.w.actor, self.w.gain,
                             self.w.obstacle, float(cfg.scale_x), _NONE3[0] if ff is None else _c(ff), ff is not None,

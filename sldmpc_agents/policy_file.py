@@ -28,7 +28,7 @@ import numpy as np
 from .config import SLDMPCConfig
 from .learner import Weights
 
-__all__ = ["DISTILLED_FORMAT", "MAX_META_BYTES", "MAX_POLICY_BYTES", "POLICY_FORMAT", "PolicyArchive", "PolicyFileError",
+__all__ = ["DISTILLED_FORMAT", "DISTILLED_V1", "MAX_META_BYTES", "MAX_POLICY_BYTES", "POLICY_FORMAT", "PolicyArchive", "PolicyFileError",
            "config_from_meta"]
 
 POLICY_FORMAT = "sldmpc-policy-v1"
@@ -46,7 +46,12 @@ OPTIONAL_WEIGHTS = frozenset({"obstacle"})
 NET_ARRAYS = ("net_mean", "net_std", "net_w1", "net_b1", "net_w2", "net_b2")
 """The arrays of a distilled policy file (:mod:`sldmpc_agents.distill`), besides ``meta``."""
 ENTRIES = frozenset(f"{name}.npy" for name in WEIGHT_NAMES + NET_ARRAYS + ("meta",))
-DISTILLED_FORMAT = "sldmpc-distilled-v1"
+DISTILLED_FORMAT = "sldmpc-distilled-v2"
+"""A distilled policy's format: v2 records its gate (``meta["gate"]``: ``kind`` "margin" or "gradient", ``bounds``
+[s_lo, s_hi]) and its network reads the constraint margin too."""
+DISTILLED_V1 = "sldmpc-distilled-v1"
+"""The first distilled format (no ``gate``: the gradient gate; 25 inputs); such files still load."""
+DISTILLED_FORMATS = (DISTILLED_V1, DISTILLED_FORMAT)
 DISTILLED_META = {"format": str, "config": dict, "robot_type": dict, "team_size": list, "inputs": list,
                   "reference_modes": list, "gain_scale": float, "hidden": int}
 """The keys of a distilled policy's ``meta`` and their JSON types."""
@@ -272,6 +277,16 @@ class PolicyArchive:
             raise PolicyFileError(f"its meta 'hidden' must be 1 to {MAX_HIDDEN}, got {meta['hidden']}")
         if not (np.isfinite(meta["gain_scale"]) and meta["gain_scale"] > 0):
             raise PolicyFileError(f"its meta 'gain_scale' must be > 0, got {short(meta['gain_scale'])}")
+        if meta["format"] == DISTILLED_V1:
+            meta = {**meta, "gate": {"kind": "gradient", "bounds": [0.0, 1.0]}}
+        gate = meta.get("gate")
+        if not isinstance(gate, dict) or gate.get("kind") not in ("margin", "gradient"):
+            raise PolicyFileError(f"its meta 'gate' must be {{'kind': 'margin' or 'gradient', 'bounds': [lo, hi]}}, "
+                                  f"got {short(gate)}")
+        b = gate.get("bounds")
+        if not (isinstance(b, list) and len(b) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                            for v in b) and -1.0 <= b[0] < b[1] <= 1.0):
+            raise PolicyFileError(f"its meta gate 'bounds' must be [lo, hi] with -1 <= lo < hi <= 1, got {short(b)}")
         return meta
 
     def net_arrays(self, inputs: int, hidden: int) -> list[np.ndarray]:

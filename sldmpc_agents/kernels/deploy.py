@@ -27,8 +27,8 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
                 heading_pose: bool, actor: np.ndarray, gain: np.ndarray, obstacle: np.ndarray, scale_x: float,
                 ff: np.ndarray, use_ff: bool, umax: np.ndarray, dt: float, pinning: np.ndarray, use_net: bool,
                 net_mean: np.ndarray, net_std: np.ndarray, net_w1: np.ndarray, net_b1: np.ndarray,
-                net_w2: np.ndarray, net_b2: np.ndarray, record: bool, inputs: np.ndarray, base: np.ndarray,
-                u: np.ndarray) -> int:
+                net_w2: np.ndarray, net_b2: np.ndarray, gate_mode: int, gate_lo: float, gate_hi: float,
+                record: bool, inputs: np.ndarray, base: np.ndarray, u: np.ndarray) -> int:
     """Every robot's deployed input ``u`` (M, 2), written in place.
 
     Args:
@@ -39,7 +39,8 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
         oc ... heading_pose: the barrier's data (:func:`sldmpc_agents.kernels.barrier.stage_barrier`).
         actor, gain, obstacle, scale_x: the frozen policy; ff (M, 2) the slot feedforward (``use_ff``).
         umax: (2,) input limits; dt: Δt [s]. pinning: (M,) s_i.
-        use_net, net_*: add the distilled network π_θ (:func:`sldmpc_agents.kernels.policy_net.net_forward`).
+        use_net, net_*, gate_*: add the distilled network π_θ, gated
+            (:func:`sldmpc_agents.kernels.policy_net.net_forward`).
         record: also write the network inputs into ``inputs`` (M, D) and the input without the network into
             ``base`` (M, 2) (what distillation regresses on).
 
@@ -74,14 +75,14 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
                 none, np.zeros(1, dtype=np.bool_), none, ff, use_ff, umax, dt, pose, u, pre, sig)
     if use_net or record:
         f = inputs if record else np.empty((m, NUM_INPUTS))
-        policy_inputs(error, pose, neighbor_index, grad_x, features, pinning, eta, scale_x, f)
+        policy_inputs(error, pose, neighbor_index, grad_x, features, pinning, eta, min_s, scale_x, f)
         for i in range(m):           # the network corrects the input u⁰ applies (bounded: well-posed targets)
             for a in range(2):
                 pre[i, a] = u[i, a]
         if record:
             base[:, :] = pre
         if use_net:
-            net_forward(f, net_mean, net_std, net_w1, net_b1, net_w2, net_b2, pre)
+            net_forward(f, net_mean, net_std, net_w1, net_b1, net_w2, net_b2, gate_mode, gate_lo, gate_hi, pre)
             for i in range(m):
                 for a in range(2):
                     u[i, a] = min(max(pre[i, a], -umax[a]), umax[a])

@@ -13,7 +13,7 @@ from formation_env.evaluation import rollout
 from sldmpc_agents import distill
 from sldmpc_agents.controller import SLDMPC
 from sldmpc_agents.distill import PolicyNet, frozen_config, frozen_controller
-from sldmpc_agents.kernels.policy_net import GATE_GAIN, NUM_INPUTS, net_forward
+from sldmpc_agents.kernels.policy_net import GATE_GAIN, GATE_GRADIENT, MARGIN_GATE, NUM_INPUTS, V1_INPUTS, net_forward
 
 
 def _net(seed: int = 0, hidden: int = 6, scale: float = 0.3) -> PolicyNet:
@@ -23,18 +23,29 @@ def _net(seed: int = 0, hidden: int = 6, scale: float = 0.3) -> PolicyNet:
                      scale * rng.normal(0, 1, (hidden, 2)), scale * rng.normal(0, 1, 2))
 
 
-def test_network_kernel_equals_numpy_reference():
+@pytest.mark.parametrize("v1", [False, True])
+def test_network_kernel_equals_numpy_reference(v1):
     net = _net()
     rng = np.random.default_rng(1)
     x = rng.normal(0, 1, (7, NUM_INPUTS))
     x[:, (8, 13)] = np.abs(x[:, (8, 13)]) * [[0.0], [0.01], [0.05], [0.2], [1.0], [0.0], [0.03]]
     x[:, 18:22] = np.tanh(x[:, 18:22]) * (np.arange(7) % 2)[:, None]     # some robots with ∇B = 0
+    x[:, 25] = [0.5, 0.05, 0.15, 0.2, 0.35, 1.0, -0.2]                    # margins: closed, fading, open
+    lo, hi = MARGIN_GATE
+    near = np.minimum(1.0, GATE_GAIN * (x[:, 8] + x[:, 13]))
+    if v1:      # a format-v1 network: the first 25 inputs, the gate faded by the barrier gradient
+        net = PolicyNet(net.mean[:V1_INPUTS], net.std[:V1_INPUTS], net.w1[:V1_INPUTS], net.b1, net.w2, net.b2,
+                        gate_mode=GATE_GRADIENT)
+        g = near * (1.0 - np.abs(x[:, 18:22]).max(axis=1))
+    else:
+        g = near * np.clip((x[:, 25] - lo) / (hi - lo), 0.0, 1.0)
+    d = len(net.mean)
     out = np.full((7, 2), 0.5)
-    net_forward(x, *net.arrays(), out)
-    g = np.minimum(1.0, GATE_GAIN * (x[:, 8] + x[:, 13])) * (1.0 - np.abs(x[:, 18:22]).max(axis=1))
-    ref = 0.5 + g[:, None] * (np.tanh(((x - net.mean) / net.std) @ net.w1 + net.b1) @ net.w2 + net.b2)
+    net_forward(x, *net.kernel_args(), out)
+    ref = 0.5 + g[:, None] * (np.tanh(((x[:, :d] - net.mean) / net.std) @ net.w1 + net.b1) @ net.w2 + net.b2)
     np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
     assert np.array_equal(out[[0, 5]], np.full((2, 2), 0.5))      # closed gate: exactly u⁰'s input
+    np.testing.assert_allclose(net.gate_values(x), g, atol=1e-15)
 
 
 def test_deployed_step_adds_the_gated_network_to_u0():
@@ -48,7 +59,7 @@ def test_deployed_step_adds_the_gated_network_to_u0():
         u0 = base.act_arrays(obs)
         u = with_net.act_arrays(obs)
         add = np.zeros((env.model.num_robots, 2))
-        net_forward(base.learner.last_inputs, *net.arrays(), add)
+        net_forward(base.learner.last_inputs, *net.kernel_args(), add)
         want = np.clip(base.learner.last_base + add, -env.model.u_max, env.model.u_max)
         np.testing.assert_allclose(u, want, atol=1e-12)
         np.testing.assert_allclose(u0, np.clip(base.learner.last_base, -env.model.u_max, env.model.u_max))
@@ -107,7 +118,8 @@ def test_policy_file_round_trip_on_another_team_and_refusals(tmp_path):
     ctrl.distilled["team_size"] = [2, 16]
     path = ctrl.save(tmp_path / "d.npz")
     meta = json.loads(path.with_suffix(".json").read_text())
-    assert meta["format"] == "sldmpc-distilled-v1" and meta["gain_scale"] == 0.5
+    assert meta["format"] == "sldmpc-distilled-v2" and meta["gain_scale"] == 0.5
+    assert meta["gate"] == {"kind": "margin", "bounds": list(MARGIN_GATE)}
     loaded = SLDMPC.load(path, env)
     obs, _ = env.reset_arrays(seed=1)
     np.testing.assert_array_equal(loaded.act_arrays(obs), ctrl.act_arrays(obs))
@@ -128,13 +140,36 @@ def test_policy_file_round_trip_on_another_team_and_refusals(tmp_path):
     with pytest.raises(ValueError, match=r"trained for robots with u_max \[9.0, 9.0\].*another robot type"):
         SLDMPC.load(bad, env)
     meta["robot_type"] = json.loads(path.with_suffix(".json").read_text())["robot_type"]
-    meta["inputs"] = meta["inputs"][:-1]
+    meta["inputs"] = meta["inputs"][:24] + meta["inputs"][25:]
     with np.load(path) as z:
         np.savez(bad, **{k: z[k] for k in z.files if k != "meta"}, meta=np.array(json.dumps(meta)))
     with pytest.raises(ValueError, match=r"network inputs \['eta'\] are not this version's"):
         SLDMPC.load(bad, env)
     with pytest.raises(ValueError, match="dt 0.05, this scenario's have 0.1"):
         SLDMPC.load(path, formation_env.parallel_env("paper_real", duration=1.0))
+
+
+def test_format_v1_distilled_files_still_load_with_their_gradient_gate(tmp_path):
+    env = formation_env.parallel_env("paper_real", duration=2.0, obstacles=[(2.0, 0.0, 0.4)])
+    n = _net(scale=0.5)
+    net = PolicyNet(n.mean[:V1_INPUTS], n.std[:V1_INPUTS], n.w1[:V1_INPUTS], n.b1, n.w2, n.b2,
+                    gate_mode=GATE_GRADIENT)
+    ctrl = frozen_controller(env.model, frozen_config(), 1.0, net)
+    path = ctrl.save(tmp_path / "v1.npz")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["gate"]["kind"] == "gradient" and len(meta["inputs"]) == V1_INPUTS
+    del meta["gate"]                    # what a file of format v1 holds
+    meta["format"] = "sldmpc-distilled-v1"
+    old = tmp_path / "old.npz"
+    with np.load(path) as z:
+        np.savez(old, **{k: z[k] for k in z.files if k != "meta"}, meta=np.array(json.dumps(meta)))
+    loaded = SLDMPC.load(old, env)
+    assert loaded.learner.policy_net.gate_mode == GATE_GRADIENT
+    obs, _ = env.reset_arrays(seed=0)
+    for _ in range(20):
+        u = loaded.act_arrays(obs)
+        np.testing.assert_array_equal(u, ctrl.act_arrays(obs))
+        obs = env.step_arrays(u)[0]
 
 
 def test_old_linear_policy_files_still_load(tmp_path):
@@ -164,7 +199,7 @@ def test_cli_train_dagger_on_a_family_writes_a_distilled_policy(tmp_path, monkey
                      "--out", str(out)]) == 0
     assert calls == [(None, "mixed", 3, 2, 2)]
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["format"] == "sldmpc-distilled-v1" and meta["command"].startswith("sldmpc train --family mixed")
+    assert meta["format"] == "sldmpc-distilled-v2" and meta["command"].startswith("sldmpc train --family mixed")
     for argv, needle in ((["train", "--out", str(out)], "one of --scenario"),
                          (["train", "--family", "mixed", "--method", "descent", "--out", str(out)], "not on a family")):
         assert cli.main(argv) == 2
