@@ -577,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="dagger (default): distil the online learner into the network policy; descent: the "
                             "paper's linear policy by the per-step gradient")
     train.add_argument("--episodes", type=_count(1, limits.MAX_EPISODES), default=None,
-                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 24 for dagger, 20 for "
+                       help=f"training episodes, 1 to {limits.MAX_EPISODES:,} (default 48 for dagger, 20 for "
                             "descent)")
     train.add_argument("--iterations", type=_count(1, 100), default=8,
                        help="with --method dagger: DAgger iterations the episodes are split over (default 8)")

@@ -26,8 +26,12 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="paper_sim", choices=("paper_sim", "paper_real"))
     ap.add_argument("--reference", default=None, help="a `sldmpc reproduce` results.json with DMPC's runs")
     ap.add_argument("--layouts", type=int, default=10)
+    ap.add_argument("--layout-seed", type=int, default=2024,
+                    help="generator seed of the layouts (2024: reproduce's; another to compare policies on layouts "
+                         "no target is read on)")
+    ap.add_argument("--first-seed", type=int, default=0, help="reset seed of the first random start")
     args = ap.parse_args(argv)
-    layouts = _unseen_obstacles(formation_env.parallel_env(args.scenario).model, np.random.default_rng(2024),
+    layouts = _unseen_obstacles(formation_env.parallel_env(args.scenario).model, np.random.default_rng(args.layout_seed),
                                 args.layouts)
     dmpc = None
     if args.reference:
@@ -38,7 +42,7 @@ def main(argv=None) -> int:
     print("| layout | collisions | violations | final ε_p [m] | J_cl | J_cl DMPC | ratio |")
     print("|---|---|---|---|---|---|---|")
     for s, obst in enumerate(layouts):
-        met = run_episode(args.scenario, s, {}, "offline", args.policy, {"obstacles": obst})
+        met = run_episode(args.scenario, args.first_seed + s, {}, "offline", args.policy, {"obstacles": obst})
         j = met["closed_loop_cost"]
         jd = dmpc[s] if dmpc else float("nan")
         rows.append((met["collisions"], met["constraint_violations"], met["final_formation_error_m"], j, jd))

@@ -439,10 +439,12 @@ def train_offline(scenario, episodes: int = 20, *, seed: int = 0, config: SLDMPC
     return ctrl
 
 
-def _validation_episode(job: tuple, ctrl: SLDMPC | None = None) -> tuple[float, int, int]:
+def _validation_episode(job: tuple, ctrl: SLDMPC | None = None, robot_margin: float | None = None
+                        ) -> tuple[float, int, int]:
     """One validation episode of :func:`train_offline`, frozen and without the guard: (J_cl, violating 0/1,
     missing the formation 0/1). ``job`` = (scenario, overrides, obstacles, reset seed, config, weights, margin);
-    ``ctrl``: a controller to reuse (its weights already set), else one is built (a worker process)."""
+    ``ctrl``: a controller to reuse (its weights already set), else one is built (a worker process);
+    ``robot_margin`` [m]: how close two robots may come to their constraint radius (default: ``margin``)."""
     base, held, obst, reset_seed, config, w, margin = job
     env = formation_env.parallel_env(base, **held, **({} if obst is None else {"obstacles": obst}))
     if ctrl is None:
@@ -453,7 +455,8 @@ def _validation_episode(job: tuple, ctrl: SLDMPC | None = None) -> tuple[float, 
     cons = env.model.constraints
     close = [o["min_distance_m"] is not None and o["min_distance_m"] < r + margin
              for o, r in zip(met["obstacles"], cons.obstacle_constraint_radii)]
-    close.append(met["min_robot_distance_m"] < cons.robot_constraint_radius + margin)
+    close.append(met["min_robot_distance_m"] < cons.robot_constraint_radius +
+                 (margin if robot_margin is None else robot_margin))
     violating = max(met["constraint_violations"], int(any(close)))
     return met["closed_loop_cost"], violating, int(not met["final_formation_error_m"] <= 0.10)
 

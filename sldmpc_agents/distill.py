@@ -38,17 +38,22 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import atomic_paths
 
 from .config import SLDMPCConfig
-from .kernels.policy_net import GATE_GRADIENT, GATE_MARGIN, INPUT_NAMES, MARGIN_GATE, NUM_INPUTS, V1_INPUTS, gate, \
+from .kernels.policy_net import GATE_KINDS, GATE_MARGIN, INPUT_NAMES, MARGIN_GATE, NUM_INPUTS, V1_INPUTS, gate, \
     net_forward
 from .policy_file import DISTILLED_FORMAT, NET_ARRAYS
 
-__all__ = ["DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "gate_of", "imitation_loss", "robot_type",
+__all__ = ["DAGGER_EPISODES", "DAGGER_ITERATIONS", "DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "gate_of", "imitation_loss", "robot_type",
            "save_distilled", "train_distilled"]
 
 STD_FLOOR = 0.25
 """Smallest input scale of the standardisation: an input constant in training (a pinning flag on one team)
 must not be magnified where it varies."""
 DEFAULT_HIDDEN = 64
+DAGGER_ITERATIONS = 8
+"""DAgger iterations of ``sldmpc train`` and ``sldmpc reproduce``."""
+DAGGER_EPISODES = 6
+"""Labelled episodes per DAgger iteration of ``sldmpc train`` and ``sldmpc reproduce`` (3 per iteration gave a
+policy 2.5% costlier on held-out layouts: docs/sldmpc.md, "Where the frozen policy lost")."""
 
 
 @dataclass
@@ -113,9 +118,10 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
                    ridge: float = 1e-2, epochs: int = 300, lr: float = 3e-3, weight_decay: float = 1e-4,
                    scale: np.ndarray | None = None,
                    gate_bounds: tuple[float, float] = MARGIN_GATE) -> tuple[PolicyNet, dict]:
-    """Fit the gated π_θ (g π_θ ≈ ``targets`` (N, 2) at ``inputs`` (N, D), g the kernel's gate): random tanh
-    features with the output layer in closed form (ridge ``ridge``), then ``epochs`` full-batch Adam steps on
-    both layers (torch, seeded; 0: none). Samples with a closed gate carry no information and are left out.
+    """Fit π_θ (π_θ ≈ ``targets`` (N, 2) at ``inputs`` (N, D) where the gate g is open; deployed, g π_θ is
+    applied): random tanh features with the output layer in closed form (ridge ``ridge``), then ``epochs``
+    full-batch Adam steps on both layers (torch, seeded; 0: none). Samples with a closed gate carry no
+    information and are left out.
     ``scale`` (2,): the targets' units (the input limits: acceleration and yaw rate weigh alike); the
     recorded ``mse`` is in these units. ``gate_bounds``: (s_lo, s_hi) of the network's margin gate.
 
@@ -129,7 +135,9 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
     g = replace(PolicyNet.zero(hidden), gate_bounds=tuple(gate_bounds)).gate_values(inputs)
     open_ = g > 0
     unit = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
-    inputs, targets, g = inputs[open_], targets[open_] / unit, g[open_, None]
+    # π_θ itself is fitted to the targets, not g π_θ: where the gate fades, the applied correction is the fraction g
+    # of the target (conservative), rather than a network inflated by 1/g that overshoots where g grows
+    inputs, targets = inputs[open_], targets[open_] / unit
     if len(inputs) == 0:
         return replace(PolicyNet.zero(hidden), gate_bounds=tuple(gate_bounds)), {"samples": 0, "mse_ridge": 0.0,
                                                                                    "mse": 0.0}
@@ -139,7 +147,7 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
     w1 = rng.normal(0.0, 1.0 / np.sqrt(NUM_INPUTS), (NUM_INPUTS, hidden))
     b1 = rng.uniform(-1.0, 1.0, hidden)
     h = np.tanh(f @ w1 + b1)
-    ha = g * np.concatenate((h, np.ones((len(h), 1))), axis=1)
+    ha = np.concatenate((h, np.ones((len(h), 1))), axis=1)
     reg = ridge * len(h) * np.eye(hidden + 1)
     reg[-1, -1] = 0.0
     sol = np.linalg.solve(ha.T @ ha + reg, ha.T @ targets)
@@ -153,19 +161,18 @@ def fit_policy_net(inputs: np.ndarray, targets: np.ndarray, *, hidden: int = DEF
             params = [torch.tensor(a, dtype=torch.float64, requires_grad=True) for a in (w1, b1, w2, b2)]
             x = torch.tensor(f, dtype=torch.float64)
             y = torch.tensor(targets, dtype=torch.float64)
-            gt = torch.tensor(g, dtype=torch.float64)
             opt = torch.optim.Adam(params, lr=lr)
             for _ in range(epochs):
                 opt.zero_grad()
-                out = gt * (torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3])
+                out = torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3]
                 loss = ((out - y) ** 2).mean() + weight_decay * (params[0] ** 2).mean()
                 loss.backward()
                 opt.step()
             with torch.no_grad():
-                out = gt * (torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3])
+                out = torch.tanh(x @ params[0] + params[1]) @ params[2] + params[3]
                 mse = float(((out - y) ** 2).mean())
             w1, b1, w2, b2 = (p.detach().numpy().copy() for p in params)
-    net = PolicyNet(mean, std, w1, b1, w2 * unit, b2 * unit, gate_bounds=tuple(gate_bounds))
+    net = PolicyNet(mean, std, w1, b1, w2 * unit, b2 * unit, GATE_MARGIN, tuple(gate_bounds))
     return net, {"samples": int(len(inputs)), "mse_ridge": mse0, "mse": mse}
 
 
@@ -173,7 +180,7 @@ def gate_of(meta: dict) -> dict:
     """The ``gate_mode`` and ``gate_bounds`` of :class:`PolicyNet` that a distilled policy's ``meta`` records
     (format v1 has no ``gate``: the gradient gate)."""
     gate_meta = meta.get("gate") or {"kind": "gradient", "bounds": [0.0, 1.0]}
-    return {"gate_mode": GATE_MARGIN if gate_meta["kind"] == "margin" else GATE_GRADIENT,
+    return {"gate_mode": GATE_KINDS.index(gate_meta["kind"]),
             "gate_bounds": (float(gate_meta["bounds"][0]), float(gate_meta["bounds"][1]))}
 
 
@@ -316,18 +323,27 @@ def _label_episode(job) -> tuple[np.ndarray, np.ndarray, float]:
 
 def _validate_one(job) -> tuple[float, int, int]:
     from .controller import _validation_episode
-    ep, config, gain_scale, net, margin = job
+    ep, config, gain_scale, net, margin, guard_margin = job
     env = formation_env.parallel_env(ep.scenario)
     ctrl = frozen_controller(env.model, config, gain_scale, net)
-    return _validation_episode((ep.scenario, {}, None, ep.seed, config, None, margin), ctrl)
+    robots = guard_robot_margin(env.model, config) if guard_margin else None
+    return _validation_episode((ep.scenario, {}, None, ep.seed, config, None, margin), ctrl, robots)
+
+
+def guard_robot_margin(model, config: SLDMPCConfig) -> float:
+    """[m] How far beyond the robots' constraint radius r_c the online learner's guard keeps two robots (its
+    buffer on the normalised margin, ``SLDMPCConfig.guard_robot_buffer``: 0.08 m with the default radii)."""
+    cons = model.constraints
+    r, rho = float(cons.robot_constraint_radius), float(cons.robot_activation_radius)
+    return float(np.sqrt(r * r + config.guard_robot_buffer * (rho * rho - r * r)) - r)
 
 
 def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = None, iterations: int = 4,
                     episodes: int = 3, seed: int = 0, validation_episodes: int = 6, gain_search: int = 5,
                     hidden: int = DEFAULT_HIDDEN, epochs: int = 500, radius: tuple[float, float] = (0.1, 0.6),
                     validation_margin: float | None = None, workers: int = 1, progress: bool = True,
-                    labels: str = "online", gate_bounds: tuple[float, float] = MARGIN_GATE,
-                    alphas: tuple[float, ...] = (1.0, 0.5)):
+                    labels: str = "online", robot_margin: str = "guard", gate_bounds: tuple[float, float] = MARGIN_GATE,
+                    alphas: tuple[float, ...] = (1.0, 0.5, 0.25)):
     """Distil the online learner into a frozen policy by DAgger (see the module docstring).
 
     Args:
@@ -351,6 +367,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         ``training_record`` (command-independent record: data size, validation history, timings).
     """
     from .controller import VALIDATION_MARGIN
+    if robot_margin not in ("guard", "margin"):
+        raise ValueError(f"robot_margin must be 'guard' or 'margin', got {robot_margin!r}")
     if labels not in ("online", "fresh"):
         raise ValueError(f"labels must be 'online' or 'fresh', got {labels!r}")
     if iterations < 1 or episodes < 1:
@@ -368,7 +386,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
     pmap = map if pool is None else pool.map
 
     def validate(gain_scale: float, net: PolicyNet | None) -> dict:
-        scores = list(pmap(_validate_one, [(c, config, gain_scale, net, margin) for c in cases]))
+        scores = list(pmap(_validate_one, [(c, config, gain_scale, net, margin, robot_margin == "guard")
+                                           for c in cases]))
         cost = float(np.mean([c for c, _, _ in scores])) if scores else 0.0
         return {"violations": int(sum(v for _, v, _ in scores)), "misses": int(sum(x for _, _, x in scores)),
                 "cost": cost if np.isfinite(cost) else float("inf")}
@@ -466,7 +485,7 @@ def save_distilled(ctrl, path: str | Path, command: str | None = None) -> Path:
             "team_size": d.get("team_size", [ctrl.model.num_robots] * 2), "inputs": list(INPUT_NAMES[:len(net.mean)]),
             "reference_modes": d.get("reference_modes", [ctrl.model.reference_mode]), "gain_scale": d["gain_scale"],
             "hidden": int(net.w1.shape[1]),
-            "gate": {"kind": "margin" if net.gate_mode == GATE_MARGIN else "gradient",
+            "gate": {"kind": GATE_KINDS[net.gate_mode],
                      "bounds": [float(b) for b in net.gate_bounds]},
             "command": command, **({"training": d["training"]} if "training" in d else {})}
     arrays = dict(zip(NET_ARRAYS, net.arrays()))

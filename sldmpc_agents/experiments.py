@@ -36,7 +36,7 @@ from formation_env.randomization import random_lane_obstacles
 from formation_env.report import RunStatus, atomic_write, write_json, write_text
 from formation_env.runner import run_episode as _run_registered
 
-from .distill import train_distilled
+from .distill import DAGGER_EPISODES, DAGGER_ITERATIONS, train_distilled
 from .controller import SLDMPC, TRAINING_RADII, VALIDATION_MARGIN, train_offline, training_record
 
 __all__ = ["acceptance_ac12", "acceptance_s1", "deployment_targets", "learning_targets", "main", "plot_learning", "reproduce",
@@ -273,10 +273,10 @@ def _reproduce(out: Path, args) -> dict:
             ctrl.save(policy, extra=training_record(ctrl))
             results[f"{key}_training_history"] = ctrl.training_history
             results[f"{key}_validation_history"] = ctrl.validation_history
-            # the distilled policy (issue 25): DAgger on the online learner, about the same number of episodes
+            # the distilled policy (issue 25): DAgger on the online learner, as `sldmpc train` trains it
             distilled = out / f"{scn}_distilled.npz"
-            dctrl = train_distilled(scn, iterations=max(1, args.episodes // DISTILL_EPISODES),
-                                    episodes=DISTILL_EPISODES, seed=train_seed, progress=True)
+            dctrl = train_distilled(scn, iterations=DAGGER_ITERATIONS, episodes=DAGGER_EPISODES, seed=train_seed,
+                                    progress=True)
             dctrl.save(distilled)
             results[f"{key}_distilled_validation_history"] = dctrl.validation_history
             layouts = _unseen_obstacles(formation_env.parallel_env(scn).model, np.random.default_rng(2024),
@@ -395,8 +395,6 @@ def plot_learning(results: dict, path: Path) -> Path:
 
 
 DISTILLED = "distilled, frozen"
-DISTILL_EPISODES = 3
-"""Labelled episodes per DAgger iteration in ``reproduce`` (iterations: ``--episodes`` // 3)."""
 
 
 def _mean(rs: list[dict], key: str = "closed_loop_cost") -> float:
@@ -511,8 +509,8 @@ def _distilled_lines(dep: dict, history: list[dict] | None, args, dmpc_ratio: fl
     rows = deployment_targets(same, dmpc_ratio=dmpc_ratio)
     if ac12:
         rows.append(acceptance_ac12(dep[DISTILLED], dep.get(DMPC_REFERENCE)))
-    lines = ["", f"The distilled policy (DAgger on the online learner, {max(1, args.episodes // DISTILL_EPISODES)} "
-             f"iterations of {DISTILL_EPISODES} episodes; [SL-DMPC, the distilled policy](sldmpc.md#the-distilled-policy)) "
+    lines = ["", f"The distilled policy (DAgger on the online learner, {DAGGER_ITERATIONS} "
+             f"iterations of {DAGGER_EPISODES} episodes; [SL-DMPC, the distilled policy](sldmpc.md#the-distilled-policy)) "
              "on the same layouts:", ""] + _table(rows)
     if history:
         first, last = history[0], history[-1]

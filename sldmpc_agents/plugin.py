@@ -73,12 +73,12 @@ def _own_header(policy: Path, header: Path) -> bool:
 
 def train_sldmpc(scenario, out: Path, *, episodes: int | None = None, seed: int = 0, force: bool = False,
                  progress: bool = True, validation_episodes: int = 6, gain_search: int = 5,
-                 workers: int = 1, method: str = "dagger", family: str | None = None, iterations: int = 8,
+                 workers: int = 1, method: str = "dagger", family: str | None = None, iterations: int | None = None,
                  command: str | None = None) -> Path:
     """``sldmpc train``: offline SL-DMPC training, saved to ``out`` (.npz) and its ``.json`` header.
 
     ``method="dagger"`` (default): the distilled policy (:func:`sldmpc_agents.distill.train_distilled`) on
-    ``scenario`` or ``family``, ``episodes`` labelled episodes (default 24) over ``iterations`` iterations;
+    ``scenario`` or ``family``, ``episodes`` labelled episodes (default 48) over ``iterations`` iterations (default 8);
     ``"descent"``: the paper's linear policy by the per-step gradient (spec §4.9,
     :func:`sldmpc_agents.controller.train_offline`, ``episodes`` default 20), on ``scenario`` only.
 
@@ -93,8 +93,9 @@ def train_sldmpc(scenario, out: Path, *, episodes: int | None = None, seed: int 
                               "header would overwrite it (pass --force, or choose another --out)")
     mod = _controller_module()
     if method == "dagger":
-        from .distill import save_distilled, train_distilled
-        n = 24 if episodes is None else episodes
+        from .distill import DAGGER_EPISODES, DAGGER_ITERATIONS, save_distilled, train_distilled
+        iterations = DAGGER_ITERATIONS if iterations is None else iterations
+        n = DAGGER_ITERATIONS * DAGGER_EPISODES if episodes is None else episodes
         ctrl = train_distilled(scenario, family=family, iterations=iterations, episodes=max(1, -(-n // iterations)),
                                seed=seed, validation_episodes=validation_episodes, gain_search=gain_search,
                                workers=workers, progress=progress)

@@ -33,7 +33,7 @@ import numpy as np
 
 from . import jit
 
-__all__ = ["GATE_GAIN", "GATE_GRADIENT", "GATE_MARGIN", "INPUT_NAMES", "MARGIN_GATE", "NUM_INPUTS", "V1_INPUTS",
+__all__ = ["GATE_GAIN", "GATE_GRADIENT", "GATE_KINDS", "GATE_MARGIN", "INPUT_NAMES", "MARGIN_GATE", "NUM_INPUTS", "V1_INPUTS",
            "gate", "net_forward", "policy_inputs"]
 
 INPUT_NAMES = ("e_x", "e_y", "e_theta", "e_v", "nbr_e_x", "nbr_e_y", "nbr_e_theta", "nbr_e_v",
@@ -47,6 +47,8 @@ GATE_GAIN = 10.0
 """Slope of the gate g (module docstring): fully open from a summed feature activation of 0.1."""
 GATE_GRADIENT, GATE_MARGIN = 0, 1
 """The fade of the gate near constraints: by the barrier gradient (format v1) or by the margin s_i."""
+GATE_KINDS = ("gradient", "margin")
+"""The gates' names in a policy file's ``meta["gate"]["kind"]``, indexed by mode."""
 MARGIN_GATE = (0.1, 0.3)
 """(s_lo, s_hi) of the margin fade: closed at s_lo, open from s_hi. s_lo is 0.16 m outside a 0.6 m constraint circle
 of an obstacle (activation radius 1 m larger), and 0.12 m outside the robots' (0.5 m, activation 0.9 m; their
