@@ -4,6 +4,7 @@ tiny budget, the validated acceptance, policy files (round trip on another team,
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -205,3 +206,33 @@ def test_cli_train_dagger_on_a_family_writes_a_distilled_policy(tmp_path, monkey
         assert cli.main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0]
+
+
+def test_fit_targets_the_network_itself_and_the_fading_gate_scales_it():
+    rng = np.random.default_rng(4)
+    x = rng.normal(0, 0.3, (400, NUM_INPUTS))
+    x[:, (8, 13)] = (0.5, 0.0)                            # an obstacle in range: the gate's first factor is 1
+    x[:, 18:22] = 0.0
+    x[:, 25] = rng.uniform(0.15, 1.0, 400)                # margins: the gate fades below MARGIN_GATE[1]
+    t = np.stack((np.tanh(x[:, 0]), 0.5 * x[:, 1]), axis=1)
+    net, fit = distill.fit_policy_net(x, t, hidden=16, epochs=200, seed=0)
+    assert fit["samples"] == 400
+    raw = np.zeros((400, 2))                              # π_θ itself: the same network with its gate open
+    net_forward(x, *replace(net, gate_bounds=(-1.0, -0.99)).kernel_args(), raw)
+    assert np.sqrt(np.mean((raw - t) ** 2)) < 0.1 * np.sqrt(np.mean(t ** 2))
+    applied = np.zeros((400, 2))
+    net_forward(x, *net.kernel_args(), applied)
+    np.testing.assert_allclose(applied, net.gate_values(x)[:, None] * raw, atol=1e-12)
+
+
+def test_validation_holds_robots_to_the_online_guards_margin():
+    model = formation_env.parallel_env("paper_sim").model
+    cfg = frozen_config()
+    m = distill.guard_robot_margin(model, cfg)
+    cons = model.constraints
+    r, rho = cons.robot_constraint_radius, cons.robot_activation_radius
+    # at r_c + m the normalised margin s is the guard's buffer: what the online learner itself keeps
+    assert ((r + m) ** 2 - r ** 2) / (rho ** 2 - r ** 2) == pytest.approx(cfg.guard_robot_buffer)
+    assert 0.0 < m < 0.15
+    with pytest.raises(ValueError, match="robot_margin must be 'guard' or 'margin'"):
+        distill.train_distilled("paper_sim", robot_margin="none", progress=False)
