@@ -343,7 +343,7 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
                     hidden: int = DEFAULT_HIDDEN, epochs: int = 500, radius: tuple[float, float] = (0.1, 0.6),
                     validation_margin: float | None = None, workers: int = 1, progress: bool = True,
                     labels: str = "online", robot_margin: str = "guard", gate_bounds: tuple[float, float] = MARGIN_GATE,
-                    alphas: tuple[float, ...] = (1.0, 0.5, 0.25)):
+                    alphas: tuple[float, ...] = (0.5, 0.25)):
     """Distil the online learner into a frozen policy by DAgger (see the module docstring).
 
     Args:
