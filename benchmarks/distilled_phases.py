@@ -141,8 +141,8 @@ def main(argv=None) -> int:
         a = np.mean(table[n], axis=0)
         print(f"| {n} | {a[0]:.1f} | {a[1]:.1f} | {a[2]:.1f} | {a.sum():.1f} |")
     r = np.array(resid)       # (L, 3 phases, 5)
-    print("\nonline learner's input minus u⁰'s at the same state, Σ‖Δu/u_max‖² over robot-steps, by phase, and its "
-          "share where a gate is closed (g = 0) or mostly closed (g < 0.5):")
+    print("\nonline learner's input minus u⁰'s at the same state, Σ‖Δu/u_max‖² over robot-steps, by phase, and "
+          "its share where a gate is closed (g = 0) or mostly closed (g < 0.5):")
     print("| phase | residual | gradient gate (v1): closed | < 0.5 | margin gate: closed | < 0.5 |")
     print("|---|---|---|---|---|---|")
     for i, ph in enumerate(PHASES):

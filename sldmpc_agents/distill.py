@@ -10,14 +10,16 @@ u⁰ the initial policy of the scenario the policy runs on (its LQR term and the
 the validated L̂ scale; correcting its saturated input keeps every regression target within twice the input
 limits), π_θ one tanh layer shared by all robots of a type, on the body-frame
 inputs f_i of :mod:`sldmpc_agents.kernels.policy_net` (own and neighbour errors, relative obstacle and
-robot features, barrier gradient), g the gate that closes where no obstacle or robot is in feature range. Nothing in θ depends on the team, so a policy trained on a family deploys
-on any scenario of the same robot type and team-size range (:func:`check_applies`).
+robot features, barrier gradient, constraint margin), g the gate that closes where no obstacle or robot is in
+feature range and fades as the constraint margin shrinks. Nothing in θ depends on the team, so a policy trained on
+a family deploys on any scenario of the same robot type and team-size range (:func:`check_applies`).
 
 Training is the paper's actor regression (eqs. 20-21) with the online learner's applied input — line-searched,
 guard-checked — as the desired control, by dataset aggregation (DAgger): roll out the current frozen policy on
 randomised episodes while the online learner runs on the same observations (its input labels the state, the
-env steps once, with the frozen policy's input), aggregate, refit π_θ, and keep the refit only if the frozen
-policy scores better on the validation episodes (lexicographic: violations, misses, mean J_cl). The first
+env steps once, with the frozen policy's input), aggregate, refit π_θ, and keep half of the refit (or a quarter)
+only if the frozen policy scores better on the validation episodes (lexicographic: violations, misses, mean
+J_cl; the full refit did worse in closed loop, docs/sldmpc.md "Where the frozen policy lost"). The first
 iteration rolls out the online learner itself (its own state distribution); iteration i applies the online
 learner's input at a step with probability 2^−i (DAgger's mixture), the frozen policy's otherwise.
 """
@@ -42,8 +44,8 @@ from .kernels.policy_net import GATE_KINDS, GATE_MARGIN, INPUT_NAMES, MARGIN_GAT
     net_forward
 from .policy_file import DISTILLED_FORMAT, NET_ARRAYS
 
-__all__ = ["DAGGER_EPISODES", "DAGGER_ITERATIONS", "DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net", "gate_of", "imitation_loss", "robot_type",
-           "save_distilled", "train_distilled"]
+__all__ = ["DAGGER_EPISODES", "DAGGER_ITERATIONS", "DISTILLED_FORMAT", "PolicyNet", "check_applies", "fit_policy_net",
+           "gate_of", "guard_robot_margin", "imitation_loss", "robot_type", "save_distilled", "train_distilled"]
 
 STD_FLOOR = 0.25
 """Smallest input scale of the standardisation: an input constant in training (a pinning flag on one team)
@@ -61,7 +63,7 @@ class PolicyNet:
     """π_θ (see the module docstring): input standardisation ``mean``, ``std`` (D,), hidden layer ``w1`` (D, H),
     ``b1`` (H,), output layer ``w2`` (H, 2), ``b2`` (2,); the network reads the first D inputs. ``gate_mode`` and
     ``gate_bounds`` (s_lo, s_hi): how its gate fades near constraints (:func:`sldmpc_agents.kernels.policy_net.gate`;
-    :data:`GATE_GRADIENT` for a policy of format v1)."""
+    :data:`sldmpc_agents.kernels.policy_net.GATE_GRADIENT` for a policy of format v1)."""
 
     mean: np.ndarray
     std: np.ndarray
@@ -82,7 +84,7 @@ class PolicyNet:
         return self.arrays() + (int(self.gate_mode), float(self.gate_bounds[0]), float(self.gate_bounds[1]))
 
     def gate_values(self, inputs: np.ndarray) -> np.ndarray:
-        """The gate g (N,) at ``inputs`` (N, :data:`NUM_INPUTS`)."""
+        """The gate g (N,) at ``inputs`` (N, :data:`sldmpc_agents.kernels.policy_net.NUM_INPUTS`)."""
         g = np.empty(len(inputs))
         gate(np.ascontiguousarray(inputs, dtype=float), int(self.gate_mode), float(self.gate_bounds[0]),
              float(self.gate_bounds[1]), g)
@@ -359,7 +361,8 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         workers: processes for the episodes of an iteration and the validation episodes.
         labels: ``"online"``: the online learner's input as it runs (its weights carry over from step to step);
             ``"fresh"``: its input when every step's learning starts from u⁰ (a function of the state alone).
-        gate_bounds: (s_lo, s_hi) of the network's margin gate (:data:`MARGIN_GATE`).
+        gate_bounds: (s_lo, s_hi) of the network's margin gate
+            (:data:`sldmpc_agents.kernels.policy_net.MARGIN_GATE`).
         alphas: the fractions of a refit tried on validation, in order (the first that does better is kept).
 
     Returns:

@@ -33,8 +33,8 @@ import numpy as np
 
 from . import jit
 
-__all__ = ["GATE_GAIN", "GATE_GRADIENT", "GATE_KINDS", "GATE_MARGIN", "INPUT_NAMES", "MARGIN_GATE", "NUM_INPUTS", "V1_INPUTS",
-           "gate", "net_forward", "policy_inputs"]
+__all__ = ["GATE_GAIN", "GATE_GRADIENT", "GATE_KINDS", "GATE_MARGIN", "INPUT_NAMES", "MARGIN_GATE", "NUM_INPUTS",
+           "V1_INPUTS", "gate", "net_forward", "policy_inputs"]
 
 INPUT_NAMES = ("e_x", "e_y", "e_theta", "e_v", "nbr_e_x", "nbr_e_y", "nbr_e_theta", "nbr_e_v",
                "obs_a", "obs_bx", "obs_by", "obs_bxby", "obs_bx2", "rob_a", "rob_bx", "rob_by", "rob_bxby", "rob_bx2",
@@ -45,8 +45,10 @@ V1_INPUTS = 25
 """How many of the inputs a policy of format ``sldmpc-distilled-v1`` reads (all but the margin)."""
 GATE_GAIN = 10.0
 """Slope of the gate g (module docstring): fully open from a summed feature activation of 0.1."""
-GATE_GRADIENT, GATE_MARGIN = 0, 1
-"""The fade of the gate near constraints: by the barrier gradient (format v1) or by the margin s_i."""
+GATE_GRADIENT = 0
+"""Gate mode: the fade near constraints by the barrier gradient (format v1)."""
+GATE_MARGIN = 1
+"""Gate mode: the fade near constraints by the margin s_i (format v2)."""
 GATE_KINDS = ("gradient", "margin")
 """The gates' names in a policy file's ``meta["gate"]["kind"]``, indexed by mode."""
 MARGIN_GATE = (0.1, 0.3)
