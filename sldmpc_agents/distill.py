@@ -361,6 +361,9 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         workers: processes for the episodes of an iteration and the validation episodes.
         labels: ``"online"``: the online learner's input as it runs (its weights carry over from step to step);
             ``"fresh"``: its input when every step's learning starts from u⁰ (a function of the state alone).
+        robot_margin: how close two robots of a validation episode may come before it counts as violating:
+            ``"guard"``, the margin the online learner's guard keeps (:func:`guard_robot_margin`), or ``"margin"``,
+            ``validation_margin`` as for obstacles.
         gate_bounds: (s_lo, s_hi) of the network's margin gate
             (:data:`sldmpc_agents.kernels.policy_net.MARGIN_GATE`).
         alphas: the fractions of a refit tried on validation, in order (the first that does better is kept).
@@ -466,6 +469,7 @@ def train_distilled(scenario: str | None = "paper_sim", *, family: str | None = 
         "gain_scale": float(gain_scale), "team_size": list(team), "reference_modes": modes, "training": {
             "scenario": None if family else str(getattr(scenario, "name", scenario)), "family": family, "seed": int(seed),
             "iterations": iterations, "episodes_per_iteration": episodes, "hidden": hidden, "epochs": epochs,
+            "alphas": list(alphas), "robot_margin": robot_margin,
             "validation_episodes": validation_episodes, "samples": int(sum(len(x) for x in data_x)),
             "training_cost": train_cost, "fits": fits, "validation_history": history,
             "seconds": round(time.perf_counter() - t0, 1)}}

@@ -5,12 +5,12 @@ u⁰_i = sat(W_aᵀ σ_a + L̂ ∇B_i) the initial policy's input (the LQR term 
 paper's safety structure) and π_θ one tanh hidden layer shared by every robot:
 
     π_θ(f) = g(f) · ( W₂ᵀ tanh(W₁ᵀ (f − m) / s + b₁) + b₂ ),
-    g(f) = min(1, GATE_GAIN · (a_obs + a_rob)) · clip((s_i − s_lo) / (s_hi − s_lo), 0, 1)
+    g(f) = min(1, GATE_GAIN · (a_obs + a_rob)) · clip((ς_i − s_lo) / (s_hi − s_lo), 0, 1)
 
 The gate g closes (i) where no obstacle or robot is within feature range, via the activations a of the relative
 features (where the online learner runs u⁰ too, ``SLDMPCConfig.learn_near_constraints``), so the policy is u⁰
 exactly in cruise and a network error cannot drift the formation where nothing is to be avoided; and (ii) as the
-robot's smallest constraint margin s_i (the normalised margin of the barrier, 0 on a constraint, 1 on its
+robot's smallest constraint margin ς_i (the normalised margin s of the barrier, 0 on a constraint, 1 on its
 activation circle) falls from s_hi to s_lo (:data:`MARGIN_GATE`), so that close to a constraint the barrier
 term of u⁰ acts alone, as in the frozen u⁰ that never collides: the network shapes the approach, the barrier
 keeps the robot out. Policies of format ``sldmpc-distilled-v1`` closed the gate by the barrier gradient instead,
@@ -21,7 +21,7 @@ the online learner's input differs from u⁰'s (docs/sldmpc.md, "Where the froze
 The inputs f_i (:data:`NUM_INPUTS`) are body-frame quantities robot i has: its own squashed error
 tanh(x_i / s_x) (4), the mean of its in-neighbours' (4, zero without any: a size-free summary), the relative
 obstacle and robot features φ_i (10), the squashed barrier gradient tanh(∇_x B_i) (4), tanh of its own speed,
-its pinning s_i and η_i / (1 + η_i) (its place in the graph), and its margin s_i clipped to [−1, 1]. A
+its pinning s_i and η_i / (1 + η_i) (its place in the graph), and its margin ς_i clipped to [−1, 1]. A
 policy of format v1 reads the first :data:`V1_INPUTS` of them.
 """
 
@@ -48,7 +48,7 @@ GATE_GAIN = 10.0
 GATE_GRADIENT = 0
 """Gate mode: the fade near constraints by the barrier gradient (format v1)."""
 GATE_MARGIN = 1
-"""Gate mode: the fade near constraints by the margin s_i (format v2)."""
+"""Gate mode: the fade near constraints by the margin ς_i (format v2)."""
 GATE_KINDS = ("gradient", "margin")
 """The gates' names in a policy file's ``meta["gate"]["kind"]``, indexed by mode."""
 MARGIN_GATE = (0.1, 0.3)
@@ -57,7 +57,7 @@ of an obstacle (activation radius 1 m larger), and 0.12 m outside the robots' (0
 margin counts less the guard's buffer, ``SLDMPCConfig.guard_robot_buffer``)."""
 _GATE_A = (8, 13)    # the inputs a_obs and a_rob
 _GATE_DB = 18        # the first of the inputs tanh(∇B)
-_MARGIN = 25         # the input s_i
+_MARGIN = 25         # the input ς_i
 
 
 @jit
