@@ -25,7 +25,8 @@ from formation_env import apf_penalty, ipf_penalty
 from .kernels import barrier as kbar
 from .kernels.barrier import NUM_FEATURES
 
-__all__ = ["BarrierValues", "barrier_arrays", "beta", "evaluate_barrier", "received_rows", "shaped_penalty",
+__all__ = ["BarrierValues", "barrier_arrays", "beta", "evaluate_barrier", "lookahead_widening", "received_rows",
+           "shaped_penalty",
            "stage_buffers", "values_from"]
 
 # The shaped-cost ablation's penalty settings (spec §5.3): IPF fires within 0.3 m of a constraint; the APF
@@ -73,12 +74,51 @@ class BarrierValues:
     active: bool = True
 
 
-def barrier_arrays(cons, lookahead: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The obstacle data of the kernels: (K, 2) centres and (K,) constraint and activation radii [m] (float64,
-    contiguous; ``lookahead`` unused, kept for a uniform call)."""
-    return (np.ascontiguousarray(cons.obstacle_centers, dtype=float).reshape(-1, 2),
-            np.ascontiguousarray(cons.obstacle_constraint_radii, dtype=float).reshape(-1),
-            np.ascontiguousarray(cons.obstacle_activation_radii, dtype=float).reshape(-1))
+LOOKAHEAD_GAP_SHARE = 0.25
+"""The look-ahead term widens an obstacle's circles by at most this share of the gap to its nearest neighbour
+(:func:`lookahead_widening`)."""
+
+
+def lookahead_widening(centers: np.ndarray, r_o: np.ndarray, lookahead: float, closed: float = 0.1) -> np.ndarray:
+    """How far [m] the look-ahead term widens each obstacle's circles, (K,): ℓ, or a quarter of the gap between
+    its constraint circle and a neighbour's where that is less; a gap narrower than ``closed`` [m] (no robot is
+    routed through it, ``SLDMPCConfig.route_gap``) narrows nothing: there is no way through to keep open.
+
+    The look-ahead term checks the point ℓ ahead of a robot against circles widened by ℓ, so that a robot heading
+    straight at an obstacle sees it as soon as its position term would. Between two obstacles whose constraint
+    circles are less than 2ℓ apart the widened circles close the gap: a robot passing a gap that one robot fits
+    through (a gate, 0.2-0.4 m to spare) had its look-ahead point deep in both barriers at once, braked and swung
+    its heading at the full yaw rate there, and the robots queued behind it stood for good (issue 26, ``clutter``
+    gates). Widened by a quarter of the gap the circles leave half of it to the look-ahead point, which still
+    turns the robot back towards the gap's centre line when its heading swings; an obstacle more than 4ℓ from
+    every other is seen as before."""
+    from scipy.spatial import cKDTree
+
+    k = len(r_o)
+    out = np.full(k, max(float(lookahead), 0.0))
+    if k < 2 or lookahead <= 0:
+        return out
+    # only pairs closer than this can narrow a widening (a KD-tree: maps of thousands of obstacles)
+    pairs = cKDTree(centers).query_pairs(lookahead / LOOKAHEAD_GAP_SHARE + 2.0 * float(r_o.max()), output_type="ndarray")
+    if len(pairs):
+        a, b = pairs[:, 0], pairs[:, 1]
+        gap = np.hypot(*(centers[a] - centers[b]).T) - r_o[a] - r_o[b]
+        gap = np.where(gap < closed, np.inf, LOOKAHEAD_GAP_SHARE * gap)
+        np.minimum.at(out, a, gap)
+        np.minimum.at(out, b, gap)
+    return out
+
+
+def barrier_arrays(cons, lookahead: float, widening: np.ndarray | None = None, closed: float = 0.1
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacle data of the kernels: (K, 2) centres, (K,) constraint and activation radii and (K,) look-ahead
+    widenings [m] (float64, contiguous): ``widening`` if given (a subset's share of the whole map's: a gap is
+    one between any two published obstacles), else :func:`lookahead_widening` of ``cons``."""
+    oc = np.ascontiguousarray(cons.obstacle_centers, dtype=float).reshape(-1, 2)
+    r_o = np.ascontiguousarray(cons.obstacle_constraint_radii, dtype=float).reshape(-1)
+    la_o = lookahead_widening(oc, r_o, lookahead, closed) if widening is None else widening
+    return (oc, r_o, np.ascontiguousarray(cons.obstacle_activation_radii, dtype=float).reshape(-1),
+            np.ascontiguousarray(la_o, dtype=float).reshape(-1))
 
 
 def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partners: np.ndarray,
@@ -120,9 +160,9 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
         raise ValueError(f"robot_braking needs the partners' poses (M, C, 4), got shape {partners.shape}")
     rows, index = received_rows(q, partners, partner_mask)
     out = stage_buffers(m, npart)
-    oc, r_o, rho_o = barrier_arrays(cons, lookahead)
+    oc, r_o, rho_o, la_o = barrier_arrays(cons, lookahead)
     active = kbar.stage_barrier(rows, np.ascontiguousarray(e, dtype=float), np.asarray(model.graph.eta, dtype=float),
-                                index, oc, r_o, rho_o, float(cons.robot_constraint_radius),
+                                index, oc, r_o, rho_o, la_o, float(cons.robot_constraint_radius),
                                 float(cons.robot_activation_radius), float(lookahead), float(delta),
                                 feature_ranges is not None,
                                 *(feature_ranges if feature_ranges is not None else (1.0, 1.0)),

@@ -53,6 +53,10 @@ class SLDMPCConfig:
     """ε̄: relative convergence threshold of the sweeps."""
     lookahead: float = 0.3
     """ℓ: look-ahead distance of the obstacle barrier point [m] (0: the paper-literal position barrier)."""
+    lookahead_gaps: bool = True
+    """Next to a gap narrower than 4ℓ between two constraint circles the look-ahead term widens them by a quarter
+    of the gap instead of ℓ (:func:`sldmpc_agents.barrier.lookahead_widening`), so that a gap one robot fits
+    through is not closed to its look-ahead point (issue 26: ``clutter`` gates). False: ℓ everywhere."""
     delta: float = 0.05
     """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
     guard: bool = True

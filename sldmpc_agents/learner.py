@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .barrier import BarrierValues, barrier_arrays, shaped_penalty, stage_buffers, values_from
+from .barrier import BarrierValues, barrier_arrays, lookahead_widening, shaped_penalty, stage_buffers, values_from
 from .config import SLDMPCConfig
 from .features import NUM_FEATURES
 from .kernels import barrier as kbar
@@ -214,6 +214,8 @@ class TeamLearner:
         if self.w.obstacle is None:
             self.w.obstacle = np.zeros_like(self.initial.obstacle)
         self._subsets: dict = {}
+        self._subset_widening: tuple = (None, None)
+        self._widening_for = None
         self._step_cons = model.constraints
         self._robot_buffer = config.guard_robot_buffer if config.learner != "paper" else 0.0
         self._features = config.obstacle_features and config.barrier_policy
@@ -258,7 +260,7 @@ class TeamLearner:
         cons = self._step_cons
         if self._bargs_for is not cons:
             cfg = self.cfg
-            oc, r_o, rho_o = barrier_arrays(cons, cfg.lookahead)
+            oc, r_o, rho_o, la_o = barrier_arrays(cons, cfg.lookahead, self._widening_of(cons))
             if cfg.barrier_policy:
                 braking = cfg.robot_braking or 0.0
                 fr = self._feature_ranges or (1.0, 1.0)
@@ -267,7 +269,7 @@ class TeamLearner:
                          (cfg.barrier_heading or self.default_heading) == "pose")
             else:   # the shaped-cost ablation: the barrier's margins only (its penalty is the stage cost)
                 extra = (False, 1.0, 1.0, 0.0, 0.0, False)
-            self._bargs = (oc, r_o, rho_o, float(cons.robot_constraint_radius), float(cons.robot_activation_radius),
+            self._bargs = (oc, r_o, rho_o, la_o, float(cons.robot_constraint_radius), float(cons.robot_activation_radius),
                            float(cfg.lookahead), float(cfg.delta)) + extra
             self._bargs_for = cons
         return self._bargs
@@ -469,8 +471,7 @@ class TeamLearner:
                                                    cons.obstacle_constraint_radii.max()), 0.0) + 1e-6
         near = near_obstacles(_c(pose[:, :2]), _c(cons.obstacle_centers), _c(reach))
         key = near.tobytes()
-        hit = self._subsets.get(key)
-        if hit is None:
+        if key not in self._subsets:
             if near.all():
                 hit = cons
             else:
@@ -480,8 +481,34 @@ class TeamLearner:
                               obstacle_activation_radii=cons.obstacle_activation_radii[near])
             if len(self._subsets) > 256:
                 self._subsets.clear()
-            self._subsets[key] = hit
-        return hit
+            self._subsets[key] = (hit, None if hit is cons else self._map_widening()[near])
+        self._subset_widening = self._subsets[key]
+        return self._subset_widening[0]
+
+    def _map_widening(self) -> np.ndarray:
+        """The look-ahead widening of every published obstacle (:func:`sldmpc_agents.barrier.lookahead_widening`:
+        the gaps between any two of them), computed once per model."""
+        if self._widening_for is not self.model.constraints:
+            cons = self.model.constraints
+            self._widening = lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
+                                                np.asarray(cons.obstacle_constraint_radii, float).reshape(-1),
+                                                self.cfg.lookahead, self.cfg.route_gap) if self.cfg.lookahead_gaps \
+                else np.full(cons.num_obstacles, float(self.cfg.lookahead))
+            self._widening_for = cons
+        return self._widening
+
+    def _widening_of(self, cons) -> np.ndarray:
+        """The look-ahead widening of the obstacles of ``cons``: the published set or a subset of it."""
+        if cons is self.model.constraints:
+            return self._map_widening()
+        sub, widening = self._subset_widening
+        if sub is cons and widening is not None:
+            return widening
+        if not self.cfg.lookahead_gaps:
+            return np.full(cons.num_obstacles, float(self.cfg.lookahead))
+        return lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
+                                  np.asarray(cons.obstacle_constraint_radii, float).reshape(-1), self.cfg.lookahead,
+                                  self.cfg.route_gap)
 
     def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
         """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied

@@ -87,7 +87,7 @@ def _feature_terms(dx: float, dy: float, w: float, radius: float, span: float, c
 
 @jit
 def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: np.ndarray,
-                  oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, r_c: float, rho_c: float,
+                  oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
                   lookahead: float, delta: float, use_features: bool, f_obs: float, f_rob: float,
                   robot_buffer: float, kb: float, heading_pose: bool,
                   value: np.ndarray, grad_x: np.ndarray, min_s: np.ndarray, grad_pos: np.ndarray,
@@ -102,7 +102,9 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
         e: (M, 4) their formation errors (for the e_θ entry of ∇_x B with the paper's heading convention).
         eta: (M,) η_i = h_i + s_i (the inverse map of spec §3.3).
         partner_index: (M, C) int64 collision-set members (rows of ``q``), −1 where padded; M is its length.
-        oc, r_o, rho_o: (K, 2) obstacle centres, (K,) constraint and activation radii [m].
+        oc, r_o, rho_o: (K, 2) obstacle centres, (K,) constraint and activation radii [m]. la_o: (K,) how far
+            [m] the look-ahead term widens each obstacle's circles (ℓ where the obstacle stands alone, less where a
+            gap next to it is narrow: :func:`sldmpc_agents.barrier.lookahead_widening`).
         r_c, rho_c: inter-robot constraint and activation radii [m].
         lookahead: ℓ [m] (0: no look-ahead terms). delta: relaxation threshold δ.
         use_features, f_obs, f_rob: compute the relative features, with these ranges beyond r [m].
@@ -157,7 +159,7 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
             for t in range(k):
                 dx = lx - oc[t, 0]
                 dy = ly - oc[t, 1]
-                s, b, coef = _circle_term(dx, dy, r_o[t] + lookahead, rho_o[t] + lookahead, delta)
+                s, b, coef = _circle_term(dx, dy, r_o[t] + la_o[t], rho_o[t] + la_o[t], delta)
                 if s < 1.0:
                     any_active = True
                     val += b

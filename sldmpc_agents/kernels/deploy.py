@@ -22,7 +22,8 @@ __all__ = ["deploy_step"]
 @jit
 def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_index: np.ndarray,
                 sense: bool, sensing_radius: float, kmax: int, partner_index: np.ndarray,
-                oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, r_c: float, rho_c: float, lookahead: float,
+                oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
+                lookahead: float,
                 delta: float, use_features: bool, f_obs: float, f_rob: float, robot_buffer: float, kb: float,
                 heading_pose: bool, actor: np.ndarray, gain: np.ndarray, obstacle: np.ndarray, scale_x: float,
                 ff: np.ndarray, use_ff: bool, umax: np.ndarray, dt: float, pinning: np.ndarray, use_net: bool,
@@ -64,7 +65,7 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
     grad_speed = np.empty(m)
     pair_grad = np.empty((m, npart, 4))
     features = np.zeros((m, obstacle.shape[1]))
-    stage_barrier(pose, error, eta, partner_index, oc, r_o, rho_o, r_c, rho_c, lookahead, delta, use_features,
+    stage_barrier(pose, error, eta, partner_index, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta, use_features,
                   f_obs, f_rob, robot_buffer, kb, heading_pose, value, grad_x, min_s, grad_pos, grad_theta,
                   grad_speed, pair_grad, features)
     pre = np.empty((m, 2))

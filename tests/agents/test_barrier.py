@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from formation_env import FormationModel, make_scenario
-from sldmpc_agents.barrier import beta, evaluate_barrier, shaped_penalty
+from sldmpc_agents.barrier import beta, evaluate_barrier, lookahead_widening, shaped_penalty
 
 DELTA = 0.05
 OBSTACLE = np.array([0.0, 0.0])
@@ -380,3 +380,42 @@ def test_speed_aware_pair_term_brakes_a_robot_closing_fast_and_its_gradients_are
     assert evaluate_barrier(model, q, model.formation_error(q, q_r), q_r, partners, mask, 0.3, DELTA,
                             **kw).value[i] < bv.value[i]
 
+
+
+def _widening_brute(centers, r_o, ell):
+    d = np.hypot(*(centers[:, None] - centers[None]).transpose(2, 0, 1)) - r_o[:, None] - r_o[None]
+    np.fill_diagonal(d, np.inf)
+    return np.minimum(np.where(d < 0.1, np.inf, 0.25 * d).min(axis=1), ell)
+
+
+def test_the_look_ahead_widening_keeps_l_for_lone_obstacles_and_a_quarter_of_a_narrow_gap():
+    # two constraint circles 0.256 m apart (a single-file gate), an overlapping pair and one 0.05 m apart (closed
+    # walls: nothing to keep open), one alone
+    c = np.array([[0.0, 0.0], [0.0, 1.256], [10.0, 0.0], [10.0, 0.8], [20.0, 0.0], [20.0, 1.05], [30.0, 30.0]])
+    r = np.full(7, 0.5)
+    w = lookahead_widening(c, r, 0.3)
+    assert np.allclose(w, [0.064, 0.064, 0.3, 0.3, 0.3, 0.3, 0.3])
+    assert np.array_equal(lookahead_widening(c, r, 0.0), np.zeros(7))
+    assert np.array_equal(lookahead_widening(c[:1], r[:1], 0.3), [0.3])
+
+
+def test_the_look_ahead_widening_equals_the_all_pairs_minimum_on_random_maps():
+    rng = np.random.default_rng(7)
+    for k in (2, 5, 40, 300):
+        c = rng.uniform(0.0, 3.0 * np.sqrt(k), (k, 2))
+        r = rng.uniform(0.4, 0.9, k)
+        assert np.allclose(lookahead_widening(c, r, 0.3), _widening_brute(c, r, 0.3))
+
+
+def test_an_obstacle_alone_has_the_same_look_ahead_term_as_before():
+    # far from every other obstacle the widening is exactly ℓ, so the circles of the term are r + ℓ and ρ + ℓ
+    model = _model([(0.0, 0.0, 0.25), (40.0, 0.0, 0.25)], m=1)
+    q = np.array([[-1.3, 0.1, 0.05, 0.8]])
+    bv = evaluate_barrier(model, q, np.zeros((1, 4)), np.zeros(4), np.zeros((1, 0, 2)), np.zeros((1, 0)), 0.3,
+                          DELTA)
+    px, py = q[0, 0] + 0.3 * np.cos(q[0, 2]), q[0, 1] + 0.3 * np.sin(q[0, 2])
+    expect = 0.0
+    for (x, y), (r, rho) in (((q[0, 0], q[0, 1]), (0.5, 1.5)), ((px, py), (0.8, 1.8))):
+        s = ((x ** 2 + y ** 2) - r * r) / (rho * rho - r * r)
+        expect += beta(s, DELTA)[0] if s < 1 else 0.0
+    assert bv.value[0] == pytest.approx(expect, rel=1e-12)

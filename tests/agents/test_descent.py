@@ -370,10 +370,11 @@ def test_without_the_terminal_stop_a_robot_is_driven_into_the_pocket_between_two
     without the terminal condition the guard finds a robot 0.2 m from the pocket between two overlapping
     constraint circles at 1.4 m/s, too late to stop, and it collides; with it nothing is hit or predicted to be
     violated. The default heading steering (the derivative at the robot's position) with the lane preview does
-    not drive the robot there in the first place."""
+    not drive the robot there in the first place. (Look-ahead circles widened by ℓ everywhere: narrowed next to
+    the 0.8 m gap between the outer two, the robot is not driven into the pocket either.)"""
     scn = formation_env.make_scenario(num_robots=4, columns=2, duration=12.0,
                                       obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
-    paper = {"mu": 1.0, "barrier_heading": "error", "preview_distance": 0.0}
+    paper = {"mu": 1.0, "barrier_heading": "error", "preview_distance": 0.0, "lookahead_gaps": False}
     off = run_episode(scn, "sldmpc", {"seed": 0, "config": paper}, seed=0).metrics
     on = run_episode(scn, "sldmpc", {"seed": 0, "config": {**paper, "terminal_stop": True}}, seed=0).metrics
     assert off["collisions"] > 0

@@ -223,3 +223,21 @@ def test_the_issue_26_wall_is_passed_in_formation():
     assert m["max_stall_s"] <= 3.0
     assert m["controller_stats"]["routes"] >= 1
     assert m["controller_stats"]["route_side_changes"] == 0
+
+
+def _gate(width: float, y0: float, x: float = 8.0) -> list[tuple[float, float, float]]:
+    """Two short walls of discs (r 0.3, closed gaps) either side of a gap ``width`` wide (surface to surface)."""
+    return [(x, y0 + s * (width / 2 + 0.3 + j * 0.62), 0.3) for s in (1, -1) for j in range(4)]
+
+
+@pytest.mark.parametrize("width, y0", [(0.7, 0.0), (0.72, 0.05)])
+def test_a_file_passes_a_gate_with_a_tenth_of_a_metre_to_spare_each_side(width, y0):
+    # the gap leaves 0.2 m of lateral room for a robot's centre; with the look-ahead circles widened by the full
+    # 0.3 m the look-ahead point saw the gap closed, and the first robot stood in front of it for good
+    scn = formation_env.make_scenario(2, name="gate", columns=1, obstacles=_gate(width, y0),
+                                      reference={"kind": "line", "start": [0.0, y0, 0.0], "speed": 0.6},
+                                      duration=30.0)
+    m = run_episode(scn, "sldmpc", seed=0).metrics
+    assert m["collisions"] == 0 and m["constraint_violations"] == 0
+    assert m["final_formation_error_m"] <= 0.10
+    assert m["max_stall_s"] <= 1.0
