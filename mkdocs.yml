@@ -85,6 +85,7 @@ nav:
       - Reproducing the paper: reproducing.md
       - "sldmpc reproduce: results.md": reproduce_results.md
       - "mixed sweep: results.md": sweep_mixed_results.md
+      - "clutter sweep: results.md": sweep_clutter_results.md
       - Benchmarks: benchmarks.md
       - "RL baselines: rl_marl_table.md": rl_marl_table.md
   - Reference:
