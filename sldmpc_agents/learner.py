@@ -486,29 +486,28 @@ class TeamLearner:
         return self._subset_widening[0]
 
     def _map_widening(self) -> np.ndarray:
-        """The look-ahead widening of every published obstacle (:func:`sldmpc_agents.barrier.lookahead_widening`:
-        the gaps between any two of them), computed once per model."""
+        """The look-ahead widening of every published obstacle, computed once per model (the gaps are between any
+        two of them; a subset of the map takes its share)."""
         if self._widening_for is not self.model.constraints:
-            cons = self.model.constraints
-            self._widening = lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
-                                                np.asarray(cons.obstacle_constraint_radii, float).reshape(-1),
-                                                self.cfg.lookahead, self.cfg.route_gap) if self.cfg.lookahead_gaps \
-                else np.full(cons.num_obstacles, float(self.cfg.lookahead))
-            self._widening_for = cons
+            self._widening = self._widening_of_set(self.model.constraints)
+            self._widening_for = self.model.constraints
         return self._widening
 
     def _widening_of(self, cons) -> np.ndarray:
-        """The look-ahead widening of the obstacles of ``cons``: the published set or a subset of it."""
+        """The look-ahead widening of the obstacles of ``cons``: the published set or this step's subset of it."""
         if cons is self.model.constraints:
             return self._map_widening()
         sub, widening = self._subset_widening
-        if sub is cons and widening is not None:
-            return widening
-        if not self.cfg.lookahead_gaps:
-            return np.full(cons.num_obstacles, float(self.cfg.lookahead))
+        return widening if sub is cons and widening is not None else self._widening_of_set(cons)
+
+    def _widening_of_set(self, cons) -> np.ndarray:
+        """:func:`sldmpc_agents.barrier.lookahead_widening` of ``cons`` (ℓ everywhere without ``lookahead_gaps``)."""
+        cfg = self.cfg
+        if not cfg.lookahead_gaps:
+            return np.full(cons.num_obstacles, float(cfg.lookahead))
         return lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
-                                  np.asarray(cons.obstacle_constraint_radii, float).reshape(-1), self.cfg.lookahead,
-                                  self.cfg.route_gap)
+                                  np.asarray(cons.obstacle_constraint_radii, float).reshape(-1), cfg.lookahead,
+                                  cfg.route_gap)
 
     def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
         """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied
