@@ -213,9 +213,14 @@ def _clutter(rng: np.random.Generator, seed: int, transform: bool) -> FamilyDraw
         integrator = "rk4" if rng.random() < 0.5 else "euler"
     depth = longitudinal * ((m - 1) // columns)           # the last row's distance behind the leader [m]
     offsets = np.array(column_offsets(m, lateral, longitudinal, columns))
+    if layout.gates:       # room before the first gate to form the file (the same layout for either transform)
+        shift = max(gate_room(offsets, layout.gates[0][1]) - layout.gates[0][0], 0.0)
+        if shift > 0:
+            layout = clutter.Layout([(x + shift, y, r) for x, y, r in layout.obstacles], layout.kinds,
+                                    layout.end + shift, [(x + shift, y, w) for x, y, w in layout.gates])
     changes = gate_transforms(layout.gates, offsets) if transform else []
     # the last row 6 m past the last obstacle, and the formation's shape back (its blend out over)
-    length = max([layout.end + 6.0 + depth] + [ch["to_s"] + ch["blend"] for ch in changes])
+    length = max([layout.end + 6.0 + depth] + [ch["to_s"] + ch["blend_out"] for ch in changes])
     duration = math.ceil((length / v + SETTLE_S) * 10.0) / 10.0        # never less than the path needs
     extra: dict[str, Any] = {"imperfections": imp} if imp else {}
     try:
@@ -247,31 +252,73 @@ GATE_CLEAR_M = 2.0
 """... and the formation's shape comes back once its last robot is this far past it [m]."""
 GATE_SPACING_M = 1.0
 """Distance between consecutive robots of the single file [m]."""
+STAGGER_HOLD_M = 5.0
+"""How long [m of path] the stagger before a file is held, so that every robot is in its place along the file
+before the columns close sideways (:func:`gate_transforms`)."""
+
+
+def _file_blends(offsets: np.ndarray, y: float) -> tuple[np.ndarray, float, float]:
+    """The single file at lateral ``y`` for slots ``offsets`` (M, 2), and the blends [m] of its two steps
+    (along the path, then sideways; :func:`gate_transforms`)."""
+    file = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=y, spacing=GATE_SPACING_M
+                       ).target_offsets(offsets)
+    b_fwd = round(max(3.0, 1.5 * float(np.max(np.abs(file[:, 0] - offsets[:, 0])))), 6)
+    b_lat = round(max(3.0, 1.5 * float(np.max(np.abs(file[:, 1] - offsets[:, 1])))), 6)
+    return file, b_fwd, b_lat
+
+
+def gate_room(offsets: np.ndarray, y: float) -> float:
+    """How far along the path [m] a gate at lateral ``y`` must be for a formation with slots ``offsets``
+    (M, 2), starting in its own shape, to have formed the file in full by the time the file's front robot is
+    ``GATE_LEAD_M`` before it. A ``clutter`` draw whose first gate is nearer has its layout moved out to here:
+    a 32-robot file is 31 m long, and a layout 10-14 m out left it 3 m of travel to form."""
+    file, b_fwd, b_lat = _file_blends(offsets, y)
+    return float(file[:, 0].max()) + GATE_LEAD_M + b_fwd + STAGGER_HOLD_M + b_lat
 
 
 def gate_transforms(gates: list[tuple[float, float, float]], offsets: np.ndarray) -> list[dict]:
     """The default changes of shape of a clutter draw: single file through each gate, restored after.
+
+    Robots that merge into a file straight from their columns converge diagonally, and two robots of adjacent
+    ranks come within a metre of each other on the way, side by side: the one ahead is pushed off the file's line
+    and meets the gate's edge. So each robot first takes its place along the file in its own column (the
+    *stagger*: the file's forward offsets, the columns' lateral ones), held for ``STAGGER_HOLD_M``, then the
+    columns close onto the gate's line sideways, every pair of robots already its file spacing apart along the
+    path; after the gate the same two steps in reverse. Each step is a direct change from the previous shape
+    (:attr:`formation_env.scenario.Formation.transform`); the stagger blends over max(3, 1.5 max |Δd_forward|) m
+    and the sideways steps over max(3, 1.5 max |Δd_lateral|) m (slots then move at most v_r relative to the
+    leader).
 
     Args:
         gates: (x, y, width) of each gate in the path frame of a straight reference from (0, 0) heading +x [m].
         offsets: (M, 2) the formation's slots [m].
 
     Returns:
-        ``formation.transform`` entries: the file at the gate's lateral position, 1 m spacing, in force from
-        when its (or the formation's) front robot is ``GATE_LEAD_M`` before the gate until the rear one is
-        ``GATE_CLEAR_M`` past it, blended over max(3, 1.5 max |d' - d|) m (slots then move at most v_r relative
-        to the leader). A gate met while the file of the previous one is still passing gets no change of its own.
+        ``formation.transform`` entries: the file (at the gate's lateral position, ``GATE_SPACING_M`` apart) in
+        force from when its front robot is ``GATE_LEAD_M`` before the gate until its rear one is
+        ``GATE_CLEAR_M`` past it, the stagger before and after it. Where the path before the gate is shorter
+        than :func:`gate_room` (a layout built by hand), the stagger begins before the start (the episode starts
+        with it partly in force), its hold shortens and the sideways step shortens to no less than 3 m. A gate
+        met while the previous one's changes are in force gets none.
     """
     out: list[dict] = []
     for x, y, _ in gates:
-        ch = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=y, spacing=GATE_SPACING_M)
-        file = ch.target_offsets(offsets)
-        fwd = np.concatenate((offsets[:, 0], file[:, 0]))
-        blend = max(3.0, 1.5 * float(np.max(np.hypot(*(file - offsets).T))))
-        from_s = max(x - float(fwd.max()) - GATE_LEAD_M, 0.0)
-        to_s = x - float(fwd.min()) + GATE_CLEAR_M
-        if out and (from_s - blend < out[-1]["to_s"] or from_s < out[-1]["to_s"] + out[-1]["blend"]):
+        file, b_fwd, b_lat = _file_blends(offsets, y)
+        stagger = np.stack((file[:, 0], offsets[:, 1]), axis=1)
+        # (every arc length a sum of rounded ones, so that a direct change meets the previous one exactly)
+        start = out[-1]["to_s"] + out[-1]["blend_out"] if out else 0.0       # the previous shape restored
+        file_from = max(round(x - float(file[:, 0].max()) - GATE_LEAD_M, 6), start)
+        side = round(min(b_lat, max(file_from - start, 3.0)), 6)
+        hold = max(round(file_from - side, 6), start)
+        held = max(round(hold - STAGGER_HOLD_M, 6), start)
+        file_from = hold + side
+        file_to = round(x - float(file[:, 0].min()) + GATE_CLEAR_M, 6)
+        if (out and held - b_fwd < start) or file_from > file_to:
             continue
-        out.append({"shape": "single_file", "lateral": round(y, 6), "spacing": GATE_SPACING_M,
-                    "from_s": round(from_s, 6), "to_s": round(to_s, 6), "blend": round(blend, 6)})
+        stag = [[round(float(a), 6), round(float(b), 6)] for a, b in stagger]
+        after = file_to + b_lat
+        out += [{"offsets": stag, "from_s": held, "to_s": hold, "blend": b_fwd, "blend_out": side},
+                {"shape": "single_file", "lateral": round(y, 6), "spacing": GATE_SPACING_M, "from_s": file_from,
+                 "to_s": file_to, "blend": side, "blend_out": b_lat},
+                {"offsets": stag, "from_s": after, "to_s": after, "blend": b_lat, "blend_out": b_fwd}]
     return out

@@ -371,6 +371,10 @@ class ShapeChange:
     ``offsets``."""
     blend: float = 5.0
     """Arc length over which the shape blends in before ``from_s`` and out after ``to_s`` [m], in (0, 1e6]."""
+    blend_out: float | None = None
+    """Arc length of the blend out after ``to_s`` [m], in (0, 1e6], when it differs from ``blend`` (None: the
+    same). A change that blends in over exactly this one's blend out, with ``blend`` equal to it, goes from this
+    shape straight to the next."""
     lateral: float = 0.0
     """``single_file``: the file's lateral offset in the leader frame [m]."""
     spacing: float = 1.0
@@ -383,6 +387,8 @@ class ShapeChange:
         if self.to_s < self.from_s:
             _fail("to_s", f"must be >= from_s = {self.from_s:g}, got {self.to_s:g}")
         _positive("blend", self.blend)
+        if self.blend_out is not None:
+            _positive("blend_out", self.blend_out)
         _finite("lateral", self.lateral)
         _positive("spacing", self.spacing)
         if (self.shape is None) == (self.offsets is None):
@@ -400,9 +406,14 @@ class ShapeChange:
         return self.from_s - self.blend
 
     @property
+    def out_blend(self) -> float:
+        """The blend out's arc length [m] (``blend_out``, else ``blend``)."""
+        return self.blend if self.blend_out is None else self.blend_out
+
+    @property
     def end_s(self) -> float:
         """Arc length where the blend out ends [m]."""
-        return self.to_s + self.blend
+        return self.to_s + self.out_blend
 
     def target_offsets(self, base: np.ndarray) -> np.ndarray:
         """The slots d'_i (M, 2) of this shape for a formation whose own slots are ``base`` (M, 2) [m]."""
@@ -419,7 +430,7 @@ class ShapeChange:
     def weight(self, s: np.ndarray) -> np.ndarray:
         """w(s) in [0, 1] of the blend at arc lengths ``s`` (any shape)."""
         s = np.asarray(s, dtype=float)
-        x = np.clip(np.minimum((s - self.start_s) / self.blend, (self.end_s - s) / self.blend), 0.0, 1.0)
+        x = np.clip(np.minimum((s - self.start_s) / self.blend, (self.end_s - s) / self.out_blend), 0.0, 1.0)
         return x * x * (3.0 - 2.0 * x)
 
 
@@ -517,10 +528,11 @@ class Formation:
                 if len(np.unique(d, axis=0)) < m:
                     _fail(f"transform[{n}].offsets", "two robots have the same slot")
             prev = self.transform[n - 1] if n else None
-            if prev is not None and (ch.start_s < prev.to_s or ch.from_s < prev.end_s):
+            # (to a nanometre: a direct change written as sums of its arc lengths must not fail on rounding)
+            if prev is not None and (ch.start_s < prev.to_s - 1e-9 or ch.from_s < prev.end_s - 1e-9):
                 _fail(f"transform[{n}].from_s",
                       f"{ch.from_s:g} m with blend {ch.blend:g} m overlaps transform[{n - 1}] (to_s {prev.to_s:g} m, "
-                      f"blend {prev.blend:g} m): a change may blend in only after the previous one's to_s and be in "
+                      f"blend out {prev.out_blend:g} m): a change may blend in only after the previous one's to_s and be in "
                       "force only after its blend out")
 
     def start_offsets(self) -> np.ndarray:
