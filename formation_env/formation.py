@@ -84,17 +84,20 @@ class SlotTargets(NamedTuple):
     """omega*_i = d theta*_i / dt over the coming step [rad/s]."""
 
 
-def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarray) -> np.ndarray:
+def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarray,
+                 offsets_rate: np.ndarray | None = None) -> np.ndarray:
     """Heading and speed of every slot path p_r + R(theta_r) d_i (issue 11; spec §1.4).
 
     A slot at offset d = (d_x, d_y) in the leader frame moves with the world velocity
     ``v_r t(theta_r) + omega_r S R(theta_r) d``, i.e. at heading ``theta_r + atan2(omega_r d_x, v_r - omega_r d_y)``
     and speed ``hypot(v_r - omega_r d_y, omega_r d_x)``. On a straight reference (omega_r = 0) both equal the
-    leader's.
+    leader's. While the shape changes (``formation.transform``) the slot also moves in the leader frame, at
+    ``offsets_rate`` ḋ: the world velocity gains R(theta_r) ḋ.
 
     Args:
         q_r: (..., 4) leader states (px, py, theta_r, v_r). omega_r: (...) leader yaw rates [rad/s].
         offsets: (M, 2) slots d_i, or (..., M, 2) the slots in force at each leader state.
+        offsets_rate: (..., M, 2) ḋ_i in the leader frame [m/s] (None: a rigid shape).
 
     Returns:
         (..., M, 2) = (theta*_i wrapped to [-pi, pi), v*_i).
@@ -104,6 +107,9 @@ def slot_targets(q_r: np.ndarray, omega_r: np.ndarray | float, offsets: np.ndarr
     v = q_r[..., 3, None]
     fwd = v - om * offsets[..., 1]            # (offsets may carry the leading axes: a shape per step)
     side = om * offsets[..., 0]
+    if offsets_rate is not None:
+        fwd = fwd + offsets_rate[..., 0]
+        side = side + offsets_rate[..., 1]
     out = np.empty(np.broadcast_shapes(fwd.shape, side.shape) + (2,))
     out[..., 0] = wrap_angle(q_r[..., 2, None] + np.arctan2(side, fwd))
     out[..., 1] = np.hypot(fwd, side)

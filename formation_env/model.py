@@ -309,7 +309,12 @@ class FormationModel:
         if self.reference_mode != "slot":
             return np.repeat(q_r[:, None, 2:4], self.num_robots, axis=1)
         om = self.reference_inputs[np.minimum(ks, len(self.reference_inputs) - 1), 1]
-        return _fm.slot_targets(q_r, om, self.offsets_table(ks) if self.shape_changes else self.offsets)
+        if not self.shape_changes:
+            return _fm.slot_targets(q_r, om, self.offsets)
+        # the slot's own motion while the shape changes: to the next step's slot (none beyond the plan)
+        d = self.offsets_table(ks)
+        nxt = np.minimum(ks + 1, len(self.reference_states) - 1)
+        return _fm.slot_targets(q_r, om, d, (self.offsets_table(nxt) - d) / self.dt)
 
     def targets(self, k: int) -> _fm.SlotTargets:
         """Per-robot heading/speed targets and their rates at step k (:class:`formation.SlotTargets`, each (M,)).

@@ -162,7 +162,7 @@ def evaluate_barrier(model, q: np.ndarray, e: np.ndarray, q_r: np.ndarray, partn
     out = stage_buffers(m, npart)
     oc, r_o, rho_o, la_o = barrier_arrays(cons, lookahead)
     active = kbar.stage_barrier(rows, np.ascontiguousarray(e, dtype=float), np.asarray(model.graph.eta, dtype=float),
-                                index, np.ones(index.shape), oc, r_o, rho_o, la_o, float(cons.robot_constraint_radius),
+                                index, oc, r_o, rho_o, la_o, float(cons.robot_constraint_radius),
                                 float(cons.robot_activation_radius), float(lookahead), float(delta),
                                 feature_ranges is not None,
                                 *(feature_ranges if feature_ranges is not None else (1.0, 1.0)),

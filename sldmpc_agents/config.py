@@ -179,10 +179,6 @@ class SLDMPCConfig:
     detour_reach: float = 4.0
     """Detour: a detouring robot's slot is drawn back to at most this many activation radii ahead of it (never
     nearer than the obstacle's far activation edge), so the shifted lane steers it round the obstacle."""
-    pair_yield: float = 0.0
-    """Right of way in a file (:func:`sldmpc_agents.kernels.barrier.yield_weights`): a robot weighs the pair term
-    of a partner following it, heading the same way, by 1 − ``pair_yield`` (in [0, 1]; 0: every pair in full),
-    so the follower yields instead of pushing the robot ahead sideways. The guard checks every pair in full."""
     preview_distance: float | None = None
     """Lane preview (:meth:`sldmpc_agents.detour.Detour.preview`): a robot whose lane runs into an obstacle less
     than this far [m] ahead of its slot shifts its slot sideways, ramped in over this distance (0: off). None
@@ -259,8 +255,6 @@ class SLDMPCConfig:
             value = getattr(self, name)
             if value is not None and not (isinstance(value, (int, float)) and value >= 0):
                 raise ValueError(f"SLDMPCConfig.{name} must be a number >= 0, got {value!r}")
-        if not (isinstance(self.pair_yield, (int, float)) and 0 <= self.pair_yield <= 1):
-            raise ValueError(f"SLDMPCConfig.pair_yield must be a number in [0, 1], got {self.pair_yield!r}")
         if not 0 <= self.detour_clearance <= 1:
             raise ValueError(f"SLDMPCConfig.detour_clearance must be in [0, 1], got {self.detour_clearance!r}")
         if self.robot_braking is not None and not (isinstance(self.robot_braking, (int, float))

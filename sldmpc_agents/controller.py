@@ -143,8 +143,6 @@ class SLDMPC:
             self._k += 1
             return u
         self.network.connect_collision_sets(ob.pose[:, :2])
-        if self.config.pair_yield > 0:
-            self.network.weigh_partners(ob.pose, self.learner._offsets[:, 0], self.config.pair_yield)
         if self.mode == "train":
             self.learner.train_step(ctx)
         elif shielded:

@@ -45,7 +45,7 @@ def relative_features(q: np.ndarray, obstacle_centers: np.ndarray, obstacle_radi
     out = stage_buffers(m, index.shape[1])
     radii = np.ascontiguousarray(obstacle_radii, dtype=float).reshape(-1)
     # activation radii do not enter the features: any value beyond the constraint radius
-    stage_barrier(rows, np.zeros((m, 4)), np.ones(m), index, np.ones(index.shape), np.ascontiguousarray(obstacle_centers, dtype=float)
+    stage_barrier(rows, np.zeros((m, 4)), np.ones(m), index, np.ascontiguousarray(obstacle_centers, dtype=float)
                   .reshape(-1, 2), radii, radii + 1.0, np.zeros_like(radii), float(robot_radius), float(robot_radius) + 1.0, 0.0, 0.05,
                   True, float(obstacle_range), float(robot_range), 0.0, 0.0, True, *out)
     return out[-1]

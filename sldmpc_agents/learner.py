@@ -332,7 +332,7 @@ class TeamLearner:
         q = np.ascontiguousarray(q, dtype=float)
         out = stage_buffers(self.m, net.max_partners)
         active = kbar.stage_barrier(q, np.ascontiguousarray(x, dtype=float), self._eta, net.partner_index,
-                                    net.partner_weight, *self._barrier_args(), *out)
+                                    *self._barrier_args(), *out)
         bv = values_from(out, active, self._features)
         if self.cfg.barrier_policy:
             return bv
@@ -414,7 +414,7 @@ class TeamLearner:
             ctx.targets is not None, _NONE3 if ctx.feedforward is None else _c(ctx.feedforward),
             ctx.feedforward is not None, _NONE3 if ctx.slot_shift is None else _c(ctx.slot_shift),
             ctx.slot_shift is not None, self._offsets, self._eta, self._pin, _c(ctx.leader_pos), self._nbr,
-            net.partner_index, net.partner_weight, *self._barrier_args(), w.actor, w.gain, w.obstacle, float(cfg.scale_x),
+            net.partner_index, *self._barrier_args(), w.actor, w.gain, w.obstacle, float(cfg.scale_x),
             bool(cfg.stage_features if stage_features is None else stage_features), backup is not None, alpha,
             brake, yaw, perturb is not None, _NONE3 if perturb is None else _c(perturb), sequence is not None,
             _NONE3 if sequence is None else _c(sequence), bool(band and (np.isfinite(vm) or np.isfinite(vr))),
@@ -697,8 +697,7 @@ class TeamLearner:
         net_args = (_NONE1, _NONE1, _NONE3[0], _NONE1, _NONE3[0], _NONE1, 0, 0.0, 1.0) if pn is None else \
             pn.kernel_args()
         links = deploy_step(_c(ctx.pose), _c(ctx.error), self._eta, self._nbr, fast, float(net._sensing_radius),
-                            min(net.max_partners, m - 1), net.partner_index, net.partner_weight,
-                            np.ascontiguousarray(self._offsets[:, 0]), float(cfg.pair_yield), *args, self.w.actor, self.w.gain,
+                            min(net.max_partners, m - 1), net.partner_index, *args, self.w.actor, self.w.gain,
                             self.w.obstacle, float(cfg.scale_x), _NONE3[0] if ff is None else _c(ff), ff is not None,
                             self._umax, float(self.model.dt), self._pin, pn is not None, *net_args,
                             self.record_inputs, self.last_inputs, self.last_base, u)

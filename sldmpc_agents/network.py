@@ -20,7 +20,6 @@ from collections import Counter
 
 import numpy as np
 
-from .kernels.barrier import yield_weights
 from .kernels.sensing import nearest_partners
 
 __all__ = ["InformationPatternError", "Mailbox", "Network"]
@@ -60,7 +59,6 @@ class Network:
         self.max_partners = max_partners
         self.partner_index = np.full((m, max_partners), -1, dtype=np.int64)     # (the kernels' dtype)
         self.partner_mask = np.zeros((m, max_partners))
-        self.partner_weight = np.ones((m, max_partners))    # each pair term's weight (weigh_partners)
         self._partner_safe = np.zeros((m, max_partners), dtype=int)
         self._num_partner_links = 0
         self.messages: Counter = Counter()
@@ -110,20 +108,7 @@ class Network:
         self.partner_index[:] = index
         self._partners_changed()
 
-    def weigh_partners(self, poses: np.ndarray, slot_x: np.ndarray, strength: float) -> None:
-        """Set ``partner_weight`` (M, max_partners) from the poses (M, 4) the robots measure and their slots
-        along the formation (M,), both sent over the collision links: a robot leaves a pair to the partner
-        following it by ``strength``
-        (:func:`sldmpc_agents.kernels.barrier.yield_weights`; 0: every weight 1)."""
-        if self.partner_index.shape[1] == 0:
-            return
-        self._count("collision", self._num_partner_links, 1)       # the slot (the pose goes with the barrier)
-        yield_weights(np.ascontiguousarray(poses, dtype=float), self.partner_index,
-                      np.ascontiguousarray(slot_x, dtype=float), float(strength),
-                      self.partner_weight)
-
     def _partners_changed(self) -> None:
-        self.partner_weight.fill(1.0)
         valid = self.partner_index >= 0
         self.partner_mask = valid.astype(float)
         self._partner_safe = np.where(valid, self.partner_index, 0)

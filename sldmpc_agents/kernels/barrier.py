@@ -21,7 +21,7 @@ import numpy as np
 
 from . import jit
 
-__all__ = ["beta", "beta_array", "stage_barrier", "yield_weights", "NUM_FEATURES", "YIELD_AHEAD", "YIELD_ORDER"]
+__all__ = ["beta", "beta_array", "stage_barrier", "NUM_FEATURES"]
 
 NUM_FEATURES = 10
 """F: 5 obstacle terms, then 5 robot terms (:mod:`sldmpc_agents.features`)."""
@@ -46,63 +46,6 @@ def beta_array(s: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
     for t in range(s.shape[0]):
         val[t], der[t] = beta(s[t], delta)
     return val, der
-
-
-YIELD_ORDER = (0.2, 0.7)
-"""Pair yielding: how far [m] behind a robot's slot (along the formation, in the shape in force) a partner's slot
-must be before the partner starts, and fully, counts as following the robot (:func:`yield_weights`)."""
-YIELD_AHEAD = (0.0, 0.5)
-"""Pair yielding: the cosine of a follower's bearing from the robot's heading below which (fully below the first
-value) the robot leaves the pair to it; a follower in front of the robot keeps its full term."""
-
-
-@jit
-def _smooth(x: float) -> float:
-    """Smoothstep of x clipped to [0, 1]."""
-    x = min(max(x, 0.0), 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-@jit
-def yield_weights(q: np.ndarray, partner_index: np.ndarray, slot_x: np.ndarray, strength: float,
-                  out: np.ndarray) -> None:
-    """The weight (M, C) of each robot's pair term for each collision partner, written into ``out``.
-
-    In a single file a robot that reacts to a follower closing in, from behind or from the side as the file
-    forms, is pushed sideways, and in a gate sideways is fatal: the robot ahead meets the gate's edge and stops,
-    and the file behind it queues. So responsibility is split as in a road's right of way: the robot further
-    back in the formation yields. A robot moving forward weighs the term of a partner whose slot is behind its
-    own (:data:`YIELD_ORDER`) and that is not in front of it (:data:`YIELD_AHEAD`) by 1 − ``strength``; every
-    other pair keeps weight 1, and the follower always keeps its whole term. The guard still checks every
-    pair's constraint in full. The weights are computed from the measured poses once per control step and held
-    over the horizon, so the horizon's gradients stay exact. Each robot uses its own pose and slot and what its
-    partners send over the collision link (pose, slot).
-
-    Args:
-        q: (≥ M, 4) poses [m, m, rad, m/s]; partner_index: (M, C) collision sets (−1: padding);
-        slot_x: (≥ M,) each robot's slot along the formation in the shape in force [m] (larger: further ahead);
-        strength: in [0, 1] (0: every weight 1).
-    """
-    m = partner_index.shape[0]
-    npart = partner_index.shape[1]
-    o0, o1 = YIELD_ORDER
-    a0, a1 = YIELD_AHEAD
-    for i in range(m):
-        c = math.cos(q[i, 2])
-        sn = math.sin(q[i, 2])
-        forward = _smooth(q[i, 3] / 0.1)       # a robot backing up yields to nobody behind it
-        for slot in range(npart):
-            j = partner_index[i, slot]
-            w = 1.0
-            if j >= 0 and strength > 0.0 and forward > 0.0:
-                follows = _smooth((slot_x[i] - slot_x[j] - o0) / (o1 - o0))
-                dx = q[j, 0] - q[i, 0]
-                dy = q[j, 1] - q[i, 1]
-                d = math.sqrt(dx * dx + dy * dy)
-                if follows > 0.0 and d > 1e-9:
-                    ahead = (c * dx + sn * dy) / d
-                    w = 1.0 - strength * forward * follows * (1.0 - _smooth((ahead - a0) / (a1 - a0)))
-            out[i, slot] = w
 
 
 @jit
@@ -144,7 +87,7 @@ def _feature_terms(dx: float, dy: float, w: float, radius: float, span: float, c
 
 @jit
 def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: np.ndarray,
-                  pair_w: np.ndarray, oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
+                  oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
                   lookahead: float, delta: float, use_features: bool, f_obs: float, f_rob: float,
                   robot_buffer: float, kb: float, heading_pose: bool,
                   value: np.ndarray, grad_x: np.ndarray, min_s: np.ndarray, grad_pos: np.ndarray,
@@ -159,7 +102,6 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
         e: (M, 4) their formation errors (for the e_θ entry of ∇_x B with the paper's heading convention).
         eta: (M,) η_i = h_i + s_i (the inverse map of spec §3.3).
         partner_index: (M, C) int64 collision-set members (rows of ``q``), −1 where padded; M is its length.
-        pair_w: (M, C) the weight of each pair term (:func:`yield_weights`; the margins ignore it).
         oc, r_o, rho_o: (K, 2) obstacle centres, (K,) constraint and activation radii [m]. la_o: (K,) how far
             [m] the look-ahead term widens each obstacle's circles (ℓ where the obstacle stands alone, less where a
             gap next to it is narrow: :func:`sldmpc_agents.barrier.lookahead_widening`).
@@ -263,11 +205,11 @@ def stage_barrier(q: np.ndarray, e: np.ndarray, eta: np.ndarray, partner_index: 
                     cpos = -rvd / d
                     d_eff = d - kb * cpos * cpos
                     s = (d_eff * abs(d_eff) - r_c2) / span_c
-            if s < 1.0 and pair_w[i, slot] > 0.0:
+            if s < 1.0:
                 b, db = beta(s, delta)
                 any_active = True
-                val += pair_w[i, slot] * b
-                coef = pair_w[i, slot] * 2.0 * db / span_c
+                val += b
+                coef = 2.0 * db / span_c
                 if braking:
                     cb = 0.5 * coef
                     nx = dx / d

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import jit
-from .barrier import stage_barrier, yield_weights
+from .barrier import stage_barrier
 from .policy_net import NUM_INPUTS, net_forward, policy_inputs
 from .prediction import actor_stage
 from .sensing import nearest_partners
@@ -21,8 +21,7 @@ __all__ = ["deploy_step"]
 
 @jit
 def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_index: np.ndarray,
-                sense: bool, sensing_radius: float, kmax: int, partner_index: np.ndarray, pair_w: np.ndarray,
-                slot_x: np.ndarray, yield_strength: float,
+                sense: bool, sensing_radius: float, kmax: int, partner_index: np.ndarray,
                 oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
                 lookahead: float,
                 delta: float, use_features: bool, f_obs: float, f_rob: float, robot_buffer: float, kb: float,
@@ -38,8 +37,6 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
         neighbor_index: (M, H) in-neighbours (−1: padding).
         sense: fill ``partner_index`` (M, C) with the nearest ``kmax`` robots within ``sensing_radius`` [m]
             (else it holds the collision sets already, e.g. from a KD-tree for large teams).
-        pair_w: (M, C) written with the pair terms' weights for the slots ``slot_x`` (M,) and ``yield_strength``
-            (:func:`sldmpc_agents.kernels.barrier.yield_weights`).
         oc ... heading_pose: the barrier's data (:func:`sldmpc_agents.kernels.barrier.stage_barrier`).
         actor, gain, obstacle, scale_x: the frozen policy; ff (M, 2) the slot feedforward (``use_ff``).
         umax: (2,) input limits; dt: Δt [s]. pinning: (M,) s_i.
@@ -61,7 +58,6 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
             for c in range(npart):
                 if partner_index[i, c] >= 0:
                     links += 1
-    yield_weights(pose, partner_index, slot_x, yield_strength, pair_w)
     value = np.empty(m)
     grad_x = np.empty((m, 4))
     min_s = np.empty(m)
@@ -70,7 +66,7 @@ def deploy_step(pose: np.ndarray, error: np.ndarray, eta: np.ndarray, neighbor_i
     grad_speed = np.empty(m)
     pair_grad = np.empty((m, npart, 4))
     features = np.zeros((m, obstacle.shape[1]))
-    stage_barrier(pose, error, eta, partner_index, pair_w, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta, use_features,
+    stage_barrier(pose, error, eta, partner_index, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta, use_features,
                   f_obs, f_rob, robot_buffer, kb, heading_pose, value, grad_x, min_s, grad_pos, grad_theta,
                   grad_speed, pair_grad, features)
     pre = np.empty((m, 2))

@@ -42,7 +42,7 @@ def stop_margins(q: np.ndarray, amax: float, oc: np.ndarray, r_o: np.ndarray, rh
 def rollout(q0: np.ndarray, x0: np.ndarray, plan: np.ndarray, targets: np.ndarray, use_targets: bool,
             ff: np.ndarray, use_ff: bool, shift: np.ndarray, use_shift: bool,
             offsets: np.ndarray, eta: np.ndarray, pinning: np.ndarray, leader_pos: np.ndarray,
-            neighbor_index: np.ndarray, partner_index: np.ndarray, pair_w: np.ndarray,
+            neighbor_index: np.ndarray, partner_index: np.ndarray,
             oc: np.ndarray, r_o: np.ndarray, rho_o: np.ndarray, la_o: np.ndarray, r_c: float, rho_c: float,
             lookahead: float, delta: float, use_features: bool, f_obs: float, f_rob: float,
             robot_buffer: float, kb: float, heading_pose: bool,
@@ -61,8 +61,7 @@ def rollout(q0: np.ndarray, x0: np.ndarray, plan: np.ndarray, targets: np.ndarra
             feedforward u* (``use_ff``; stage l uses row min(l, S − 1)). shift: (S', M, 2) world-frame shifts of
             each robot's own error term (``use_shift``; stage l uses row min(l, S' − 1)).
         offsets (M, 2), eta (M,), pinning (M,), leader_pos (M, 2): the slots, η_i, s_i and the received leader
-            position. neighbor_index (M, H), partner_index (M, C): the graph's and collision sets' links; pair_w (M, C) the
-            pair terms' weights (:func:`sldmpc_agents.kernels.barrier.yield_weights`).
+            position. neighbor_index (M, H), partner_index (M, C): the graph's and collision sets' links.
         oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta, use_features, f_obs, f_rob, robot_buffer, kb,
             heading_pose: the barrier's data (:func:`sldmpc_agents.kernels.barrier.stage_barrier`).
         actor (M, 2n, 2), gain (M, 2, 4), obstacle (M, F, 2), scale_x, stage_features: the policy (ρ = 1 at
@@ -107,7 +106,7 @@ def rollout(q0: np.ndarray, x0: np.ndarray, plan: np.ndarray, targets: np.ndarra
     worst = np.full(m, np.inf)
     Q[0] = q0
     X[0] = x0
-    active[0] = stage_barrier(Q[0], X[0], eta, partner_index, pair_w, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta,
+    active[0] = stage_barrier(Q[0], X[0], eta, partner_index, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead, delta,
                               use_features, f_obs, f_rob, robot_buffer, kb, heading_pose, BV[0], BGX[0], BMS[0],
                               BGP[0], BGT[0], BGS[0], BPG[0], BF[0])
     nff = ff.shape[0]
@@ -159,7 +158,7 @@ def rollout(q0: np.ndarray, x0: np.ndarray, plan: np.ndarray, targets: np.ndarra
                       leader_pos, plan[0], plan[l + 1], targets[l + 1] if use_targets else targets[0],
                       use_targets, shift[min(l + 1, nsh - 1)] if use_shift else shift[0], use_shift,
                       Q[nxt], X[nxt])
-        active[l + 1] = stage_barrier(Q[nxt], X[nxt], eta, partner_index, pair_w, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead,
+        active[l + 1] = stage_barrier(Q[nxt], X[nxt], eta, partner_index, oc, r_o, rho_o, la_o, r_c, rho_c, lookahead,
                                       delta, use_features, f_obs, f_rob, robot_buffer, kb, heading_pose, BV[nxt],
                                       BGX[nxt], BMS[nxt], BGP[nxt], BGT[nxt], BGS[nxt], BPG[nxt], BF[nxt])
         for i in range(m):
