@@ -27,9 +27,10 @@ on a robot's lane or between/outside lanes; v_ref the leader speed):
 
 Every episode runs the path (~30-40 m of arc length) plus ``SETTLE_S`` = 20 s; obstacles sit between 10 m of path and 6 m
 before its end, 5 m apart along the path, so a random start is never inside one and each one is met. A ``clutter``
-path starts its first feature 10-14 m out and runs until the formation's last row is 6 m past the last obstacle and
-its shape is restored after the last gate, then ``SETTLE_S`` more. At each gate the formation changes to single file
-by default (:func:`gate_transforms`, ``formation.transform``; ``generate(..., transform=False)`` leaves it out).
+path starts its first feature 10-14 m out (a layout with a gate further, :func:`gate_room`: far enough for the
+formation to form the file) and runs until the formation's last row is 6 m past the last obstacle and its shape is
+restored after the last gate, then ``SETTLE_S`` more. At each gate the formation changes to single file by default
+(:func:`gate_transforms`, ``formation.transform``; ``generate(..., transform=False)`` leaves it out).
 """
 
 from __future__ import annotations

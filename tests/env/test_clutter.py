@@ -112,3 +112,36 @@ def test_solvable_sees_a_closed_wall():
     assert not clutter.solvable(closed, lanes)
     opened = [o for o in closed if not math.isclose(o[1], 0.4, abs_tol=0.61)]
     assert clutter.solvable(opened, lanes)
+
+
+def test_a_gate_is_met_in_single_file_formed_in_two_steps(draws):
+    # each robot first moves along the path in its own column (the stagger), then the columns close sideways onto
+    # the gate's line, so that no two slots come nearer than the file's spacing on the way; the first gate is far
+    # enough out for both steps to finish before the file's front robot is GATE_LEAD_M from it
+    checked = first = 0
+    for d in draws:
+        if "gate" not in d.params["layout"] or not d.params["shape_changes"]:
+            continue
+        scn = d.scenario
+        base = np.asarray(scn.formation.offsets, float)
+        stagger, file, back = scn.formation.transform[:3]
+        assert stagger.offsets is not None and file.shape == "single_file" and back.offsets == stagger.offsets
+        st = np.asarray(stagger.offsets)
+        target = file.target_offsets(base)
+        assert np.allclose(st[:, 1], base[:, 1]) and np.allclose(st[:, 0], target[:, 0])
+        assert file.start_s == pytest.approx(stagger.to_s) and file.blend == stagger.out_blend
+        assert back.start_s == pytest.approx(file.to_s) and back.blend == file.out_blend
+        assert stagger.start_s >= -stagger.blend - 1e-9          # fully in force only after the start
+        model = formation_env.FormationEnv(scn).model
+        k = np.flatnonzero((model.arc_length >= stagger.to_s) & (model.arc_length <= file.from_s))
+        d_k = model.offsets_table(k)                                        # (n, M, 2) the sideways step
+        gaps = np.linalg.norm(d_k[:, :, None] - d_k[:, None], axis=-1) + 1e9 * np.eye(len(base))
+        assert gaps.min() >= families.GATE_SPACING_M - 1e-9
+        if d.params["layout"].startswith("gate"):      # its discs stand in a line across the path, the first met
+            gate_x = min(o.center[0] for o in scn.obstacles)
+            assert gate_x >= families.gate_room(base, file.lateral) - 1e-6
+            assert file.from_s == pytest.approx(gate_x - target[:, 0].max() - families.GATE_LEAD_M)
+            assert stagger.from_s == pytest.approx(stagger.to_s - families.STAGGER_HOLD_M)
+            first += 1
+        checked += 1
+    assert checked >= 20 and first >= 10

@@ -29,6 +29,7 @@ def _scn(transform, m=6, **kw):
     ({**FILE, "to_s": 5.0}, "formation.transform[0].to_s", ">= from_s"),
     ({**FILE, "from_s": -1.0}, "formation.transform[0].from_s", ">= 0"),
     ({**FILE, "blend": 0.0}, "formation.transform[0].blend", "> 0"),
+    ({**FILE, "blend_out": -1.0}, "formation.transform[0].blend_out", "> 0"),
     ({**FILE, "spacing": 0.3}, "formation.transform[0].spacing", "robot_constraint_radius"),
     ({**FILE, "colour": 1}, "formation.transform[0].colour", "unknown key"),
     ({"offsets": [[0.0, 0.0]] * 5, "from_s": 1.0, "to_s": 2.0}, "formation.transform[0].offsets", "6 entries"),
@@ -50,6 +51,40 @@ def test_overlapping_changes_are_refused_and_a_crossfade_is_not():
     s = formation_env.FormationEnv(scn).model.arc_length
     cross = (s > 15.0) & (s < 19.0)
     assert np.allclose(w[:, cross].sum(axis=0), 1.0)
+
+
+def test_a_blend_out_of_its_own_length_crossfades_into_the_next_shape():
+    # stagger (forward offsets of the file, own lateral ones) blended in over 6 m, out over 2 m into the file
+    base = np.array(column_offsets(6, 2.0, 1.0, 2))
+    file = ShapeChange(from_s=0.0, to_s=0.0, shape="single_file", lateral=0.5).target_offsets(base)
+    stagger = [[float(a), float(b)] for a, b in zip(file[:, 0], base[:, 1])]
+    hold = 6.0 + 1e-7 * 3          # arc lengths written as sums: the overlap check allows rounding
+    first = {"offsets": stagger, "from_s": hold, "to_s": hold + 1.0, "blend": 6.0, "blend_out": 2.0}
+    second = {**FILE, "from_s": hold + 1.0 + 2.0, "to_s": 15.0, "blend": 2.0}
+    model = formation_env.FormationEnv(_scn([first, second], duration=40.0)).model
+    s, w = model.arc_length, model.shape_weights
+    rise = (s > hold - 6.0) & (s < hold)
+    assert np.all(np.diff(w[0, rise]) > 0) and 0.0 < w[0, rise].min() and w[0, rise].max() < 1.0
+    cross = (s > hold + 1.0) & (s < hold + 3.0)
+    assert cross.sum() > 5 and np.allclose(w[:, cross].sum(axis=0), 1.0)
+    k = int(np.argmin(np.abs(s - (hold + 0.5))))
+    assert np.allclose(model.offsets_at(k), stagger)
+    with pytest.raises(ScenarioError, match=r"transform\[1\].from_s.*blend out 2"):
+        _scn([first, {**second, "from_s": hold + 2.0, "blend": 1.0}], duration=40.0)
+
+
+def test_slot_targets_carry_the_slots_own_motion_while_the_shape_changes():
+    scn = _scn([FILE], formation_reference="slot", duration=30.0)
+    model = formation_env.FormationEnv(scn).model
+    k = np.arange(0, model.num_steps - 1)
+    slots = model.reference_states[k, None, :2] + model.offsets_table(k)     # straight reference, heading 0
+    vel = (model.reference_states[k + 1, None, :2] + model.offsets_table(k + 1) - slots) / model.dt
+    targets = model.target_window(0, len(k) - 1)[:len(k)]
+    assert np.allclose(targets[..., 1], np.hypot(vel[..., 0], vel[..., 1]), atol=1e-9)
+    assert np.allclose(targets[..., 0], np.arctan2(vel[..., 1], vel[..., 0]), atol=1e-9)
+    moving = np.abs(model.offsets_table(k + 1) - model.offsets_table(k)).sum(axis=(1, 2)) > 1e-6
+    assert moving.any() and np.abs(targets[moving, :, 0]).max() > 0.05      # the slots turn while they move
+    assert np.allclose(targets[~moving, :, 1], 1.0)
 
 
 def test_the_option_round_trips_through_a_file_dict():
