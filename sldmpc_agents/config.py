@@ -14,8 +14,8 @@ __all__ = ["SLDMPCConfig"]
 PREVIEW_DISTANCE = 2.5
 """The online lane preview's distance [m] (``SLDMPCConfig.preview_distance``)."""
 
-_OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading", "preview_distance"})
-# (barrier_heading: a string or None)
+_OPTIONAL = frozenset({"neighbor_release", "robot_braking", "barrier_heading", "preview_distance", "lookahead_circle"})
+# (barrier_heading, lookahead_circle: a string or None)
 _OPTIONAL_FLOATS = frozenset({"neighbor_release", "robot_braking", "preview_distance"})
 
 
@@ -57,6 +57,14 @@ class SLDMPCConfig:
     """Next to a gap narrower than 4ℓ between two constraint circles the look-ahead term widens them by a quarter
     of the gap instead of ℓ (:func:`sldmpc_agents.barrier.lookahead_widening`), so that a gap one robot fits
     through is not closed to its look-ahead point (issue 26: ``clutter`` gates). False: ℓ everywhere."""
+    lookahead_circle: Literal["full", "pass"] | None = None
+    """How far the look-ahead term widens an obstacle's circles at most: ``"full"`` by ℓ (spec §3.4), ``"pass"`` by
+    √(r² + ℓ²) − r (r the constraint radius), so that a robot passing alongside at the constraint, heading along
+    its tangent, has its look-ahead point on the widened circle: the term still turns a robot heading at the
+    obstacle, but no longer asks for ~0.25 m more clearance than the constraint when passing (on ``paper_real``
+    the online learner swerved 0.93 m off a 0.575 m constraint; DMPC 0.58 m). None (the default) is resolved by
+    :meth:`resolved`: ``"pass"`` online, where the guard's predicted rollouts keep the constraint, ``"full"``
+    for an explicit policy acting without the guard (with ℓ = 0.15 the frozen policy collided)."""
     delta: float = 0.05
     """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
     guard: bool = True
@@ -281,6 +289,8 @@ class SLDMPCConfig:
             raise ValueError(f"SLDMPCConfig.sweeps must be >= 1, got {self.sweeps!r}")
         if self.init not in ("lqr", "random"):
             raise ValueError(f"SLDMPCConfig.init must be 'lqr' or 'random', got {self.init!r}")
+        if self.lookahead_circle not in ("full", "pass", None):
+            raise ValueError(f"SLDMPCConfig.lookahead_circle must be 'full' or 'pass', got {self.lookahead_circle!r}")
         if self.barrier_heading not in ("error", "pose", None):
             raise ValueError(f"SLDMPCConfig.barrier_heading must be 'error' or 'pose', got {self.barrier_heading!r}")
         if self.costate_gradient not in ("error_model", "prediction"):
@@ -295,13 +305,15 @@ class SLDMPCConfig:
         """This config with the defaults that depend on the deployment mode filled in: for an explicit policy
         acting without the online guard (``offline``, ``shielded``, ``train``) ``robot_braking`` 1, online 0;
         ``barrier_heading`` ``"pose"`` in every mode (``"error"`` for ``learner="paper"``); ``preview_distance``
-        ``PREVIEW_DISTANCE`` online, 0 otherwise."""
+        ``PREVIEW_DISTANCE`` online, 0 otherwise; ``lookahead_circle`` ``"pass"`` online, ``"full"`` otherwise."""
         online = mode == "online"
         fill = {}
         if self.preview_distance is None:
             fill["preview_distance"] = PREVIEW_DISTANCE if online else 0.0
         if self.robot_braking is None:
             fill["robot_braking"] = 0.0 if online else 1.0
+        if self.lookahead_circle is None:
+            fill["lookahead_circle"] = "pass" if online else "full"
         if self.barrier_heading is None:
             # the paper learner's critic gradient (eq. 20) needs the exact ∂B/∂e_θ
             fill["barrier_heading"] = "error" if self.learner == "paper" else "pose"

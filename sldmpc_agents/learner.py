@@ -501,13 +501,19 @@ class TeamLearner:
         return widening if sub is cons and widening is not None else self._widening_of_set(cons)
 
     def _widening_of_set(self, cons) -> np.ndarray:
-        """:func:`sldmpc_agents.barrier.lookahead_widening` of ``cons`` (ℓ everywhere without ``lookahead_gaps``)."""
+        """:func:`sldmpc_agents.barrier.lookahead_widening` of ``cons`` (ℓ everywhere without ``lookahead_gaps``),
+        capped at √(r² + ℓ²) − r with ``lookahead_circle = "pass"``."""
         cfg = self.cfg
+        r = np.asarray(cons.obstacle_constraint_radii, float).reshape(-1)
         if not cfg.lookahead_gaps:
-            return np.full(cons.num_obstacles, float(cfg.lookahead))
-        return lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
-                                  np.asarray(cons.obstacle_constraint_radii, float).reshape(-1), cfg.lookahead,
-                                  cfg.route_gap)
+            widening = np.full(cons.num_obstacles, float(cfg.lookahead))
+        else:
+            widening = lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2), r, cfg.lookahead,
+                                          cfg.route_gap)
+        if cfg.lookahead_circle == "pass":
+            # the look-ahead point of a robot passing tangentially at the constraint lies on this circle
+            widening = np.minimum(widening, np.sqrt(r * r + cfg.lookahead ** 2) - r)
+        return widening
 
     def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
         """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied

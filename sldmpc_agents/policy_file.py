@@ -123,7 +123,7 @@ def _zip_directory(path: Path) -> tuple[int, int]:
 
 
 # what a policy file written before a field existed was trained with (see config_from_meta)
-_PREDATED = {"robot_braking": 0.0, "barrier_heading": "error", "preview_distance": 0.0}
+_PREDATED = {"robot_braking": 0.0, "barrier_heading": "error", "preview_distance": 0.0, "lookahead_circle": "full"}
 
 
 def config_from_meta(data) -> SLDMPCConfig:
@@ -131,7 +131,7 @@ def config_from_meta(data) -> SLDMPCConfig:
 
     Fields a file predates take the value that reproduces the policy it was trained as, not today's default:
     ``robot_braking`` 0 (the position-only pair barrier), ``barrier_heading`` ``"error"``, ``preview_distance``
-    0 (no lane preview)."""
+    0 (no lane preview), ``lookahead_circle`` ``"full"``."""
     if isinstance(data, dict):
         data = {**_PREDATED, **data}
     try:
