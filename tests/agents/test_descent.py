@@ -374,7 +374,8 @@ def test_without_the_terminal_stop_a_robot_is_driven_into_the_pocket_between_two
     the 0.8 m gap between the outer two, the robot is not driven into the pocket either.)"""
     scn = formation_env.make_scenario(num_robots=4, columns=2, duration=12.0,
                                       obstacles=[(0.0, 2.0, 0.45), (0.2, 3.1, 0.45), (0.2, 0.9, 0.45)])
-    paper = {"mu": 1.0, "barrier_heading": "error", "preview_distance": 0.0, "lookahead_gaps": False}
+    paper = {"mu": 1.0, "barrier_heading": "error", "preview_distance": 0.0, "lookahead_gaps": False,
+             "lookahead_circle": "full"}
     off = run_episode(scn, "sldmpc", {"seed": 0, "config": paper}, seed=0).metrics
     on = run_episode(scn, "sldmpc", {"seed": 0, "config": {**paper, "terminal_stop": True}}, seed=0).metrics
     assert off["collisions"] > 0
@@ -409,3 +410,30 @@ def test_the_pose_heading_option_steers_by_the_heading_alone():
     np.testing.assert_array_equal(pose[1].grad_x[0, :2], err[1].grad_x[0, :2])
     with pytest.raises(ValueError, match="barrier_heading"):
         SLDMPCConfig(barrier_heading="world")
+
+
+def test_online_look_ahead_circles_are_widened_only_as_far_as_a_passing_robot_needs():
+    """``lookahead_circle``: online ("pass", resolved) the look-ahead term widens an obstacle's circles by
+    √(r² + ℓ²) − r, an explicit policy ("full") by ℓ; a value that is neither is refused by name. On a
+    ``paper_real`` start with an obstacle on robot 2's lane the online learner then passes closer and cheaper,
+    still outside the constraint."""
+    from sldmpc_agents.experiments import run_episode as run_sldmpc
+    assert SLDMPCConfig().resolved("online").lookahead_circle == "pass"
+    assert SLDMPCConfig().resolved("offline").lookahead_circle == "full"
+    assert SLDMPCConfig(lookahead_circle="full").resolved("online").lookahead_circle == "full"
+    assert SLDMPCConfig.from_dict({"lookahead_circle": None}).lookahead_circle is None
+    with pytest.raises(ValueError, match="lookahead_circle"):
+        SLDMPCConfig(lookahead_circle="wide")
+    env = formation_env.parallel_env(formation_env.make_scenario(num_robots=2, obstacles=[(3.0, 0.0, 0.3)]))
+    r = float(env.model.constraints.obstacle_constraint_radii[0])
+    ell = SLDMPCConfig().lookahead
+    online = SLDMPC.from_env(env, mode="online").learner._map_widening()
+    offline = SLDMPC.from_env(env, mode="offline").learner._map_widening()
+    assert online[0] == pytest.approx(np.sqrt(r * r + ell * ell) - r)
+    assert offline[0] == pytest.approx(ell)
+    runs = {c: run_sldmpc("paper_real", 200, {"lookahead_circle": c}, "online", None, {"obstacles": [(7.0, -1.0, 0.3)]})
+            for c in ("full", "pass")}
+    for met in runs.values():
+        assert met["collisions"] == 0 and met["constraint_violations"] == 0
+    assert runs["pass"]["min_obstacle_distance_m"] < runs["full"]["min_obstacle_distance_m"] - 0.05
+    assert runs["pass"]["closed_loop_cost"] < 0.9 * runs["full"]["closed_loop_cost"]
