@@ -58,13 +58,14 @@ class SLDMPCConfig:
     of the gap instead of ℓ (:func:`sldmpc_agents.barrier.lookahead_widening`), so that a gap one robot fits
     through is not closed to its look-ahead point (issue 26: ``clutter`` gates). False: ℓ everywhere."""
     lookahead_circle: Literal["full", "pass"] | None = None
-    """How far the look-ahead term widens an obstacle's circles at most: ``"full"`` by ℓ (spec §3.4), ``"pass"`` by
-    √(r² + ℓ²) − r (r the constraint radius), so that a robot passing alongside at the constraint, heading along
-    its tangent, has its look-ahead point on the widened circle: the term still turns a robot heading at the
-    obstacle, but no longer asks for ~0.25 m more clearance than the constraint when passing (on ``paper_real``
-    the online learner swerved 0.93 m off a 0.575 m constraint; DMPC 0.58 m). None (the default) is resolved by
-    :meth:`resolved`: ``"pass"`` online, where the guard's predicted rollouts keep the constraint, ``"full"``
-    for an explicit policy acting without the guard (with ℓ = 0.15 the frozen policy collided)."""
+    """How far the look-ahead term widens an obstacle's circles at most: ``"full"`` by ℓ (spec §3.4), ``"pass"``
+    by √(r² + ℓ²) − r (r the constraint radius) where the obstacle's constraint circle touches no other's (walls
+    and clusters keep ℓ), so that a robot passing alongside at the constraint, heading along its tangent, has its
+    look-ahead point on the widened circle: the term still turns a robot heading at the obstacle, but no longer
+    asks for ~0.25 m more clearance than the constraint when passing (on ``paper_real`` the online learner
+    passed 0.93 m from the centre of an obstacle of constraint radius 0.575 m; DMPC 0.58 m). None (the default)
+    is resolved by :meth:`resolved`: ``"pass"`` online, where the guard's predicted rollouts keep the constraint,
+    ``"full"`` for an explicit policy acting without the guard."""
     delta: float = 0.05
     """Relaxation threshold δ of the log barrier (quadratic extension below it)."""
     guard: bool = True

@@ -413,8 +413,9 @@ def test_the_pose_heading_option_steers_by_the_heading_alone():
 
 
 def test_online_look_ahead_circles_are_widened_only_as_far_as_a_passing_robot_needs():
-    """``lookahead_circle``: online ("pass", resolved) the look-ahead term widens an obstacle's circles by
-    √(r² + ℓ²) − r, an explicit policy ("full") by ℓ; a value that is neither is refused by name. On a
+    """``lookahead_circle``: online ("pass", resolved) the look-ahead term widens the circles of an obstacle that
+    touches no other by √(r² + ℓ²) − r (touching ones by ℓ), an explicit policy ("full") by ℓ; a value that is
+    neither is refused by name. On a
     ``paper_real`` start with an obstacle on robot 2's lane the online learner then passes closer and cheaper,
     still outside the constraint."""
     from sldmpc_agents.experiments import run_episode as run_sldmpc
@@ -431,6 +432,10 @@ def test_online_look_ahead_circles_are_widened_only_as_far_as_a_passing_robot_ne
     offline = SLDMPC.from_env(env, mode="offline").learner._map_widening()
     assert online[0] == pytest.approx(np.sqrt(r * r + ell * ell) - r)
     assert offline[0] == pytest.approx(ell)
+    wall = formation_env.parallel_env(formation_env.make_scenario(
+        num_robots=2, obstacles=[(3.0, 0.0, 0.3), (3.5, 0.0, 0.3), (9.0, 0.0, 0.3)]))   # two touch, one alone
+    widened = SLDMPC.from_env(wall, mode="online").learner._map_widening()
+    assert widened[:2] == pytest.approx([ell, ell]) and widened[2] == pytest.approx(online[0])
     runs = {c: run_sldmpc("paper_real", 200, {"lookahead_circle": c}, "online", None, {"obstacles": [(7.0, -1.0, 0.3)]})
             for c in ("full", "pass")}
     for met in runs.values():
