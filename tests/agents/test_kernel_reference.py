@@ -46,7 +46,9 @@ def _close(got, want, what):
 def _setup(case: str, k: int):
     c = CASES[case]
     env = formation_env.parallel_env(_build(c["spec"]))
-    ctrl = SLDMPC.from_env(env, SLDMPCConfig(**c["config"]), mode=c["mode"], seed=0)
+    # recorded with the look-ahead circles widened by ℓ in every mode (before lookahead_circle): the kernels are
+    # the same, only the widening they are given differs online now
+    ctrl = SLDMPC.from_env(env, SLDMPCConfig(**{"lookahead_circle": "full", **c["config"]}), mode=c["mode"], seed=0)
     p = f"{case}/{k}/"
     ctx = StepContext(int(REF[p + "k"]), REF[p + "pose"], REF[p + "error"], REF[p + "leader_pos"], REF[p + "plan"],
                       *(REF[p + f] if p + f in REF.files else None for f in ("targets", "feedforward", "slot_shift")))
