@@ -522,8 +522,9 @@ def _distilled_lines(dep: dict, history: list[dict] | None, args, dmpc_ratio: fl
 
 def _write_markdown(path: Path, results: dict, args) -> None:
     lines = ["# SL-DMPC reproduction (spec §7 and the learning targets)", "",
-             f"Command: `sldmpc reproduce --out {args.out} --seeds {args.seeds} --ablation-seeds "
-             f"{args.ablation_seeds} --episodes {args.episodes} --deploy-seeds {args.deploy_seeds}`", "",
+             f"Command: `sldmpc reproduce --out {args.out}{' --skip-ablations' if args.skip_ablations else ''} "
+             f"--seeds {args.seeds} --ablation-seeds {args.ablation_seeds} --episodes {args.episodes} "
+             f"--deploy-seeds {args.deploy_seeds}`", "",
              "## S1 `paper_sim`, online, fixed start + seeds 0-%d" % (args.seeds - 1), "",
              "Learning (the same starts for SL-DMPC, its initial policy u⁰ behind the same guard, and DMPC):", ""]
     lines += _table(learning_targets(results["S1"], results["S1_u0"], results["S1_dmpc"]))
