@@ -79,10 +79,13 @@ LOOKAHEAD_GAP_SHARE = 0.25
 (:func:`lookahead_widening`)."""
 
 
-def lookahead_widening(centers: np.ndarray, r_o: np.ndarray, lookahead: float, closed: float = 0.1) -> np.ndarray:
+def lookahead_widening(centers: np.ndarray, r_o: np.ndarray, lookahead: float, closed: float = 0.1,
+                       gaps: bool = True, passing: bool = False) -> np.ndarray:
     """How far [m] the look-ahead term widens each obstacle's circles, (K,): ℓ, or a quarter of the gap between
-    its constraint circle and a neighbour's where that is less; a gap narrower than ``closed`` [m] (no robot is
-    routed through it, ``SLDMPCConfig.route_gap``) narrows nothing: there is no way through to keep open.
+    its constraint circle and a neighbour's where that is less (``gaps``); a gap narrower than ``closed`` [m] (no
+    robot is routed through it, ``SLDMPCConfig.route_gap``) narrows nothing: there is no way through to keep open.
+    With ``passing`` (``SLDMPCConfig.lookahead_circle = "pass"``) an obstacle whose constraint circle touches no
+    other's is widened by at most √(r² + ℓ²) − r.
 
     The look-ahead term checks the point ℓ ahead of a robot against circles widened by ℓ, so that a robot heading
     straight at an obstacle sees it as soon as its position term would. Between two obstacles whose constraint
@@ -91,21 +94,32 @@ def lookahead_widening(centers: np.ndarray, r_o: np.ndarray, lookahead: float, c
     its heading at the full yaw rate there, and the robots queued behind it stood for good (issue 26, ``clutter``
     gates). Widened by a quarter of the gap the circles leave half of it to the look-ahead point, which still
     turns the robot back towards the gap's centre line when its heading swings; an obstacle more than 4ℓ from
-    every other is seen as before."""
+    every other is seen as before. Widened by √(r² + ℓ²) − r, the look-ahead point of a robot passing
+    tangentially at the constraint lies on the circle: the term still turns a robot heading at the obstacle but
+    no longer holds a passing one ~0.25 m off; where constraint circles touch (walls, clusters) the full
+    widening keeps robots off them sooner."""
     from scipy.spatial import cKDTree
 
     k = len(r_o)
     out = np.full(k, max(float(lookahead), 0.0))
-    if k < 2 or lookahead <= 0:
+    if lookahead <= 0:
         return out
-    # only pairs closer than this can narrow a widening (a KD-tree: maps of thousands of obstacles)
-    pairs = cKDTree(centers).query_pairs(lookahead / LOOKAHEAD_GAP_SHARE + 2.0 * float(r_o.max()), output_type="ndarray")
-    if len(pairs):
-        a, b = pairs[:, 0], pairs[:, 1]
-        gap = np.hypot(*(centers[a] - centers[b]).T) - r_o[a] - r_o[b]
-        gap = np.where(gap < closed, np.inf, LOOKAHEAD_GAP_SHARE * gap)
-        np.minimum.at(out, a, gap)
-        np.minimum.at(out, b, gap)
+    touching = np.zeros(k, dtype=bool)
+    if k >= 2:
+        # only pairs closer than this can narrow a widening or touch (a KD-tree: maps of thousands of obstacles)
+        pairs = cKDTree(centers).query_pairs(lookahead / LOOKAHEAD_GAP_SHARE + 2.0 * float(r_o.max()),
+                                             output_type="ndarray")
+        if len(pairs):
+            a, b = pairs[:, 0], pairs[:, 1]
+            gap = np.hypot(*(centers[a] - centers[b]).T) - r_o[a] - r_o[b]
+            touching[a[gap <= 0]] = True
+            touching[b[gap <= 0]] = True
+            if gaps:
+                share = np.where(gap < closed, np.inf, LOOKAHEAD_GAP_SHARE * gap)
+                np.minimum.at(out, a, share)
+                np.minimum.at(out, b, share)
+    if passing:
+        out = np.where(touching, out, np.minimum(out, np.sqrt(r_o * r_o + lookahead * lookahead) - r_o))
     return out
 
 

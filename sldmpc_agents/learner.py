@@ -170,22 +170,6 @@ def _ff(ctx: StepContext, l: int) -> np.ndarray | None:
     return None if ctx.feedforward is None else ctx.feedforward[min(l, len(ctx.feedforward) - 1)]
 
 
-def _alone(centers: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """(K,) whether each obstacle's constraint circle (centres (K, 2), radii (K,) [m]) touches no other's."""
-    from scipy.spatial import cKDTree
-
-    out = np.ones(len(r), dtype=bool)
-    if len(r) < 2:
-        return out
-    pairs = cKDTree(centers).query_pairs(2.0 * float(r.max()), output_type="ndarray")
-    if len(pairs):
-        a, b = pairs[:, 0], pairs[:, 1]
-        near = np.hypot(*(centers[a] - centers[b]).T) <= r[a] + r[b]
-        out[a[near]] = False
-        out[b[near]] = False
-    return out
-
-
 class TeamLearner:
     """All robots' SL-DMPC learners (see the module docstring)."""
 
@@ -517,22 +501,12 @@ class TeamLearner:
         return widening if sub is cons and widening is not None else self._widening_of_set(cons)
 
     def _widening_of_set(self, cons) -> np.ndarray:
-        """:func:`sldmpc_agents.barrier.lookahead_widening` of ``cons`` (ℓ everywhere without ``lookahead_gaps``);
-        with ``lookahead_circle = "pass"`` capped at √(r² + ℓ²) − r for an obstacle whose constraint circle
-        touches no other's."""
+        """:func:`sldmpc_agents.barrier.lookahead_widening` of ``cons`` with this config's ``lookahead_gaps`` and
+        ``lookahead_circle``."""
         cfg = self.cfg
-        r = np.asarray(cons.obstacle_constraint_radii, float).reshape(-1)
-        if not cfg.lookahead_gaps:
-            widening = np.full(cons.num_obstacles, float(cfg.lookahead))
-        else:
-            widening = lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2), r, cfg.lookahead,
-                                          cfg.route_gap)
-        if cfg.lookahead_circle == "pass" and cfg.lookahead > 0:
-            # the look-ahead point of a robot passing tangentially at the constraint lies on this circle; where
-            # constraint circles touch (walls, clusters) the full term keeps robots off them sooner
-            alone = _alone(np.asarray(cons.obstacle_centers, float).reshape(-1, 2), r)
-            widening = np.where(alone, np.minimum(widening, np.sqrt(r * r + cfg.lookahead ** 2) - r), widening)
-        return widening
+        return lookahead_widening(np.asarray(cons.obstacle_centers, float).reshape(-1, 2),
+                                  np.asarray(cons.obstacle_constraint_radii, float).reshape(-1), cfg.lookahead,
+                                  cfg.route_gap, gaps=cfg.lookahead_gaps, passing=cfg.lookahead_circle == "pass")
 
     def _stage0(self, ctx: StepContext) -> tuple[np.ndarray, BarrierValues]:
         """x_Ni(k) and the barrier at the current state: the same for every sweep, check and the applied
